@@ -1,0 +1,121 @@
+"""`scots`: the local, server-less command line (generate, metrics; later stages add commands)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated, NoReturn
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from scots_core.datasets import load_npz
+from scots_core.envs import make_env
+from scots_core.errors import DatasetError, UnknownNameError
+from scots_core.generate import default_generate_config, generate_dataset
+from scots_core.metrics import MetricsConfig, dataset_metrics
+from scots_core.plots import plot_trajectories
+
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help="SCoTS: state-covering trajectory stitching"
+)
+console = Console()
+err_console = Console(stderr=True)
+
+
+def _fail(message: str) -> NoReturn:
+    err_console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code=2)
+
+
+def metrics_table(results: dict[str, dict[str, float]], title: str = "dataset metrics") -> Table:
+    """Metrics of one or more datasets, side by side (rows = metric keys)."""
+    table = Table(title=title)
+    table.add_column("metric")
+    for name in results:
+        table.add_column(name, justify="right")
+    keys = list(dict.fromkeys(k for r in results.values() for k in r))
+    for key in keys:
+        cells = []
+        for r in results.values():
+            v = r.get(key)
+            cells.append("-" if v is None else (f"{v:.0f}" if float(v).is_integer() else f"{v:.4g}"))
+        table.add_row(key.removeprefix("data/"), *cells)
+    return table
+
+
+@app.command()
+def generate(
+    dataset: Annotated[
+        str, typer.Argument(help="e.g. pointmaze-medium-stitch-v0 or PointMaze_Medium-v3-stitch")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Output directory")],
+    episodes: Annotated[int | None, typer.Option(help="Training episodes (default: OGBench's)")] = None,
+    seed: Annotated[int, typer.Option(help="Root seed")] = 0,
+    episode_length: Annotated[int | None, typer.Option(help="Rows per episode (default: OGBench's)")] = None,
+    chunk: Annotated[int, typer.Option(help="Episodes per generation chunk")] = 1000,
+) -> None:
+    """Generate DIR/<name>.npz and DIR/<name>-val.npz with OGBench's data-collection protocol."""
+    try:
+        cfg = default_generate_config(dataset, episodes=episodes, seed=seed, episode_length=episode_length)
+    except UnknownNameError as exc:
+        _fail(str(exc))
+    except ValueError as exc:
+        _fail(f"invalid option: {exc}")
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+    ) as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(split: str, done: int, total: int) -> None:
+            if split not in tasks:
+                tasks[split] = bar.add_task(f"{split} episodes", total=total)
+            bar.update(tasks[split], completed=done)
+
+        train, val = generate_dataset(cfg, out, chunk_episodes=chunk, progress=progress)
+    console.print(f"wrote {train} and {val}")
+    console.print_json(cfg.model_dump_json())
+
+
+@app.command()
+def metrics(
+    path: Annotated[list[Path], typer.Argument(help="One or more OGBench npz files (compared side by side)")],
+    env: Annotated[str, typer.Option("--env", help="Env id (pointmaze-medium-v0) or dataset name")],
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write metrics JSON here")] = None,
+    plot: Annotated[Path | None, typer.Option("--plot", help="Write the trajectory PNG here")] = None,
+    replay_samples: Annotated[int, typer.Option(help="Transitions to replay (0 = all)")] = 20000,
+    plot_trajectories_n: Annotated[int, typer.Option("--plot-n", help="Trajectories drawn per dataset")] = 30,
+) -> None:
+    """Dataset quality metrics (replay error, coverage, horizon, task reachability) + a PNG plot."""
+    try:
+        maze_env = make_env(env)
+    except UnknownNameError as exc:
+        _fail(str(exc))
+    try:
+        datasets = {p.name.removesuffix(".npz"): load_npz(p) for p in path}
+    except DatasetError as exc:
+        _fail(str(exc))
+    for name, ds in datasets.items():
+        if ds.obs_dim != maze_env.obs_dim:
+            _fail(f"{name}: observations have {ds.obs_dim} dims but {env} has {maze_env.obs_dim}")
+    cfg = MetricsConfig(replay_samples=replay_samples)
+    results = {name: dataset_metrics(ds, maze_env, cfg) for name, ds in datasets.items()}
+    console.print(metrics_table(results, title=f"dataset metrics on {maze_env.env_id}"))
+    json_out = json_out or path[0].with_suffix(".metrics.json")
+    json_out.write_text(json.dumps(results, indent=2))
+    plot = plot or path[0].with_suffix(".png")
+    plot_trajectories(datasets, maze_env.geometry, plot, n=plot_trajectories_n)
+    console.print(f"metrics: {json_out}\nplot: {plot}")
+    maze_env.close()
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    app()

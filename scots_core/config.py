@@ -1,0 +1,182 @@
+"""Stage configs of the SCoTS augmentation, composed into one `AugmentSpec`, and the named profiles.
+
+Every model is frozen, forbids unknown fields and documents each field (units in the description). A
+profile is only a set of defaults: `paper` is the method document's values exactly, `cpu` is reduced so the
+whole pipeline on pointmaze-medium-stitch fits a 2-core machine in minutes, `smoke` runs in seconds for tests.
+`config_hash` (sha256 of the canonical JSON) identifies a resolved spec for idempotency and grouping.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+Profile = Literal["smoke", "cpu", "paper"]
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class EmbedConfig(_Frozen):
+    """Temporal-distance embedding φ (HILP value V(s,g) = -||φ(s) - φ(g)||, two-member IVL expectile loss)."""
+
+    hidden: tuple[int, ...] = Field((512, 512, 512), description="MLP hidden widths (GELU + LayerNorm each)")
+    latent_dim: int = Field(32, gt=0, description="Embedding dimension")
+    steps: int = Field(1_000_000, ge=0, description="Gradient steps")
+    batch_size: int = Field(1024, gt=0, description="Transitions per step")
+    lr: float = Field(3e-4, gt=0, description="Adam learning rate")
+    discount: float = Field(0.99, gt=0, lt=1, description="γ (0.995 for giant mazes)")
+    expectile: float = Field(0.95, gt=0, lt=1, description="Expectile ξ of the value regression")
+    tau: float = Field(0.005, gt=0, le=1, description="Polyak rate of the target networks, per step")
+    p_trajgoal: float = Field(0.625, ge=0, le=1, description="Probability of a geometric future goal")
+    p_randomgoal: float = Field(0.375, ge=0, le=1, description="Probability of a uniformly random goal")
+    log_every: int = Field(1000, gt=0, description="Steps between logged metric rows")
+
+
+class InvDynConfig(_Frozen):
+    """Inverse dynamics f(norm s_t, norm s_t+1) -> a_t (MLP with dropout, tanh output)."""
+
+    hidden: int = Field(256, gt=0, description="Width of the two hidden layers")
+    dropout: float = Field(0.1, ge=0, lt=1, description="Dropout after the first hidden layer")
+    steps: int = Field(200_000, ge=0, description="Gradient steps (cosine-annealed to 0)")
+    batch_windows: int = Field(64, gt=0, description="Windows of `window` rows per step; all pairs are used")
+    window: int = Field(32, ge=2, description="Rows per training window")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate (the release's effective value)")
+    log_every: int = Field(1000, gt=0, description="Steps between logged metric rows")
+
+
+class StitcherConfig(_Frozen):
+    """Boundary-conditioned DiT-1D diffusion over H normalised states (VP-SDE, ε-prediction, inpainting)."""
+
+    horizon: int = Field(26, ge=3, description="States per window H")
+    d_model: int = Field(256, gt=0, description="Transformer width")
+    depth: int = Field(8, gt=0, description="DiT blocks")
+    heads: int = Field(4, gt=0, description="Attention heads")
+    mlp_ratio: float = Field(4.0, gt=0, description="MLP hidden width / d_model")
+    steps: int = Field(200_000, ge=0, description="Gradient steps (200k pointmaze, 1M antmaze)")
+    batch_size: int = Field(64, gt=0, description="Windows per step")
+    lr: float = Field(2e-4, gt=0, description="AdamW learning rate (cosine-annealed)")
+    weight_decay: float = Field(1e-5, ge=0, description="AdamW weight decay")
+    ema: float = Field(0.9999, ge=0, lt=1, description="EMA rate of the sampling weights, every step")
+    mask_strategy: bool = Field(True, description="Arrive-then-stay augmentation: states after a random m := s_m")
+    sample_steps: int = Field(20, gt=0, description="DDIM steps when sampling")
+    temperature: float = Field(0.5, gt=0, description="Scale of the initial sampling noise")
+    log_every: int = Field(1000, gt=0, description="Steps between logged metric rows")
+
+
+class StitchConfig(_Frozen):
+    """Directional + novelty-driven stitching over the window pool."""
+
+    min_xy_displacement: float = Field(2.0, ge=0, description="Keep windows moving >= this in xy (maze units)")
+    max_pool: int = Field(1_000_000, gt=0, description="Cap on pool windows (dataset_size_limit)")
+    k_neighbours: int = Field(10, gt=0, description="K nearest windows retrieved per step")
+    k_density: int = Field(30, gt=0, description="Visited points in the novelty (particle entropy) estimate")
+    alpha: float = Field(1.0, description="Weight α of standardised progress")
+    beta: float = Field(2.0, description="Weight β of standardised novelty")
+    segments: int | None = Field(None, gt=0, description="Segments N per trajectory; None = episode_steps // (H-1)")
+    episode_steps: int = Field(1001, gt=1, description="Target length: N = episode_steps // (H-1) (1001 / 2001)")
+    num_train: int = Field(5000, gt=0, description="Augmented training trajectories")
+    num_val: int = Field(500, ge=0, description="Augmented validation trajectories (the -val file)")
+    novelty_memory: Literal["endpoints", "all_states"] = Field(
+        "endpoints", description="V holds segment endpoints (authors' code) or every stitched state (paper text)"
+    )
+    score_space: Literal["latent", "raw"] = Field("latent", description="Progress/novelty in φ space or raw obs")
+    chunk_trajectories: int = Field(1000, gt=0, description="Trajectories advanced in lockstep per chunk")
+    rerank_margin: int = Field(10, ge=0, description="Extra faiss candidates re-ranked in float64 (determinism)")
+
+
+class RefineConfig(_Frozen):
+    """Regenerate every H-state window of every stitched trajectory with its two endpoints fixed."""
+
+    enabled: bool = Field(True, description="False = the paper's no-refinement ablation (raw stitched states)")
+    batch_windows: int = Field(200, gt=0, description="Windows per denoiser batch (CPU sweet spot ~100-200)")
+
+
+class AugmentSpec(_Frozen):
+    """The whole augmentation: one dataset in, an augmented OGBench npz (+ val) out."""
+
+    profile: Profile = Field("cpu", description="Which profile the defaults came from")
+    seed: int = Field(0, ge=0, description="Root seed of every stage")
+    embed: EmbedConfig = Field(default_factory=EmbedConfig)
+    invdyn: InvDynConfig = Field(default_factory=InvDynConfig)
+    stitcher: StitcherConfig = Field(default_factory=StitcherConfig)
+    stitch: StitchConfig = Field(default_factory=StitchConfig)
+    refine: RefineConfig = Field(default_factory=RefineConfig)
+    threads: int = Field(2, gt=0, description="torch/faiss threads per process")
+
+
+_PROFILES: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {},
+    "cpu": {
+        "embed": {"hidden": (256, 256, 256), "steps": 6000, "batch_size": 512, "log_every": 500},
+        "invdyn": {"steps": 3000, "log_every": 500},
+        "stitcher": {"d_model": 128, "depth": 4, "steps": 6000, "batch_size": 64, "ema": 0.999, "log_every": 500},
+        "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000},
+        "refine": {"batch_windows": 200},
+    },
+    "smoke": {
+        "embed": {"hidden": (64, 64), "latent_dim": 8, "steps": 60, "batch_size": 128, "log_every": 20},
+        "invdyn": {"hidden": 64, "steps": 60, "batch_windows": 16, "log_every": 20},
+        "stitcher": {
+            "d_model": 32,
+            "depth": 1,
+            "heads": 2,
+            "steps": 30,
+            "batch_size": 16,
+            "ema": 0.9,
+            "sample_steps": 4,
+            "log_every": 10,
+        },
+        "stitch": {"num_train": 6, "num_val": 2, "segments": 4, "chunk_trajectories": 4, "max_pool": 20_000},
+        "refine": {"batch_windows": 16},
+    },
+}
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """`["stitch.beta=4", "embed.hidden=[64,64]"]` -> nested dict; values are parsed as YAML scalars."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"override '{item}' must look like stage.field=value")
+        path, raw = item.split("=", 1)
+        node = out
+        parts = path.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def augment_spec(
+    profile: Profile = "cpu", seed: int = 0, overrides: dict[str, Any] | None = None, dataset: str | None = None
+) -> AugmentSpec:
+    """Resolve a profile + overrides (and the dataset's own defaults: γ and N for giant mazes)."""
+    if profile not in _PROFILES:
+        raise ValueError(f"unknown profile '{profile}' (expected one of {sorted(_PROFILES)})")
+    values: dict[str, Any] = {"profile": profile, "seed": seed}
+    if dataset is not None and "giant" in dataset:
+        values = _merge(values, {"embed": {"discount": 0.995}, "stitch": {"episode_steps": 2001}})
+    values = _merge(values, _PROFILES[profile])
+    values = _merge(values, overrides or {})
+    return AugmentSpec.model_validate(values)
+
+
+def canonical_json(model: BaseModel) -> str:
+    return json.dumps(model.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+
+def config_hash(model: BaseModel) -> str:
+    return hashlib.sha256(canonical_json(model).encode()).hexdigest()

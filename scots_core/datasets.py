@@ -1,0 +1,311 @@
+"""OGBench-format datasets: validation, episodes, the two loader views, H-step windows, normaliser.
+
+File format (what `ogbench.load_dataset` reads): one npz with
+    observations float32 [N, obs_dim]   actions float32 [N, act_dim]   terminals bool [N]
+    qpos, qvel float32 [N, *] (optional; the simulator state before the row's action)
+Each episode stores T+1 rows s_0..s_T with actions a_0..a_T; `terminals` is 1 on its last row only, so
+a_T has no successor. The validation split is `<name>-val.npz` beside the train file.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+import zipfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from scots_core.errors import (
+    CorruptFileError,
+    DatasetError,
+    DtypeError,
+    EmptyDatasetError,
+    EpisodeBoundaryError,
+    MissingKeyError,
+    NonFiniteError,
+    ShapeError,
+    UnexpectedKeyError,
+)
+
+REQUIRED_KEYS = ("observations", "actions", "terminals")
+STATE_KEYS = ("qpos", "qvel")
+FLOAT_KEYS = ("observations", "actions", "qpos", "qvel")
+# A fixed timestamp for every archive member: same arrays -> byte-identical file.
+_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+def validate_arrays(arrays: Mapping[str, np.ndarray], source: str = "dataset") -> None:
+    """Raise a typed `DatasetError` naming the key and the problem if `arrays` is not a valid dataset."""
+    for key in REQUIRED_KEYS:
+        if key not in arrays:
+            raise MissingKeyError(key, "required array is missing", source)
+    for key in arrays:
+        if key not in REQUIRED_KEYS and key not in STATE_KEYS:
+            allowed = ", ".join(REQUIRED_KEYS + STATE_KEYS)
+            raise UnexpectedKeyError(key, f"unexpected array (allowed: {allowed})", source)
+    if ("qpos" in arrays) != ("qvel" in arrays):
+        missing = "qvel" if "qpos" in arrays else "qpos"
+        raise MissingKeyError(missing, "qpos and qvel must be given together", source)
+
+    for key, arr in arrays.items():
+        if not isinstance(arr, np.ndarray):
+            raise DtypeError(key, f"expected a numpy array, got {type(arr).__name__}", source)
+        if key in FLOAT_KEYS:
+            if arr.dtype.kind != "f":
+                raise DtypeError(key, f"dtype {arr.dtype} is not floating point (expected float32)", source)
+            if arr.ndim != 2:
+                raise ShapeError(key, f"expected 2 dimensions [rows, dim], got shape {arr.shape}", source)
+            if arr.shape[1] == 0:
+                raise ShapeError(key, f"has zero columns (shape {arr.shape})", source)
+    terminals = arrays["terminals"]
+    if terminals.ndim != 1:
+        raise ShapeError("terminals", f"expected 1 dimension [rows], got shape {terminals.shape}", source)
+    if terminals.dtype != np.bool_:
+        if terminals.dtype.kind not in "iuf":
+            raise DtypeError("terminals", f"dtype {terminals.dtype} is not bool", source)
+        if not np.isin(terminals, (0, 1)).all():
+            raise DtypeError("terminals", "holds values other than 0 and 1", source)
+
+    n = len(arrays["observations"])
+    if n == 0:
+        raise EmptyDatasetError("observations", "has no rows", source)
+    for key, arr in arrays.items():
+        if len(arr) != n:
+            raise ShapeError(key, f"has {len(arr)} rows but observations has {n}", source)
+    for key in FLOAT_KEYS:
+        if key in arrays:
+            finite = np.isfinite(arrays[key])
+            if not finite.all():
+                row = int(np.argwhere(~finite)[0, 0])
+                raise NonFiniteError(key, f"holds NaN or inf (first at row {row})", source)
+
+    term = terminals.astype(bool)
+    if not term[-1]:
+        raise EpisodeBoundaryError(
+            "terminals", "the last row is not terminal, so the last episode is open", source
+        )
+    ends = np.flatnonzero(term)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    short = np.flatnonzero(ends - starts < 1)
+    if len(short):
+        row = int(ends[short[0]])
+        raise EpisodeBoundaryError(
+            "terminals", f"episode ending at row {row} has a single row (an episode needs >= 2 rows)", source
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset:
+    """An OGBench-format dataset held in memory (validated on construction)."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    terminals: np.ndarray
+    qpos: np.ndarray | None = None
+    qvel: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        validate_arrays(self.arrays())
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray], source: str = "dataset") -> Dataset:
+        """Validate, then store with the canonical dtypes (float32 arrays, bool terminals)."""
+        validate_arrays(arrays, source)
+        out = {k: np.ascontiguousarray(arrays[k], dtype=np.float32) for k in arrays if k != "terminals"}
+        out["terminals"] = np.asarray(arrays["terminals"]).astype(bool)
+        return cls(**out)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {"observations": self.observations, "actions": self.actions, "terminals": self.terminals}
+        if self.qpos is not None and self.qvel is not None:
+            out["qpos"], out["qvel"] = self.qpos, self.qvel
+        return out
+
+    @property
+    def num_rows(self) -> int:
+        return len(self.observations)
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.observations.shape[1])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.actions.shape[1])
+
+    # --- episodes -------------------------------------------------------------------------------
+    @cached_property
+    def episode_ends(self) -> np.ndarray:
+        """Row index of the last (terminal) row of every episode, [E]."""
+        return np.flatnonzero(self.terminals.astype(bool))
+
+    @cached_property
+    def episode_starts(self) -> np.ndarray:
+        """Row index of the first row of every episode, [E]."""
+        return np.concatenate([[0], self.episode_ends[:-1] + 1]).astype(np.int64)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_ends)
+
+    @property
+    def episode_lengths(self) -> np.ndarray:
+        """Rows per episode (T+1), [E]."""
+        return self.episode_ends - self.episode_starts + 1
+
+    @cached_property
+    def episode_ids(self) -> np.ndarray:
+        """Episode index of every row, [N]."""
+        return np.repeat(np.arange(self.num_episodes), self.episode_lengths)
+
+    def episode(self, k: int) -> np.ndarray:
+        """Observations of episode k, [T+1, obs_dim]."""
+        return self.observations[self.episode_starts[k] : self.episode_ends[k] + 1]
+
+    # --- OGBench loader views -------------------------------------------------------------------
+    def regular_view(self) -> dict[str, np.ndarray]:
+        """As `ogbench.load_dataset(compact_dataset=False)`: one row per transition with next_observations;
+        `terminals` is 1 on the last transition of each episode."""
+        is_term = self.terminals.astype(bool)
+        ok = np.flatnonzero(~is_term)
+        return {
+            "observations": self.observations[ok],
+            "actions": self.actions[ok],
+            "next_observations": self.observations[ok + 1],
+            "terminals": is_term[ok + 1].astype(np.float32),
+        }
+
+    def compact_view(self) -> dict[str, np.ndarray]:
+        """As `ogbench.load_dataset(compact_dataset=True)`: every row kept, `valids` = 1 - terminals, and
+        `terminals` is 1 on the last two rows of each episode."""
+        term = self.terminals.astype(np.float32)
+        shifted = np.concatenate([term[1:], [1.0]]).astype(np.float32)
+        return {
+            "observations": self.observations,
+            "actions": self.actions,
+            "terminals": np.minimum(term + shifted, 1.0),
+            "valids": 1.0 - term,
+        }
+
+    # --- windows --------------------------------------------------------------------------------
+    def window_starts(self, horizon: int) -> np.ndarray:
+        """First row of every `horizon`-row window (stride 1) lying inside one episode, [W] int64."""
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        counts = np.maximum(self.episode_lengths - horizon + 1, 0)
+        total = int(counts.sum())
+        # offset within the episode = global position minus the position where that episode's run begins
+        ep = np.repeat(np.arange(self.num_episodes), counts)
+        run_begin = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        offset = np.arange(total) - run_begin[ep]
+        return (self.episode_starts[ep] + offset).astype(np.int64)
+
+    def windows(
+        self, horizon: int, key: str = "observations", starts: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Stack of windows [W, horizon, dim] of the given array (a copy)."""
+        arr = self.arrays()[key]
+        if starts is None:
+            starts = self.window_starts(horizon)
+        return arr[starts[:, None] + np.arange(horizon)[None, :]]
+
+
+def concat(datasets: Sequence[Dataset]) -> Dataset:
+    """Concatenate datasets episode-wise (they must agree on keys and dims)."""
+    if not datasets:
+        raise EmptyDatasetError(None, "nothing to concatenate")
+    keys = datasets[0].arrays().keys()
+    for d in datasets[1:]:
+        if d.arrays().keys() != keys:
+            raise DatasetError(None, "datasets to concatenate have different keys")
+    return Dataset(**{k: np.concatenate([d.arrays()[k] for d in datasets]) for k in keys})
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Per-dimension Gaussian normaliser; a std of 0 is replaced by 1."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, x: np.ndarray) -> Normalizer:
+        x64 = np.asarray(x, dtype=np.float64).reshape(-1, x.shape[-1])
+        std = x64.std(axis=0)
+        std[std == 0] = 1.0
+        return cls(mean=x64.mean(axis=0).astype(np.float32), std=std.astype(np.float32))
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.mean) / self.std).astype(np.float32)
+
+    def unnormalize(self, x: np.ndarray) -> np.ndarray:
+        return (x * self.std + self.mean).astype(np.float32)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Sequence[float]]) -> Normalizer:
+        return cls(mean=np.asarray(d["mean"], np.float32), std=np.asarray(d["std"], np.float32))
+
+
+# --- files --------------------------------------------------------------------------------------
+def load_npz(path: str | os.PathLike[str]) -> Dataset:
+    """Read and validate an OGBench npz. Raises `CorruptFileError` or another `DatasetError`."""
+    path = Path(path)
+    source = path.name
+    if not path.is_file():
+        raise CorruptFileError(None, f"no such file: {path}", source)
+    if path.stat().st_size == 0:
+        raise CorruptFileError(None, "file is empty (0 bytes)", source)
+    try:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise CorruptFileError(None, "not an npz archive (a bare .npy array?)", source)
+        with loaded as npz:
+            arrays = {}
+            for key in npz.files:
+                try:
+                    arrays[key.removesuffix(".npy")] = npz[key]
+                except ValueError as exc:  # object arrays need pickle, which we never allow
+                    raise DtypeError(key, f"cannot be read without pickle ({exc})", source) from exc
+    except DatasetError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
+        raise CorruptFileError(
+            None, f"not a readable npz archive (truncated or not npz): {exc}", source
+        ) from exc
+    return Dataset.from_arrays(arrays, source)
+
+
+def save_npz(path: str | os.PathLike[str], dataset: Dataset, compress: bool = False) -> Path:
+    """Write atomically (temp file + rename) and deterministically (fixed member timestamps)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    try:
+        with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", compression=method, allowZip64=True) as zf:
+            for key, arr in dataset.arrays().items():
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
+                info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_EPOCH)
+                info.compress_type = method
+                info.external_attr = 0o644 << 16
+                zf.writestr(info, buf.getbuffer())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def val_path(train_path: str | os.PathLike[str]) -> Path:
+    """`DIR/name.npz` -> `DIR/name-val.npz`."""
+    p = Path(train_path)
+    return p.with_name(p.name.removesuffix(".npz") + "-val.npz")

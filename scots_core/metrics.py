@@ -1,0 +1,162 @@
+"""Dataset quality metrics: how every dataset (original or augmented) is judged.
+
+All metrics are computed on trajectories (episodes) of an OGBench-format dataset over the maze grid:
+- replay dynamics error: set the simulator to a stored state, apply the stored action, compare with the
+  next stored observation (L2 over the observation); generated data gives ~0, stitched data does not;
+- coverage: fraction of free maze cells visited, overall and per trajectory;
+- horizon: per trajectory, BFS cells between its first and last cell, and the farthest cell reached from its
+  start (median, p90);
+- task reachability: for each evaluation task, whether one trajectory visits the start cell and later the
+  goal cell (and how many do);
+- lengths and xy displacement per step.
+Keys are slash-namespaced (`data/...`) so they can be stored as metric rows unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from scots_core.datasets import Dataset
+from scots_core.envs import MazeEnv
+from scots_core.mazes import MazeGeometry
+
+
+class MetricsConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    replay_samples: int = Field(
+        20000, ge=0, description="Transitions replayed in the simulator (uniform sample); 0 = all of them"
+    )
+    seed: int = Field(0, ge=0, description="Seed of the replay sample")
+
+
+def _stats(prefix: str, x: np.ndarray) -> dict[str, float]:
+    if len(x) == 0:
+        return {f"{prefix}_mean": float("nan"), f"{prefix}_p95": float("nan"), f"{prefix}_max": float("nan")}
+    return {
+        f"{prefix}_mean": float(np.mean(x)),
+        f"{prefix}_p95": float(np.percentile(x, 95)),
+        f"{prefix}_max": float(np.max(x)),
+    }
+
+
+def transition_rows(dataset: Dataset) -> np.ndarray:
+    """Rows t that have a successor t+1 in the same episode, [T_total]."""
+    return np.flatnonzero(~dataset.terminals)
+
+
+def replay_error(dataset: Dataset, env: MazeEnv, samples: int = 20000, seed: int = 0) -> dict[str, float]:
+    """L2 distance between the stored next observation and the simulated one (mean, p95, max)."""
+    rows = transition_rows(dataset)
+    if samples and samples < len(rows):
+        rows = np.sort(np.random.default_rng(seed).choice(rows, size=samples, replace=False))
+    if dataset.qpos is not None and dataset.qvel is not None:
+        qpos, qvel = dataset.qpos[rows], dataset.qvel[rows]
+    else:
+        qpos, qvel = env.state_from_observation(dataset.observations[rows])
+    actions = dataset.actions[rows]
+    sim = np.empty((len(rows), dataset.obs_dim))
+    state = np.random.get_state()  # OGBench's teleport maze draws from the global generator in step()
+    try:
+        np.random.seed(seed)
+        for n in range(len(rows)):
+            sim[n] = env.replay(qpos[n], qvel[n], actions[n])
+    finally:
+        np.random.set_state(state)
+    err = np.linalg.norm(sim - dataset.observations[rows + 1], axis=1)
+    out = _stats("data/replay_error", err)
+    out["data/replay_transitions"] = float(len(rows))
+    return out
+
+
+def trajectory_cells(dataset: Dataset, geo: MazeGeometry) -> np.ndarray:
+    """Free-cell index of every row (-1 if in a wall or off the map), [N]."""
+    return geo.xy_to_cell(dataset.observations[:, :2])
+
+
+def coverage(dataset: Dataset, geo: MazeGeometry, cells: np.ndarray) -> dict[str, float]:
+    valid = cells >= 0
+    overall = len(np.unique(cells[valid])) / geo.num_free
+    keys = np.unique(dataset.episode_ids[valid] * geo.num_free + cells[valid])
+    per_traj = np.bincount(keys // geo.num_free, minlength=dataset.num_episodes) / geo.num_free
+    return {
+        "data/coverage": float(overall),
+        "data/coverage_per_traj_mean": float(per_traj.mean()),
+        "data/coverage_per_traj_median": float(np.median(per_traj)),
+        "data/off_map_fraction": float(1.0 - valid.mean()),
+    }
+
+
+def horizons(dataset: Dataset, geo: MazeGeometry, cells: np.ndarray) -> dict[str, float]:
+    """BFS cell distances from each trajectory's first cell: to its last cell, and the maximum reached."""
+    starts, ends = dataset.episode_starts, dataset.episode_ends
+    c0 = cells[starts]
+    ep = dataset.episode_ids
+    start_of_row = c0[ep]
+    ok = (cells >= 0) & (start_of_row >= 0)
+    d = np.full(len(cells), -1, dtype=np.int64)
+    d[ok] = geo.distances[start_of_row[ok], cells[ok]]
+    max_reach = np.full(dataset.num_episodes, -1, dtype=np.int64)
+    np.maximum.at(max_reach, ep, d)
+    end_ok = (c0 >= 0) & (cells[ends] >= 0)
+    start_end = np.where(end_ok, geo.distances[np.maximum(c0, 0), np.maximum(cells[ends], 0)], -1)
+    se, mr = start_end[start_end >= 0], max_reach[max_reach >= 0]
+    return {
+        "data/horizon_start_end_median": float(np.median(se)) if len(se) else float("nan"),
+        "data/horizon_start_end_p90": float(np.percentile(se, 90)) if len(se) else float("nan"),
+        "data/horizon_max_reach_median": float(np.median(mr)) if len(mr) else float("nan"),
+        "data/horizon_max_reach_p90": float(np.percentile(mr, 90)) if len(mr) else float("nan"),
+    }
+
+
+def task_reachability(dataset: Dataset, geo: MazeGeometry, cells: np.ndarray) -> dict[str, float]:
+    """Per evaluation task: 1 if some trajectory visits the start cell and, later, the goal cell."""
+    ep = dataset.episode_ids
+    pos = np.arange(len(cells)) - dataset.episode_starts[ep]
+    out: dict[str, float] = {}
+    reached = 0
+    big = np.iinfo(np.int64).max
+    for task in geo.tasks:
+        s, g = geo.cell_index[task.init_ij], geo.cell_index[task.goal_ij]
+        first_s = np.full(dataset.num_episodes, big, dtype=np.int64)
+        last_g = np.full(dataset.num_episodes, -1, dtype=np.int64)
+        np.minimum.at(first_s, ep[cells == s], pos[cells == s])
+        np.maximum.at(last_g, ep[cells == g], pos[cells == g])
+        n_traj = int(np.sum(last_g > first_s))
+        out[f"data/task{task.task_id}_reachable"] = float(n_traj > 0)
+        out[f"data/task{task.task_id}_trajectories"] = float(n_traj)
+        reached += n_traj > 0
+    out["data/tasks_reachable"] = float(reached)
+    return out
+
+
+def shape_stats(dataset: Dataset) -> dict[str, float]:
+    lengths = dataset.episode_lengths
+    rows = transition_rows(dataset)
+    step = np.linalg.norm(dataset.observations[rows + 1, :2] - dataset.observations[rows, :2], axis=1)
+    out = {
+        "data/trajectories": float(dataset.num_episodes),
+        "data/rows": float(dataset.num_rows),
+        "data/length_mean": float(lengths.mean()),
+        "data/length_min": float(lengths.min()),
+        "data/length_max": float(lengths.max()),
+    }
+    out.update(_stats("data/xy_step", step))
+    return out
+
+
+def dataset_metrics(
+    dataset: Dataset, env: MazeEnv, cfg: MetricsConfig | None = None, replay: bool = True
+) -> dict[str, float]:
+    """All metrics above, one flat dict."""
+    cfg = cfg or MetricsConfig()
+    geo = env.geometry
+    cells = trajectory_cells(dataset, geo)
+    out = shape_stats(dataset)
+    out.update(coverage(dataset, geo, cells))
+    out.update(horizons(dataset, geo, cells))
+    out.update(task_reachability(dataset, geo, cells))
+    if replay:
+        out.update(replay_error(dataset, env, cfg.replay_samples, cfg.seed))
+    return out

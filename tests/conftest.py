@@ -1,0 +1,26 @@
+"""Shared fixtures. Envs are built once per session: each construction leaks an fd and a temp xml."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+
+from scots_core.envs import MazeEnv, make_env
+from scots_core.generate import default_generate_config, generate_episodes
+
+
+@pytest.fixture(scope="session")
+def medium_env() -> MazeEnv:
+    env = make_env("pointmaze-medium-v0", max_episode_steps=201)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="session")
+def stitch_small(medium_env):
+    """12 episodes of pointmaze-medium-stitch (OGBench protocol), generated once."""
+    cfg = default_generate_config("pointmaze-medium-stitch-v0", episodes=12, seed=3)
+    return cfg, generate_episodes(cfg, "train", 0, 12, env=medium_env)

@@ -1,0 +1,87 @@
+from __future__ import annotations
+
+import numpy as np
+
+from scots_core.datasets import Dataset
+from scots_core.metrics import MetricsConfig, dataset_metrics, replay_error
+
+
+def path_dataset(geo, cell_paths, reps=3) -> Dataset:
+    """Trajectories that visit the given cells in order (each cell centre repeated `reps` times)."""
+    obs = []
+    terminals = []
+    for cells in cell_paths:
+        xy = np.repeat(geo.ij_to_xy(np.array(cells)), reps, axis=0)
+        obs.append(xy)
+        t = np.zeros(len(xy), bool)
+        t[-1] = True
+        terminals.append(t)
+    obs = np.concatenate(obs).astype(np.float32)
+    return Dataset.from_arrays(
+        {"observations": obs, "actions": np.zeros_like(obs), "terminals": np.concatenate(terminals)}
+    )
+
+
+def test_coverage_horizon_and_reachability_on_hand_built_paths(medium_env):
+    geo = medium_env.geometry
+    assert geo.num_free == 26
+    # task 3 of medium, (5,3) -> (4,2): the BFS-shortest path from its start to its goal, and reversed
+    start, goal = (5, 3), (4, 2)
+    path = [start]
+    while path[-1] != goal:
+        nxt = geo.oracle_next_cell[geo.cell_index[goal], geo.cell_index[path[-1]]]
+        path.append(tuple(int(v) for v in geo.free_cells[nxt]))
+    d = geo.distances[geo.cell_index[start], geo.cell_index[goal]]
+    assert len(path) == d + 1
+    ds = path_dataset(geo, [path, path[::-1]])
+    m = dataset_metrics(ds, medium_env, replay=False)
+    assert m["data/trajectories"] == 2
+    assert m["data/coverage"] == len(set(path)) / 26
+    assert m["data/coverage_per_traj_mean"] == len(set(path)) / 26
+    assert m["data/horizon_start_end_median"] == d
+    assert m["data/horizon_max_reach_median"] == d
+    # forward path reaches task 3; the reversed one visits both cells in the wrong order
+    assert m["data/task3_reachable"] == 1.0 and m["data/task3_trajectories"] == 1
+    reversed_only = dataset_metrics(path_dataset(geo, [path[::-1]]), medium_env, replay=False)
+    assert reversed_only["data/task3_reachable"] == 0.0
+    # xy step: 0 inside a repeated cell, 4 (one cell) between cells
+    steps = np.r_[np.zeros(2), 4.0][np.arange(3 * len(path) - 1) % 3]
+    np.testing.assert_allclose(m["data/xy_step_mean"], steps.mean(), rtol=1e-6)
+    assert m["data/xy_step_max"] == 4.0
+
+
+def test_max_reach_exceeds_start_end_for_a_round_trip(medium_env):
+    geo = medium_env.geometry
+    there = [(1, 1), (1, 2), (2, 2), (3, 2)]
+    ds = path_dataset(geo, [there + there[::-1][1:]])
+    m = dataset_metrics(ds, medium_env, replay=False)
+    assert m["data/horizon_start_end_median"] == 0
+    assert m["data/horizon_max_reach_median"] == 3
+
+
+def test_replay_error_is_zero_on_generated_data_and_measures_corruption(stitch_small, medium_env):
+    _, ds = stitch_small
+    clean = replay_error(ds, medium_env, samples=0)
+    assert clean["data/replay_transitions"] == 12 * 200
+    assert clean["data/replay_error_max"] < 1e-4
+    # without qpos/qvel the observation is the state: same answer
+    no_state = Dataset.from_arrays({k: v for k, v in ds.arrays().items() if k not in ("qpos", "qvel")})
+    assert replay_error(no_state, medium_env, samples=0)["data/replay_error_max"] < 1e-4
+    # move one stored next state by (0.3, 0.4): exactly one transition is off by 0.5
+    obs = ds.observations.copy()
+    obs[50] += np.array([0.3, 0.4], np.float32)
+    bad = Dataset.from_arrays({**no_state.arrays(), "observations": obs})
+    err = replay_error(bad, medium_env, samples=0)
+    np.testing.assert_allclose(err["data/replay_error_max"], 0.5, atol=0.05)
+    # the sample option replays a subset (deterministic)
+    a = replay_error(ds, medium_env, samples=100, seed=1)
+    assert a["data/replay_transitions"] == 100
+    assert a == replay_error(ds, medium_env, samples=100, seed=1)
+
+
+def test_stitch_data_has_short_horizons(stitch_small, medium_env):
+    _, ds = stitch_small
+    m = dataset_metrics(ds, medium_env, MetricsConfig(replay_samples=200))
+    assert m["data/horizon_start_end_median"] == 4
+    assert m["data/horizon_max_reach_p90"] <= 5
+    assert m["data/length_mean"] == 201
