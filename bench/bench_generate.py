@@ -17,13 +17,13 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from rich.console import Console  # noqa: E402
-from rich.table import Table  # noqa: E402
+from rich.console import Console
+from rich.table import Table
 
-from scots_core.datasets import load_npz  # noqa: E402
-from scots_core.envs import make_env  # noqa: E402
-from scots_core.generate import default_generate_config, generate_dataset  # noqa: E402
-from scots_core.metrics import MetricsConfig, dataset_metrics  # noqa: E402
+from scots_core.datasets import load_npz
+from scots_core.envs import make_env
+from scots_core.generate import default_generate_config, generate_dataset
+from scots_core.metrics import MetricsConfig, dataset_metrics
 
 
 def main() -> None:
@@ -68,7 +68,12 @@ def main() -> None:
     table = Table(title=f"generation of {args.dataset} on 1 core")
     for k in ("episodes_train", "episodes_val", "rows_total", "generate_seconds", "rows_per_second"):
         table.add_row(k, f"{result[k]:.1f}" if isinstance(result[k], float) else str(result[k]))
-    for k in ("file_mib", "metrics_without_replay_seconds", "metrics_with_20k_replay_seconds", "peak_rss_mib"):
+    for k in (
+        "file_mib",
+        "metrics_without_replay_seconds",
+        "metrics_with_20k_replay_seconds",
+        "peak_rss_mib",
+    ):
         table.add_row(k, f"{result[k]:.2f}")
     Console().print(table)
     args.out.parent.mkdir(parents=True, exist_ok=True)

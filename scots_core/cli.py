@@ -13,15 +13,13 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from scots_core.datasets import load_npz
-from scots_core.envs import make_env
+from scots_core.envs import make_env, parse_env_id
 from scots_core.errors import DatasetError, UnknownNameError
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.metrics import MetricsConfig, dataset_metrics
 from scots_core.plots import plot_trajectories
 
-app = typer.Typer(
-    add_completion=False, no_args_is_help=True, help="SCoTS: state-covering trajectory stitching"
-)
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="SCoTS: state-covering trajectory stitching")
 console = Console()
 err_console = Console(stderr=True)
 
@@ -49,9 +47,7 @@ def metrics_table(results: dict[str, dict[str, float]], title: str = "dataset me
 
 @app.command()
 def generate(
-    dataset: Annotated[
-        str, typer.Argument(help="e.g. pointmaze-medium-stitch-v0 or PointMaze_Medium-v3-stitch")
-    ],
+    dataset: Annotated[str, typer.Argument(help="e.g. pointmaze-medium-stitch-v0 or PointMaze_Medium-v3-stitch")],
     out: Annotated[Path, typer.Option("--out", help="Output directory")],
     episodes: Annotated[int | None, typer.Option(help="Training episodes (default: OGBench's)")] = None,
     seed: Annotated[int, typer.Option(help="Root seed")] = 0,
@@ -114,6 +110,64 @@ def metrics(
     plot_trajectories(datasets, maze_env.geometry, plot, n=plot_trajectories_n)
     console.print(f"metrics: {json_out}\nplot: {plot}")
     maze_env.close()
+
+
+@app.command()
+def augment(
+    dataset: Annotated[Path, typer.Argument(help="OGBench npz to augment (its name gives the env)")],
+    out: Annotated[Path, typer.Option("--out", help="Output directory")],
+    profile: Annotated[str, typer.Option(help="smoke | cpu | paper")] = "cpu",
+    seed: Annotated[int, typer.Option(help="Root seed of every stage")] = 0,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override, e.g. stitch.beta=4 (repeatable)")] = None,
+    env: Annotated[str | None, typer.Option(help="Env id, when the file name is not a dataset name")] = None,
+    phi: Annotated[Path | None, typer.Option(help="Reuse this φ checkpoint")] = None,
+    invdyn: Annotated[Path | None, typer.Option(help="Reuse this inverse-dynamics checkpoint")] = None,
+    stitcher: Annotated[Path | None, typer.Option(help="Reuse this stitcher checkpoint")] = None,
+    replay_samples: Annotated[int, typer.Option(help="Transitions replayed per dataset for metrics")] = 20000,
+) -> None:
+    """SCoTS: train φ / inverse dynamics / stitcher, stitch, refine, label; write <name>-augmented.npz."""
+    from scots_core.augment import augment as run_augment
+    from scots_core.config import augment_spec, config_hash, parse_overrides
+
+    try:
+        spec = augment_spec(profile, seed, parse_overrides(set_ or []), dataset=dataset.name)  # type: ignore[arg-type]
+        parse_env_id(env or dataset.name.removesuffix(".npz"))
+    except (ValueError, UnknownNameError) as exc:
+        _fail(str(exc))
+    checkpoints = {k: v for k, v in {"phi": phi, "invdyn": invdyn, "stitcher": stitcher}.items() if v is not None}
+    for key, path in checkpoints.items():
+        if not path.is_file():
+            _fail(f"--{key}: no such checkpoint: {path}")
+    console.print(f"profile {profile}, config hash {config_hash(spec)[:12]}")
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+    ) as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done)
+
+        try:
+            result = run_augment(
+                dataset,
+                out,
+                spec,
+                env_name=env,
+                checkpoints=checkpoints,
+                progress=progress,
+                metrics_cfg=MetricsConfig(replay_samples=replay_samples),
+            )
+        except DatasetError as exc:
+            _fail(str(exc))
+    console.print(metrics_table(result.metrics, title=f"original vs SCoTS ({profile} profile)"))
+    console.print({k: round(v, 1) for k, v in result.timings.items()})
+    console.print(f"wrote {result.train_path}, {result.val_path}, {result.manifest_path}, {result.plot_path}")
 
 
 def main() -> None:

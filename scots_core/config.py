@@ -47,6 +47,9 @@ class InvDynConfig(_Frozen):
     batch_windows: int = Field(64, gt=0, description="Windows of `window` rows per step; all pairs are used")
     window: int = Field(32, ge=2, description="Rows per training window")
     lr: float = Field(1e-3, gt=0, description="Adam learning rate (the release's effective value)")
+    delta_input: bool = Field(
+        False, description="Feed (s' - s) / std instead of norm(s'): same model class, far faster to train"
+    )
     log_every: int = Field(1000, gt=0, description="Steps between logged metric rows")
 
 
@@ -83,7 +86,8 @@ class StitchConfig(_Frozen):
     num_train: int = Field(5000, gt=0, description="Augmented training trajectories")
     num_val: int = Field(500, ge=0, description="Augmented validation trajectories (the -val file)")
     novelty_memory: Literal["endpoints", "all_states"] = Field(
-        "endpoints", description="V holds segment endpoints (authors' code) or every stitched state (paper text)"
+        "endpoints",
+        description="V holds segment endpoints (authors' code) or every stitched state (paper text)",
     )
     score_space: Literal["latent", "raw"] = Field("latent", description="Progress/novelty in φ space or raw obs")
     chunk_trajectories: int = Field(1000, gt=0, description="Trajectories advanced in lockstep per chunk")
@@ -114,14 +118,21 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
     "cpu": {
         "embed": {"hidden": (256, 256, 256), "steps": 6000, "batch_size": 512, "log_every": 500},
-        "invdyn": {"steps": 3000, "log_every": 500},
-        "stitcher": {"d_model": 128, "depth": 4, "steps": 6000, "batch_size": 64, "ema": 0.999, "log_every": 500},
+        "invdyn": {"steps": 3000, "delta_input": True, "log_every": 500},
+        "stitcher": {
+            "d_model": 128,
+            "depth": 4,
+            "steps": 6000,
+            "batch_size": 64,
+            "ema": 0.999,
+            "log_every": 500,
+        },
         "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000},
         "refine": {"batch_windows": 200},
     },
     "smoke": {
         "embed": {"hidden": (64, 64), "latent_dim": 8, "steps": 60, "batch_size": 128, "log_every": 20},
-        "invdyn": {"hidden": 64, "steps": 60, "batch_windows": 16, "log_every": 20},
+        "invdyn": {"hidden": 64, "steps": 60, "batch_windows": 16, "delta_input": True, "log_every": 20},
         "stitcher": {
             "d_model": 32,
             "depth": 1,
@@ -161,7 +172,10 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 
 def augment_spec(
-    profile: Profile = "cpu", seed: int = 0, overrides: dict[str, Any] | None = None, dataset: str | None = None
+    profile: Profile = "cpu",
+    seed: int = 0,
+    overrides: dict[str, Any] | None = None,
+    dataset: str | None = None,
 ) -> AugmentSpec:
     """Resolve a profile + overrides (and the dataset's own defaults: γ and N for giant mazes)."""
     if profile not in _PROFILES:

@@ -86,9 +86,7 @@ def validate_arrays(arrays: Mapping[str, np.ndarray], source: str = "dataset") -
 
     term = terminals.astype(bool)
     if not term[-1]:
-        raise EpisodeBoundaryError(
-            "terminals", "the last row is not terminal, so the last episode is open", source
-        )
+        raise EpisodeBoundaryError("terminals", "the last row is not terminal, so the last episode is open", source)
     ends = np.flatnonzero(term)
     starts = np.concatenate([[0], ends[:-1] + 1])
     short = np.flatnonzero(ends - starts < 1)
@@ -205,9 +203,7 @@ class Dataset:
         offset = np.arange(total) - run_begin[ep]
         return (self.episode_starts[ep] + offset).astype(np.int64)
 
-    def windows(
-        self, horizon: int, key: str = "observations", starts: np.ndarray | None = None
-    ) -> np.ndarray:
+    def windows(self, horizon: int, key: str = "observations", starts: np.ndarray | None = None) -> np.ndarray:
         """Stack of windows [W, horizon, dim] of the given array (a copy)."""
         arr = self.arrays()[key]
         if starts is None:
@@ -277,9 +273,7 @@ def load_npz(path: str | os.PathLike[str]) -> Dataset:
     except DatasetError:
         raise
     except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
-        raise CorruptFileError(
-            None, f"not a readable npz archive (truncated or not npz): {exc}", source
-        ) from exc
+        raise CorruptFileError(None, f"not a readable npz archive (truncated or not npz): {exc}", source) from exc
     return Dataset.from_arrays(arrays, source)
 
 
@@ -298,6 +292,7 @@ def save_npz(path: str | os.PathLike[str], dataset: Dataset, compress: bool = Fa
                 info.compress_type = method
                 info.external_attr = 0o644 << 16
                 zf.writestr(info, buf.getbuffer())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

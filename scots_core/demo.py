@@ -43,9 +43,7 @@ def main() -> None:
     (args.out / "metrics.json").write_text(json.dumps(results, indent=2))
     env.close()
 
-    console.print(
-        metrics_table(results, title=f"{DATASET}: {args.episodes} episodes (generated in {t_gen:.1f} s)")
-    )
+    console.print(metrics_table(results, title=f"{DATASET}: {args.episodes} episodes (generated in {t_gen:.1f} s)"))
     console.print(f"dataset: {train}\nplot: {plot}\nmetrics: {args.out / 'metrics.json'}")
 
 

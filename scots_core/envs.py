@@ -140,9 +140,7 @@ class OgbenchPointMaze(MazeEnv):
             y0=-float(u._offset_y),
             dx=unit,
             dy=unit,
-            tasks=tuple(
-                MazeTask(k + 1, tuple(t["init_ij"]), tuple(t["goal_ij"])) for k, t in enumerate(u.task_infos)
-            ),
+            tasks=tuple(MazeTask(k + 1, tuple(t["init_ij"]), tuple(t["goal_ij"])) for k, t in enumerate(u.task_infos)),
         )
         self.obs_dim = int(self._env.observation_space.shape[0])
         self.goal_tol = float(u._goal_tol)

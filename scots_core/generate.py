@@ -54,19 +54,13 @@ class GenerateConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    dataset: str = Field(
-        description="Dataset name, e.g. pointmaze-medium-stitch-v0 or PointMaze_Medium-v3-stitch"
-    )
+    dataset: str = Field(description="Dataset name, e.g. pointmaze-medium-stitch-v0 or PointMaze_Medium-v3-stitch")
     episodes: int = Field(gt=0, description="Training episodes (the -val file gets val_fraction more)")
-    episode_length: int = Field(
-        ge=2, description="Rows per episode (T+1); also the env's time limit, in steps"
-    )
+    episode_length: int = Field(ge=2, description="Rows per episode (T+1); also the env's time limit, in steps")
     val_fraction: float = Field(
         0.1, gt=0.0, le=1.0, description="Validation episodes as a fraction of episodes (at least 1)"
     )
-    action_noise: float = Field(
-        0.5, ge=0.0, description="Std of the Gaussian noise added to the oracle action"
-    )
+    action_noise: float = Field(0.5, ge=0.0, description="Std of the Gaussian noise added to the oracle action")
     explore_redraw_every: int = Field(10, gt=0, description="explore: steps between random direction draws")
     stitch_goal_distance: int = Field(4, gt=0, description="stitch: BFS steps between start and goal cell")
     velocity_damping: float = Field(
@@ -107,9 +101,7 @@ def _global_np_random_preserved() -> Iterator[None]:
         np.random.set_state(state)
 
 
-def _run_episode(
-    env: MazeEnv, cfg: GenerateConfig, kind: str, rng: np.random.Generator
-) -> dict[str, np.ndarray]:
+def _run_episode(env: MazeEnv, cfg: GenerateConfig, kind: str, rng: np.random.Generator) -> dict[str, np.ndarray]:
     geo = env.geometry
     cells = geo.free_cells
     init_ij = tuple(cells[rng.integers(len(cells))])
@@ -187,9 +179,7 @@ def generate_episodes(
             env.close()
     terminals = np.zeros(count * cfg.episode_length, dtype=bool)
     terminals[cfg.episode_length - 1 :: cfg.episode_length] = True
-    arrays = {
-        key: np.concatenate([r[key] for r in rows]) for key in ("observations", "actions", "qpos", "qvel")
-    }
+    arrays = {key: np.concatenate([r[key] for r in rows]) for key in ("observations", "actions", "qpos", "qvel")}
     return Dataset(terminals=terminals, **arrays)
 
 

@@ -5,6 +5,7 @@ Shapes are written [batch, ...]; E = ensemble members, H = window length, D = d_
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import torch
@@ -45,7 +46,7 @@ class EnsembleMLP(nn.Module):
         self.biases = nn.ParameterList()
         self.ln_w = nn.ParameterList()
         self.ln_b = nn.ParameterList()
-        for a, b in zip(dims[:-1], dims[1:], strict=True):
+        for a, b in itertools.pairwise(dims):
             w = torch.empty(members, a, b)
             for e in range(members):
                 nn.init.xavier_uniform_(w[e].T)  # same law as nn.Linear's [out, in] Xavier init

@@ -15,9 +15,7 @@ def test_generate_then_metrics_through_the_cli(tmp_path):
     assert res.exit_code == 0, res.output
     train = out / "pointmaze-medium-stitch-v0.npz"
     assert train.exists() and (out / "pointmaze-medium-stitch-v0-val.npz").exists()
-    res = runner.invoke(
-        app, ["metrics", str(train), "--env", "pointmaze-medium-v0", "--replay-samples", "50"]
-    )
+    res = runner.invoke(app, ["metrics", str(train), "--env", "pointmaze-medium-v0", "--replay-samples", "50"])
     assert res.exit_code == 0, res.output
     assert "horizon_start_end_median" in res.output
     metrics = json.loads(train.with_suffix(".metrics.json").read_text())

@@ -53,10 +53,7 @@ def test_files_are_byte_identical_and_load_with_ogbench(tmp_path):
     cfg = default_generate_config("pointmaze-medium-stitch-v0", episodes=10, seed=5)
     train_a, val_a = generate_dataset(cfg, tmp_path / "a", chunk_episodes=3)
     train_b, val_b = generate_dataset(cfg, tmp_path / "b", chunk_episodes=10)
-    assert (
-        train_a.name == "pointmaze-medium-stitch-v0.npz"
-        and val_a.name == "pointmaze-medium-stitch-v0-val.npz"
-    )
+    assert train_a.name == "pointmaze-medium-stitch-v0.npz" and val_a.name == "pointmaze-medium-stitch-v0-val.npz"
     assert sha(train_a) == sha(train_b) and sha(val_a) == sha(val_b)
     ref = ogbench.load_dataset(str(train_a))
     assert ref["observations"].shape == (10 * 200, 2)

@@ -1,0 +1,173 @@
+"""Stage C: the boundary-conditioned diffusion stitcher over H-state windows (normalised observations).
+
+Continuous-time VP SDE, linear schedule (β0 = 0.1, β1 = 20):
+    log α_t = -(β1 - β0) t² / 4 - β0 t / 2,   σ_t = sqrt(1 - α_t²),   x_t = α_t x0 + σ_t ε.
+Training: t ~ U[1e-3, 1], the first and last state are overwritten with clean x0 (inpainting condition),
+the DiT predicts ε and the loss is the MSE over the free entries only. The optional mask strategy picks one
+m in {0..H-2} per batch and repeats state m to the end ("arrive, then stay"). EMA weights for sampling.
+Sampling: deterministic DDIM on a uniform grid of `sample_steps` + 1 times from 1 to 1e-3, initial noise
+scaled by the temperature, the fixed entries reset to the prior after every step. The sampled endpoints
+are the conditioning states exactly.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from scots_core.config import StitcherConfig
+from scots_core.datasets import Dataset, Normalizer
+from scots_core.nets import DiT1D
+
+BETA0, BETA1, T_MIN = 0.1, 20.0, 1e-3
+
+
+def alpha_sigma(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    log_alpha = -(BETA1 - BETA0) * t**2 / 4 - BETA0 * t / 2
+    alpha = torch.exp(log_alpha)
+    return alpha, torch.sqrt(1 - alpha**2)
+
+
+def endpoint_mask(horizon: int) -> torch.Tensor:
+    """[H] bool, True at the fixed (first and last) positions."""
+    fix = torch.zeros(horizon, dtype=torch.bool)
+    fix[0] = fix[-1] = True
+    return fix
+
+
+def apply_mask_strategy(x0: torch.Tensor, m: int) -> torch.Tensor:
+    """All states after index m replaced by state m (the plan arrives at step m and stays)."""
+    out = x0.clone()
+    out[:, m + 1 :] = x0[:, m : m + 1]
+    return out
+
+
+def diffusion_loss(model: DiT1D, x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """ε-prediction MSE over the non-fixed entries; x0 [B, H, D], t [B], eps [B, H, D]."""
+    alpha, sigma = alpha_sigma(t)
+    xt = alpha[:, None, None] * x0 + sigma[:, None, None] * eps
+    fix = endpoint_mask(x0.shape[1])
+    xt[:, fix] = x0[:, fix]
+    free = (~fix).to(x0.dtype)[None, :, None]
+    err = (model(xt, t) - eps) ** 2 * free
+    return err.sum() / (free.sum() * x0.shape[0] * x0.shape[2])
+
+
+@torch.no_grad()
+def ddim_inpaint(
+    model: DiT1D,
+    first: torch.Tensor,
+    last: torch.Tensor,
+    horizon: int,
+    steps: int,
+    temperature: float,
+    noise: torch.Tensor,
+) -> torch.Tensor:
+    """Sample windows [B, H, D] whose first/last states are `first`/`last` [B, D] (normalised).
+
+    `noise` [B, H, D] is the standard-normal initial draw (the caller owns the randomness)."""
+    grid = torch.linspace(1.0, T_MIN, steps + 1)
+    x = noise * temperature
+    x[:, 0], x[:, -1] = first, last
+    b = x.shape[0]
+    for t_now, t_next in itertools.pairwise(grid):
+        a_now, s_now = alpha_sigma(t_now)
+        a_next, s_next = alpha_sigma(t_next)
+        eps = model(x, t_now.expand(b))
+        x0_hat = (x - s_now * eps) / a_now
+        x = a_next * x0_hat + s_next * eps
+        x[:, 0], x[:, -1] = first, last
+    return x
+
+
+@dataclass
+class StitcherModel:
+    """The trained stitcher: EMA denoiser + the normaliser its windows live in."""
+
+    ema: DiT1D
+    normalizer: Normalizer
+    cfg: StitcherConfig
+
+    def sample(self, first: np.ndarray, last: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Raw-unit windows [B, H, D] bridging raw `first` -> `last` [B, D]; endpoints exact."""
+        noise = rng.standard_normal((len(first), self.cfg.horizon, first.shape[1])).astype(np.float32)
+        return self.sample_with_noise(first, last, noise)
+
+    def sample_with_noise(self, first: np.ndarray, last: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        """As `sample`, with the standard-normal initial draw [B, H, D] given."""
+        f = torch.from_numpy(self.normalizer.normalize(first))
+        g = torch.from_numpy(self.normalizer.normalize(last))
+        x = ddim_inpaint(
+            self.ema,
+            f,
+            g,
+            self.cfg.horizon,
+            self.cfg.sample_steps,
+            self.cfg.temperature,
+            torch.from_numpy(noise),
+        ).numpy()
+        out = self.normalizer.unnormalize(x)
+        out[:, 0], out[:, -1] = first, last  # exact in raw units (no normalise round trip)
+        return out
+
+
+@dataclass
+class StitcherResult:
+    model: StitcherModel
+    history: list[tuple[int, dict[str, float]]]
+
+
+def build_dit(obs_dim: int, cfg: StitcherConfig) -> DiT1D:
+    return DiT1D(obs_dim, cfg.horizon, cfg.d_model, cfg.depth, cfg.heads, cfg.mlp_ratio)
+
+
+def train_stitcher(
+    dataset: Dataset,
+    normalizer: Normalizer,
+    cfg: StitcherConfig,
+    seed: int,
+    on_log: Callable[[int, dict[str, float]], None] | None = None,
+) -> StitcherResult:
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xD1F]))
+    starts = dataset.window_starts(cfg.horizon)
+    if len(starts) == 0:
+        raise ValueError(f"no episode has {cfg.horizon} rows: lower stitcher.horizon")
+    obs = torch.from_numpy(normalizer.normalize(dataset.observations))
+    offsets = torch.arange(cfg.horizon)
+    model = build_dit(dataset.obs_dim, cfg)
+    ema = copy.deepcopy(model).requires_grad_(False).eval()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1))
+    history: list[tuple[int, dict[str, float]]] = []
+    model.train()
+    for step in range(1, cfg.steps + 1):
+        rows = torch.from_numpy(rng.choice(starts, size=cfg.batch_size))[:, None] + offsets
+        x0 = obs[rows]
+        if cfg.mask_strategy:
+            x0 = apply_mask_strategy(x0, int(rng.integers(cfg.horizon - 1)))
+        t = torch.from_numpy(rng.uniform(T_MIN, 1.0, size=cfg.batch_size).astype(np.float32))
+        eps = torch.from_numpy(rng.standard_normal(x0.shape).astype(np.float32))
+        loss = diffusion_loss(model, x0, t, eps)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        with torch.no_grad():
+            for p, ep in zip(model.parameters(), ema.parameters(), strict=True):
+                ep.lerp_(p, 1 - cfg.ema)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            info = {"stitcher/loss": float(loss), "stitcher/lr": float(sched.get_last_lr()[0])}
+            history.append((step, info))
+            if on_log is not None:
+                on_log(step, info)
+    return StitcherResult(StitcherModel(ema, normalizer, cfg), history)
+
+
+def sampling_flops(model: DiT1D, horizon: int, windows: int, steps: int) -> float:
+    return model.flops_per_window(horizon) * windows * steps

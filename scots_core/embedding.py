@@ -1,0 +1,145 @@
+"""Stage A: temporal-distance embedding φ (HILP parameterisation, trained with the IVL expectile loss).
+
+V(s, g) = -||φ(s) - φ(g)||, so ||φ(s) - φ(g)|| approximates the number of steps from s to g under the
+reward -1 per step (0 at the goal). Two ensemble members, each with a Polyak target copy:
+    q_i   = r + γ m V̄_i(s', g)                          (each member's own target)
+    adv   = r + γ m min_i V̄_i(s', g) - mean_i V̄_i(s, g) (only for the expectile weight)
+    loss  = Σ_i mean(|ξ - 1[adv < 0]| (q_i - V_i(s, g))²)
+r = 0 and m = 0 when the goal index equals the state index, else r = -1 and m = 1. Goals: with p_trajgoal a
+future state of the same trajectory at a geometric offset (success prob 1-γ, clipped to the trajectory's
+end), with p_randomgoal a uniformly random dataset state. Downstream uses member 0 only, on raw observations.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from scots_core.config import EmbedConfig
+from scots_core.datasets import Dataset
+from scots_core.nets import MLP, EnsembleMLP
+
+
+@dataclass
+class GoalSampler:
+    """Goal-conditioned batches over the regular (transition) view of a dataset."""
+
+    observations: np.ndarray  # [T, obs_dim], states s_i with a successor
+    next_observations: np.ndarray  # [T, obs_dim]
+    final_index: np.ndarray  # [T], index of the last transition of i's trajectory
+
+    @classmethod
+    def from_dataset(cls, dataset: Dataset) -> GoalSampler:
+        view = dataset.regular_view()
+        ends = np.flatnonzero(view["terminals"] > 0)
+        traj = np.searchsorted(ends, np.arange(len(view["terminals"])))
+        return cls(view["observations"], view["next_observations"], ends[traj])
+
+    def sample(
+        self, rng: np.random.Generator, batch: int, discount: float, p_traj: float, p_random: float
+    ) -> dict[str, np.ndarray]:
+        n = len(self.observations)
+        idx = rng.integers(n, size=batch)
+        # geometric offset k >= 1 with success prob 1 - γ, as ceil(log(1-u) / log γ)
+        u = rng.random(batch)
+        k = np.maximum(np.ceil(np.log1p(-u) / np.log(discount)), 1).astype(np.int64)
+        future = np.minimum(idx + k, self.final_index[idx])
+        random = rng.integers(n, size=batch)
+        pick = rng.random(batch)
+        goal = np.where(pick < p_traj, future, np.where(pick < p_traj + p_random, random, idx))
+        success = (goal == idx).astype(np.float32)
+        return {
+            "observations": self.observations[idx],
+            "next_observations": self.next_observations[idx],
+            "goals": self.observations[goal],
+            "rewards": success - 1.0,
+            "masks": 1.0 - success,
+        }
+
+
+def value(phi_s: torch.Tensor, phi_g: torch.Tensor) -> torch.Tensor:
+    """V = -||φ(s) - φ(g)||, with the squared norm floored at 1e-6 (gradient-safe at s = g)."""
+    return -torch.sqrt(torch.clamp(((phi_s - phi_g) ** 2).sum(-1), min=1e-6))
+
+
+def expectile_weight(adv: torch.Tensor, expectile: float) -> torch.Tensor:
+    return torch.where(adv >= 0, torch.full_like(adv, expectile), torch.full_like(adv, 1 - expectile))
+
+
+def ivl_loss(
+    online: EnsembleMLP, target: EnsembleMLP, batch: dict[str, torch.Tensor], cfg: EmbedConfig
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The two-member IVL loss of the module docstring; returns (loss, info)."""
+    s, s2, g = batch["observations"], batch["next_observations"], batch["goals"]
+    b = len(s)
+    with torch.no_grad():
+        tphi = target(torch.cat([s, s2, g]))  # [2, 3B, latent]
+        tv = value(tphi[:, :b], tphi[:, 2 * b :])  # V̄_i(s, g), [2, B]
+        tv_next = value(tphi[:, b : 2 * b], tphi[:, 2 * b :])  # V̄_i(s', g)
+        r, m = batch["rewards"], batch["masks"]
+        adv = r + cfg.discount * m * tv_next.min(0).values - tv.mean(0)
+        q = r + cfg.discount * m * tv_next  # [2, B]
+    phi = online(torch.cat([s, g]))
+    v = value(phi[:, :b], phi[:, b:])  # [2, B]
+    w = expectile_weight(adv, cfg.expectile)
+    loss = (w * (q - v) ** 2).mean(-1).sum()
+    v = v.detach()
+    info = {
+        "embed/loss": float(loss.detach()),
+        "embed/v_mean": float(v.mean()),
+        "embed/v_max": float(v.max()),
+        "embed/v_min": float(v.min()),
+        "embed/adv_mean": float(adv.mean()),
+        "embed/adv_positive": float((adv >= 0).float().mean()),
+    }
+    return loss, info
+
+
+@dataclass
+class EmbeddingResult:
+    encoder: MLP  # φ = member 0, in eval mode
+    history: list[tuple[int, dict[str, float]]]  # (step, info) every log_every steps
+
+
+def train_embedding(
+    dataset: Dataset,
+    cfg: EmbedConfig,
+    seed: int,
+    on_log: Callable[[int, dict[str, float]], None] | None = None,
+) -> EmbeddingResult:
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xE3B]))
+    sampler = GoalSampler.from_dataset(dataset)
+    online = EnsembleMLP(2, dataset.obs_dim, cfg.hidden, cfg.latent_dim)
+    target = copy.deepcopy(online).requires_grad_(False)
+    opt = torch.optim.Adam(online.parameters(), lr=cfg.lr)
+    history: list[tuple[int, dict[str, float]]] = []
+    for step in range(1, cfg.steps + 1):
+        np_batch = sampler.sample(rng, cfg.batch_size, cfg.discount, cfg.p_trajgoal, cfg.p_randomgoal)
+        batch = {k: torch.from_numpy(v) for k, v in np_batch.items()}
+        loss, info = ivl_loss(online, target, batch, cfg)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            for p, tp in zip(online.parameters(), target.parameters(), strict=True):
+                tp.lerp_(p, cfg.tau)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            history.append((step, info))
+            if on_log is not None:
+                on_log(step, info)
+    return EmbeddingResult(online.member(0).eval(), history)
+
+
+@torch.no_grad()
+def embed(encoder: MLP, observations: np.ndarray, batch: int = 65536) -> np.ndarray:
+    """φ of raw observations, [N, latent] float32 (member 0, eval mode, batched)."""
+    out = [
+        encoder(torch.from_numpy(np.ascontiguousarray(observations[i : i + batch], dtype=np.float32))).numpy()
+        for i in range(0, len(observations), batch)
+    ]
+    return np.concatenate(out) if out else np.zeros((0, encoder.net[-1].out_features), np.float32)

@@ -1,0 +1,215 @@
+"""Stage D: directional + novelty-driven stitching, all trajectories of a chunk advancing in lockstep.
+
+Pool: every H-state window of the dataset (random order) whose first and last xy are >= 2 apart, capped.
+Per trajectory i (randomness from SeedSequence([seed, i]) only): an initial window w0 drawn uniformly (the
+current endpoint c starts as its first state), a unit direction z ~ N(0, I) fixed for the whole trajectory,
+and the visited memory V = {φ(c)}. Then N times:
+    1. the K windows whose first-state embedding is nearest φ(c)           (exact L2 KNN, batched over i)
+    2. progress  P_j = <φ(last_j) - φ(first_j), z>
+    3. novelty   N_j = mean distance from φ(last_j) to its k_density nearest points of V
+    4. S_j = α (P_j standardised over the K) + β (N_j standardised), argmax; c := last state of the choice;
+       V gains φ(c) (`endpoints`, the authors' code) or every state of the choice (`all_states`, the paper)
+The trajectory is the first chosen window (H states) followed by the others minus their first state:
+H + (N-1)(H-1) states (1001 for N = 40, H = 26). `score_space="raw"` scores in observation space instead
+(retrieval stays latent).
+
+Chunk invariance: all embeddings of the pool are computed once; the faiss result (whose float32 GEMM path
+may depend on the batch) is re-ranked per row in float64, and every score is a per-row float64 computation,
+so trajectory i's output does not depend on which other trajectories share its chunk.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import faiss
+import numpy as np
+
+from scots_core.config import StitchConfig
+from scots_core.datasets import Dataset
+
+EmbedFn = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class WindowPool:
+    """The candidate windows of one dataset (raw units) and their first/last-state embeddings."""
+
+    observations: np.ndarray  # [rows, obs] the source dataset's observations
+    starts: np.ndarray  # [W] first row of each window
+    horizon: int
+    phi_first: np.ndarray  # [W, latent] float32
+    phi_last: np.ndarray  # [W, latent] float32
+    candidates_total: int = 0  # windows before the displacement filter
+
+    @property
+    def size(self) -> int:
+        return len(self.starts)
+
+    @property
+    def first(self) -> np.ndarray:
+        return self.observations[self.starts]
+
+    @property
+    def last(self) -> np.ndarray:
+        return self.observations[self.starts + self.horizon - 1]
+
+    def states(self, windows: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """Observations of windows [...] at in-window offsets [O] -> [..., O, obs]."""
+        return self.observations[self.starts[windows][..., None] + offsets]
+
+
+def build_pool(dataset: Dataset, embed_fn: EmbedFn, horizon: int, cfg: StitchConfig, seed: int) -> WindowPool:
+    starts = dataset.window_starts(horizon)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x9001]))
+    starts = starts[rng.permutation(len(starts))]
+    obs = dataset.observations
+    disp = np.linalg.norm(obs[starts + horizon - 1, :2] - obs[starts, :2], axis=1)
+    kept = starts[disp >= cfg.min_xy_displacement][: cfg.max_pool]
+    if len(kept) < cfg.k_neighbours:
+        raise ValueError(
+            f"only {len(kept)} windows move >= {cfg.min_xy_displacement} in xy; need >= k_neighbours "
+            f"({cfg.k_neighbours}): lower stitch.min_xy_displacement or give more data"
+        )
+    return WindowPool(
+        observations=obs,
+        starts=kept,
+        horizon=horizon,
+        phi_first=embed_fn(obs[kept]).astype(np.float32),
+        phi_last=embed_fn(obs[kept + horizon - 1]).astype(np.float32),
+        candidates_total=len(starts),
+    )
+
+
+class KnnIndex(Protocol):
+    """Exact K nearest neighbours over a fixed database (replaceable by a GPU index)."""
+
+    def search(self, queries: np.ndarray, k: int) -> np.ndarray:
+        """Indices [nq, k] of the nearest database rows, nearest first."""
+        ...
+
+
+class FaissFlatIndex:
+    """faiss IndexFlatL2 (exact) + a float64 re-rank of the top k + margin, ties broken by index."""
+
+    def __init__(self, database: np.ndarray, margin: int = 10, threads: int | None = None):
+        if threads is not None:
+            faiss.omp_set_num_threads(threads)
+        self.database = np.ascontiguousarray(database, dtype=np.float32)
+        self.index = faiss.IndexFlatL2(self.database.shape[1])
+        self.index.add(self.database)
+        self.margin = margin
+
+    def search(self, queries: np.ndarray, k: int) -> np.ndarray:
+        k_wide = min(k + self.margin, self.index.ntotal)
+        _, idx = self.index.search(np.ascontiguousarray(queries, dtype=np.float32), k_wide)
+        diff = self.database[idx].astype(np.float64) - queries[:, None, :].astype(np.float64)
+        dist = np.einsum("qkd,qkd->qk", diff, diff)
+        order = np.lexsort((idx, dist), axis=-1)[:, :k]
+        return np.take_along_axis(idx, order, axis=1)
+
+
+def standardise(x: np.ndarray) -> np.ndarray:
+    """Per row over the last axis: (x - mean) / std, all zeros where std < 1e-8."""
+    mean = x.mean(axis=-1, keepdims=True)
+    std = x.std(axis=-1, keepdims=True)
+    return np.where(std < 1e-8, 0.0, (x - mean) / np.where(std < 1e-8, 1.0, std))
+
+
+def novelty(ends: np.ndarray, memory: np.ndarray, k_density: int) -> np.ndarray:
+    """Mean distance from each candidate end [B, K, d] to its k_density nearest of memory [B, M, d]."""
+    diff = ends[:, :, None, :].astype(np.float64) - memory[:, None, :, :].astype(np.float64)
+    dist = np.sqrt(np.einsum("bkmd,bkmd->bkm", diff, diff))
+    kd = min(k_density, memory.shape[1])
+    if kd < memory.shape[1]:
+        dist = np.partition(dist, kd - 1, axis=-1)[..., :kd]
+    return dist.mean(axis=-1)
+
+
+def score_candidates(progress: np.ndarray, novel: np.ndarray, alpha: float, beta: float) -> np.ndarray:
+    """S = α·standardise(P) + β·standardise(N), [B, K]."""
+    return alpha * standardise(progress) + beta * standardise(novel)
+
+
+@dataclass
+class StitchResult:
+    """Chosen windows of trajectories [first, first + count) of one chunk."""
+
+    first: int
+    initial_window: np.ndarray  # [B] w0 (only its first state is used, as the first query)
+    windows: np.ndarray  # [B, N] chosen pool windows, in order
+    info: dict[str, float] = field(default_factory=dict)
+
+
+def segments_for(cfg: StitchConfig, horizon: int) -> int:
+    return cfg.segments if cfg.segments is not None else cfg.episode_steps // (horizon - 1)
+
+
+def trajectory_rng(seed: int, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, 0x5717C4, index]))
+
+
+def stitch_chunk(
+    pool: WindowPool,
+    index: KnnIndex,
+    cfg: StitchConfig,
+    seed: int,
+    first: int,
+    count: int,
+    embed_fn: EmbedFn | None = None,
+) -> StitchResult:
+    """Grow trajectories first..first+count-1 in lockstep: one KNN query and one score per step for all."""
+    h, n_seg, b = pool.horizon, segments_for(cfg, pool.horizon), count
+    latent = cfg.score_space == "latent"
+    dim = pool.phi_first.shape[1] if latent else pool.observations.shape[1]
+    w0 = np.empty(b, dtype=np.int64)
+    z = np.empty((b, dim))
+    for r in range(b):
+        rng = trajectory_rng(seed, first + r)
+        w0[r] = rng.integers(pool.size)
+        v = rng.standard_normal(dim)
+        z[r] = v / np.linalg.norm(v)
+    beg_all = pool.phi_first if latent else pool.first
+    end_all = pool.phi_last if latent else pool.last
+    if cfg.novelty_memory == "all_states" and latent and embed_fn is None:
+        raise ValueError("novelty_memory='all_states' in latent space needs embed_fn")
+
+    per_step = 1 if cfg.novelty_memory == "endpoints" else h - 1
+    memory = np.empty((b, 1 + n_seg * per_step, dim), dtype=np.float32)
+    memory[:, 0] = beg_all[w0]
+    filled = 1
+    query = pool.phi_first[w0]
+    chosen = np.empty((b, n_seg), dtype=np.int64)
+    rows = np.arange(b)
+    for n in range(n_seg):
+        cand = index.search(query, cfg.k_neighbours)  # [B, K]
+        end = end_all[cand]
+        progress = np.einsum("bkd,bd->bk", end.astype(np.float64) - beg_all[cand], z)
+        novel = novelty(end, memory[:, :filled], cfg.k_density)
+        pick = cand[rows, np.argmax(score_candidates(progress, novel, cfg.alpha, cfg.beta), axis=1)]
+        chosen[:, n] = pick
+        query = pool.phi_last[pick]
+        if cfg.novelty_memory == "endpoints":
+            memory[:, filled] = end_all[pick]
+        else:
+            states = pool.states(pick, np.arange(1, h)).reshape(b * (h - 1), -1)
+            memory[:, filled : filled + h - 1] = (embed_fn(states) if latent else states).reshape(b, h - 1, dim)  # type: ignore[misc]
+        filled += per_step
+    return StitchResult(first=first, initial_window=w0, windows=chosen, info={"stitch/steps": float(b * n_seg)})
+
+
+def compose(pool: WindowPool, windows: np.ndarray) -> np.ndarray:
+    """Unrefined trajectories [B, H + (N-1)(H-1), obs]: first window whole, then each minus its first state."""
+    h = pool.horizon
+    head = pool.states(windows[:, 0], np.arange(h))  # [B, H, obs]
+    if windows.shape[1] == 1:
+        return head
+    tail = pool.states(windows[:, 1:], np.arange(1, h))  # [B, N-1, H-1, obs]
+    return np.concatenate([head, tail.reshape(len(windows), -1, head.shape[-1])], axis=1)
+
+
+def junction_rows(segments: int, horizon: int) -> np.ndarray:
+    """Row offsets t (within one trajectory) where t -> t+1 crosses from one chosen window to the next."""
+    return np.arange(1, segments) * (horizon - 1)

@@ -1,0 +1,92 @@
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import ogbench
+import pytest
+from typer.testing import CliRunner
+
+from scots_core.cli import app
+from scots_core.config import augment_spec, config_hash, parse_overrides
+from scots_core.datasets import save_npz
+
+runner = CliRunner()
+
+
+def test_profiles_and_overrides():
+    paper = augment_spec("paper")
+    assert paper.embed.hidden == (512, 512, 512) and paper.embed.steps == 1_000_000
+    assert paper.stitcher.d_model == 256 and paper.stitcher.depth == 8 and paper.stitcher.ema == 0.9999
+    assert (paper.stitch.k_neighbours, paper.stitch.k_density, paper.stitch.alpha, paper.stitch.beta) == (10, 30, 1, 2)
+    assert augment_spec("paper", dataset="pointmaze-giant-stitch-v0.npz").embed.discount == 0.995
+    spec = augment_spec("cpu", overrides=parse_overrides(["stitch.beta=4", "embed.hidden=[32, 32]"]))
+    assert spec.stitch.beta == 4.0 and spec.embed.hidden == (32, 32)
+    assert config_hash(spec) != config_hash(augment_spec("cpu"))
+    assert config_hash(augment_spec("cpu")) == config_hash(augment_spec("cpu"))
+    with pytest.raises(ValueError, match="betta"):
+        augment_spec("cpu", overrides=parse_overrides(["stitch.betta=4"]))
+    with pytest.raises(ValueError, match="must look like"):
+        parse_overrides(["stitch.beta"])
+
+
+def test_augment_smoke_through_the_cli(tmp_path, stitch_small):
+    _, ds = stitch_small
+    src = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    out = tmp_path / "aug"
+    args = ["augment", str(src), "--out", str(out), "--profile", "smoke", "--seed", "1", "--replay-samples", "300"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    train = out / "pointmaze-medium-stitch-v0-augmented.npz"
+    loaded = ogbench.load_dataset(str(train), compact_dataset=True)
+    spec = augment_spec("smoke", seed=1)
+    length = 6 + 3 * 5  # smoke: H = 26 default? no: smoke keeps H = 26 and 4 segments
+    length = 26 + (spec.stitch.segments - 1) * 25
+    assert loaded["observations"].shape == (spec.stitch.num_train * length, 2)
+    assert (out / "pointmaze-medium-stitch-v0-augmented-val.npz").exists()
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["config_hash"] == config_hash(spec)
+    for rel, entry in manifest["files"].items():
+        assert hashlib.sha256((out / rel).read_bytes()).hexdigest() == entry["sha256"], rel
+    assert {"checkpoints/phi.pt", "checkpoints/invdyn.pt", "checkpoints/stitcher.pt"} <= set(manifest["files"])
+    m = manifest["metrics"]
+    assert m["augmented"]["data/length_mean"] == length
+    assert "data/junction_error_mean" in m["stitched (unrefined)"]
+    assert "original" in res.output and "augmented" in res.output
+    assert not list(out.glob(".augment-*"))  # staging folder removed
+
+    # reuse all three checkpoints: same stitch -> same unrefined trajectories, no training
+    out2 = tmp_path / "aug2"
+    ck = out / "checkpoints"
+    res = runner.invoke(
+        app,
+        [
+            *args[:3],
+            str(out2),
+            *args[4:],
+            "--phi",
+            str(ck / "phi.pt"),
+            "--invdyn",
+            str(ck / "invdyn.pt"),
+            "--stitcher",
+            str(ck / "stitcher.pt"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    a = np.load(train)["observations"]
+    b = np.load(out2 / train.name)["observations"]
+    np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_augment_bad_input_leaves_nothing(tmp_path):
+    bad = tmp_path / "pointmaze-medium-stitch-v0.npz"
+    bad.write_bytes(b"\x00" * 100)
+    out = tmp_path / "aug"
+    res = runner.invoke(app, ["augment", str(bad), "--out", str(out), "--profile", "smoke"])
+    assert res.exit_code == 2 and "not a readable npz archive" in res.output
+    assert not out.exists() or not any(out.iterdir())
+    res = runner.invoke(app, ["augment", str(bad), "--out", str(out), "--profile", "smokey"])
+    assert res.exit_code == 2 and "unknown profile 'smokey'" in res.output
+    res = runner.invoke(app, ["augment", str(bad), "--out", str(out), "--set", "stitch.k_neighbours=0"])
+    assert res.exit_code == 2 and "k_neighbours" in res.output

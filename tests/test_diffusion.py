@@ -1,0 +1,90 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from scots_core.config import StitcherConfig
+from scots_core.datasets import Normalizer
+from scots_core.diffusion import (
+    StitcherModel,
+    alpha_sigma,
+    apply_mask_strategy,
+    build_dit,
+    ddim_inpaint,
+    diffusion_loss,
+    train_stitcher,
+)
+from scots_core.refine import refine_trajectories
+
+TINY = StitcherConfig(horizon=6, d_model=16, depth=1, heads=2, steps=20, batch_size=8, ema=0.5, sample_steps=3)
+
+
+def test_linear_vp_schedule_values():
+    t = torch.tensor([0.0, 0.5, 1.0])
+    alpha, sigma = alpha_sigma(t)
+    expected = [math.exp(-(19.9) * v**2 / 4 - 0.1 * v / 2) for v in (0.0, 0.5, 1.0)]
+    np.testing.assert_allclose(alpha.numpy(), expected, rtol=1e-6)
+    np.testing.assert_allclose((alpha**2 + sigma**2).numpy(), 1.0, rtol=1e-6)
+
+
+def test_mask_strategy_arrives_then_stays():
+    x = torch.arange(12, dtype=torch.float32).reshape(1, 6, 2)
+    y = apply_mask_strategy(x, 2)
+    np.testing.assert_array_equal(y[0, :3], x[0, :3])
+    np.testing.assert_array_equal(y[0, 3:], x[0, 2:3].expand(3, 2))
+
+
+def test_loss_only_counts_free_entries():
+    torch.manual_seed(0)
+    model = build_dit(2, TINY)
+    x0 = torch.randn(4, 6, 2)
+    t = torch.full((4,), 0.3)
+    eps = torch.randn(4, 6, 2)
+    base = diffusion_loss(model, x0, t, eps)
+    eps2 = eps.clone()
+    eps2[:, 0] += 100.0  # the fixed entries' noise is never used: xt there is clean x0, and no loss there
+    eps2[:, -1] -= 100.0
+    with torch.no_grad():
+        np.testing.assert_allclose(float(diffusion_loss(model, x0, t, eps2)), float(base), rtol=1e-6)
+    # zero-initialised output layer predicts 0 -> loss = mean of eps² over the free entries
+    np.testing.assert_allclose(float(base), float((eps[:, 1:-1] ** 2).mean()), rtol=1e-5)
+
+
+def test_inpainted_endpoints_are_exact():
+    torch.manual_seed(0)
+    model = build_dit(2, TINY)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.1)  # a non-trivial denoiser
+    first, last = torch.randn(5, 2), torch.randn(5, 2)
+    x = ddim_inpaint(model, first, last, 6, 3, 0.5, torch.randn(5, 6, 2))
+    assert torch.equal(x[:, 0], first) and torch.equal(x[:, -1], last)
+    norm = Normalizer(mean=np.array([3.0, -2.0], np.float32), std=np.array([2.0, 0.5], np.float32))
+    sm = StitcherModel(model.eval(), norm, TINY)
+    f, g = np.random.default_rng(0).normal(size=(2, 5, 2)).astype(np.float32)
+    w = sm.sample(f, g, np.random.default_rng(1))
+    assert np.array_equal(w[:, 0], f) and np.array_equal(w[:, -1], g)
+
+
+def test_training_reduces_loss_and_refinement_keeps_endpoints(stitch_small):
+    _, ds = stitch_small
+    norm = Normalizer.fit(ds.observations)
+    cfg = StitcherConfig(
+        horizon=6, d_model=32, depth=1, heads=2, steps=150, batch_size=32, ema=0.9, sample_steps=4, log_every=25
+    )
+    res = train_stitcher(ds, norm, cfg, seed=0)
+    losses = [i["stitcher/loss"] for _, i in res.history]
+    assert np.mean(losses[-3:]) < losses[0]
+    # refine 3 trajectories of 1 + 4*5 states made of dataset states
+    trajs = np.stack([ds.episode(k)[:21] for k in range(3)])
+    from scots_core.config import RefineConfig
+
+    out = refine_trajectories(res.model, trajs, RefineConfig(batch_windows=5), seed=0, first=0)
+    bounds = np.arange(5) * 5
+    np.testing.assert_array_equal(out[:, bounds], trajs[:, bounds])
+    assert not np.array_equal(out, trajs)
+    # the same trajectories refined as part of a different chunk get the same noise, hence the same states
+    again = refine_trajectories(res.model, trajs[1:], RefineConfig(batch_windows=4), seed=0, first=1)
+    np.testing.assert_allclose(again, out[1:], rtol=1e-5)  # equal up to float32 GEMM rounding

@@ -1,0 +1,140 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scots_core.config import StitchConfig
+from scots_core.datasets import Dataset
+from scots_core.stitching import (
+    FaissFlatIndex,
+    WindowPool,
+    build_pool,
+    compose,
+    novelty,
+    score_candidates,
+    standardise,
+    stitch_chunk,
+)
+
+
+def test_standardise_and_score_by_hand():
+    p = np.array([[1.0, 2.0, 3.0], [5.0, 5.0, 5.0]])
+    z = standardise(p)
+    np.testing.assert_allclose(z[0], [-1.224744871, 0.0, 1.224744871])
+    np.testing.assert_array_equal(z[1], [0.0, 0.0, 0.0])  # std < 1e-8 -> zeros
+    s = score_candidates(p, np.array([[3.0, 2.0, 1.0], [0.0, 1.0, 0.0]]), alpha=1.0, beta=2.0)
+    np.testing.assert_allclose(s[0], [1.224744871, 0.0, -1.224744871])
+
+
+def test_novelty_is_mean_distance_to_k_nearest_visited():
+    ends = np.array([[[0.0, 0.0], [10.0, 0.0]]])  # [B=1, K=2, d]
+    memory = np.array([[[1.0, 0.0], [0.0, 2.0], [0.0, 5.0]]])  # [B=1, M=3, d]
+    np.testing.assert_allclose(novelty(ends, memory, 2)[0, 0], (1 + 2) / 2)
+    np.testing.assert_allclose(novelty(ends, memory, 30)[0, 0], (1 + 2 + 5) / 3)  # |V| < k_density: all of V
+    np.testing.assert_allclose(novelty(ends, memory, 1)[0, 1], 9.0)
+
+
+def test_faiss_index_is_exact():
+    rng = np.random.default_rng(0)
+    db = rng.normal(size=(2000, 8)).astype(np.float32)
+    q = rng.normal(size=(50, 8)).astype(np.float32)
+    got = FaissFlatIndex(db, margin=5).search(q, 10)
+    d = ((q[:, None, :].astype(np.float64) - db[None].astype(np.float64)) ** 2).sum(-1)
+    np.testing.assert_array_equal(got, np.argsort(d, axis=1, kind="stable")[:, :10])
+
+
+def hand_pool() -> WindowPool:
+    """Windows of H=3 on a line, embedding = identity: candidate set fully controlled by hand."""
+    # window w: states (x_w, 0) -> (x_w + d_w / 2, 0) -> (x_w + d_w, 0)
+    x = np.array([0.0, 0.1, -0.1, 0.05, 5.0, 5.1, 10.0, 10.2])
+    d = np.array([5.0, -5.0, 3.0, 5.0, 5.0, 1.0, 2.0, -2.0])
+    obs = np.stack([np.stack([x, x + d / 2, x + d], 1), np.zeros((8, 3))], axis=2).reshape(-1, 2)
+    starts = np.arange(8) * 3
+    return WindowPool(
+        obs.astype(np.float32), starts, 3, obs[starts].astype(np.float32), obs[starts + 2].astype(np.float32)
+    )
+
+
+def test_chosen_candidate_maximises_the_score_on_a_hand_built_pool():
+    pool = hand_pool()
+    index = FaissFlatIndex(pool.phi_first, margin=0)
+    cfg = StitchConfig(k_neighbours=4, k_density=30, alpha=1.0, beta=2.0, segments=1, rerank_margin=0)
+    for seed in range(20):
+        res = stitch_chunk(pool, index, cfg, seed, 0, 1)
+        w0 = res.initial_window[0]
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5717C4, 0]))
+        rng.integers(pool.size)
+        z = rng.standard_normal(2)
+        z /= np.linalg.norm(z)
+        c = pool.phi_first[w0]
+        cand = np.argsort(((pool.phi_first - c) ** 2).sum(1), kind="stable")[:4]
+        prog = (pool.phi_last[cand] - pool.phi_first[cand]) @ z
+        nov = np.linalg.norm(pool.phi_last[cand] - c, axis=1)  # V = {φ(c)}
+        s = (prog - prog.mean()) / prog.std() + 2 * (nov - nov.mean()) / nov.std()
+        assert res.windows[0, 0] == cand[np.argmax(s)]
+
+
+def test_beta_zero_follows_the_direction():
+    pool = hand_pool()
+    index = FaissFlatIndex(pool.phi_first, margin=0)
+    cfg = StitchConfig(k_neighbours=4, beta=0.0, segments=1, rerank_margin=0)
+    for seed in range(10):
+        res = stitch_chunk(pool, index, cfg, seed, 0, 1)
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5717C4, 0]))
+        rng.integers(pool.size)
+        z = rng.standard_normal(2)
+        chosen = res.windows[0, 0]
+        progress = (pool.phi_last[chosen] - pool.phi_first[chosen]) @ z
+        c = pool.phi_first[res.initial_window[0]]
+        cand = np.argsort(((pool.phi_first - c) ** 2).sum(1), kind="stable")[:4]
+        assert progress >= ((pool.phi_last[cand] - pool.phi_first[cand]) @ z).max() - 1e-9
+
+
+def random_walk_dataset(episodes=30, length=60, seed=0) -> Dataset:
+    rng = np.random.default_rng(seed)
+    steps = rng.normal(0, 0.3, size=(episodes, length, 2)) + np.array([0.1, 0.0])
+    obs = np.cumsum(steps, axis=1).reshape(-1, 2).astype(np.float32)
+    terminals = np.zeros(len(obs), bool)
+    terminals[length - 1 :: length] = True
+    return Dataset(observations=obs, actions=np.zeros_like(obs), terminals=terminals)
+
+
+@pytest.mark.parametrize("memory", ["endpoints", "all_states"])
+@pytest.mark.parametrize("space", ["latent", "raw"])
+def test_any_chunking_gives_byte_identical_trajectories(memory, space):
+    ds = random_walk_dataset()
+    proj = np.random.default_rng(1).normal(size=(2, 6)).astype(np.float32)
+
+    def embed_fn(x):
+        return np.tanh(x @ proj)
+
+    cfg = StitchConfig(min_xy_displacement=0.5, segments=6, novelty_memory=memory, score_space=space)
+    pool = build_pool(ds, embed_fn, 8, cfg, seed=0)
+    index = FaissFlatIndex(pool.phi_first, margin=cfg.rerank_margin)
+    whole = stitch_chunk(pool, index, cfg, 7, 0, 24, embed_fn).windows
+    parts = [stitch_chunk(pool, index, cfg, 7, a, b - a, embed_fn).windows for a, b in ((10, 24), (0, 1), (1, 10))]
+    chunked = np.concatenate([parts[1], parts[2], parts[0]])
+    assert compose(pool, whole).tobytes() == compose(pool, chunked).tobytes()
+    assert len(np.unique(whole[:, -1])) > 5  # different directions -> different trajectories
+
+
+def test_compose_length_rule_and_junctions():
+    pool = hand_pool()
+    windows = np.array([[0, 4, 6]])
+    traj = compose(pool, windows)
+    assert traj.shape == (1, 3 + 2 * 2, 2)  # H + (N-1)(H-1)
+    np.testing.assert_array_equal(traj[0, :3], pool.states(np.array(0), np.arange(3)))
+    np.testing.assert_array_equal(traj[0, 3:5], pool.states(np.array(4), np.arange(1, 3)))
+    assert StitchConfig().episode_steps // 25 == 40 and 26 + 39 * 25 == 1001
+
+
+def test_pool_filters_by_xy_displacement():
+    ds = random_walk_dataset()
+    cfg = StitchConfig(min_xy_displacement=2.0, max_pool=100_000)
+    pool = build_pool(ds, lambda x: x, 26, cfg, seed=0)
+    disp = np.linalg.norm(pool.last[:, :2] - pool.first[:, :2], axis=1)
+    assert (disp >= 2.0).all()
+    all_starts = ds.window_starts(26)
+    all_disp = np.linalg.norm(ds.observations[all_starts + 25] - ds.observations[all_starts], axis=1)
+    assert pool.size == int((all_disp >= 2.0).sum()) and pool.candidates_total == len(all_starts)
+    assert build_pool(ds, lambda x: x, 26, cfg.model_copy(update={"max_pool": 50}), seed=0).size == 50
