@@ -42,14 +42,7 @@ from scots_core.metrics import MetricsConfig, dataset_metrics, replay_error
 from scots_core.nets import MLP
 from scots_core.plots import plot_trajectories
 from scots_core.refine import refine_trajectories, to_dataset
-from scots_core.stitching import (
-    FaissFlatIndex,
-    build_pool,
-    compose,
-    junction_rows,
-    segments_for,
-    stitch_chunk,
-)
+from scots_core.stitching import build_pool, compose, junction_rows, make_index, segments_for, stitch_chunk
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +91,7 @@ def save_stitcher(path: Path, model: StitcherModel, obs_dim: int) -> None:
             "cfg": model.cfg.model_dump(mode="json"),
             "norm": model.normalizer.to_dict(),
             "obs_dim": obs_dim,
+            "bounds": None if model.bounds is None else [b.tolist() for b in model.bounds],
         },
         path,
     )
@@ -108,7 +102,8 @@ def load_stitcher(path: Path) -> StitcherModel:
     cfg = StitcherConfig.model_validate(ck["cfg"])
     dit = build_dit(ck["obs_dim"], cfg)
     dit.load_state_dict(ck["state"])
-    return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg)
+    bounds = None if ck.get("bounds") is None else tuple(np.asarray(b, np.float32) for b in ck["bounds"])
+    return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg, bounds)  # type: ignore[arg-type]
 
 
 def sha256_file(path: Path) -> str:
@@ -223,7 +218,7 @@ def augment(
         t0 = time.perf_counter()
         h = stitcher.cfg.horizon
         pool = build_pool(original, lambda x: embed(encoder, x), h, spec.stitch, spec.seed)
-        index = FaissFlatIndex(pool.phi_first, margin=spec.stitch.rerank_margin, threads=spec.threads)
+        index = make_index(spec.stitch.knn_backend, pool.phi_first, spec.stitch.rerank_margin, spec.threads)
         timed("pool", t0)
 
         total = spec.stitch.num_train + spec.stitch.num_val

@@ -69,6 +69,9 @@ class StitcherConfig(_Frozen):
     mask_strategy: bool = Field(True, description="Arrive-then-stay augmentation: states after a random m := s_m")
     sample_steps: int = Field(20, gt=0, description="DDIM steps when sampling")
     temperature: float = Field(0.5, gt=0, description="Scale of the initial sampling noise")
+    clip_denoised: bool = Field(
+        False, description="Clamp x̂0 to the training data's box while sampling (needed by briefly trained models)"
+    )
     log_every: int = Field(1000, gt=0, description="Steps between logged metric rows")
 
 
@@ -91,6 +94,9 @@ class StitchConfig(_Frozen):
     )
     score_space: Literal["latent", "raw"] = Field("latent", description="Progress/novelty in φ space or raw obs")
     chunk_trajectories: int = Field(1000, gt=0, description="Trajectories advanced in lockstep per chunk")
+    knn_backend: Literal["faiss", "kdtree"] = Field(
+        "faiss", description="Exact KNN: faiss IndexFlatL2 (swap in a GPU index) or a k-d tree (fast on CPU)"
+    )
     rerank_margin: int = Field(10, ge=0, description="Extra faiss candidates re-ranked in float64 (determinism)")
 
 
@@ -117,17 +123,18 @@ class AugmentSpec(_Frozen):
 _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
     "cpu": {
-        "embed": {"hidden": (256, 256, 256), "steps": 6000, "batch_size": 512, "log_every": 500},
-        "invdyn": {"steps": 3000, "delta_input": True, "log_every": 500},
+        "embed": {"hidden": (256, 256, 256), "steps": 3000, "batch_size": 512, "log_every": 250},
+        "invdyn": {"steps": 3000, "delta_input": True, "log_every": 250},
         "stitcher": {
             "d_model": 128,
             "depth": 4,
-            "steps": 6000,
+            "steps": 3000,
             "batch_size": 64,
             "ema": 0.999,
-            "log_every": 500,
+            "clip_denoised": True,
+            "log_every": 250,
         },
-        "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000},
+        "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000, "knn_backend": "kdtree"},
         "refine": {"batch_windows": 200},
     },
     "smoke": {
@@ -140,6 +147,7 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
             "steps": 30,
             "batch_size": 16,
             "ema": 0.9,
+            "clip_denoised": True,
             "sample_steps": 4,
             "log_every": 10,
         },

@@ -1,32 +1,38 @@
-"""`make demo`: the local pipeline end to end on a small pointmaze-medium-stitch dataset.
+"""`make demo`: the local pipeline end to end, sized to finish in a few minutes on 2 cores.
 
-generate (OGBench protocol) -> dataset metrics -> trajectory plot, printed as a table.
+generate a pointmaze-medium-stitch dataset (OGBench protocol) -> SCoTS augment (the `cpu` profile with
+fewer steps and trajectories) -> original vs augmented metrics table + trajectory plot.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import time
 from pathlib import Path
 
 from rich.console import Console
 
+from scots_core.augment import augment
 from scots_core.cli import metrics_table
-from scots_core.datasets import load_npz
-from scots_core.envs import make_env
+from scots_core.config import augment_spec
 from scots_core.generate import default_generate_config, generate_dataset
-from scots_core.metrics import dataset_metrics
-from scots_core.plots import plot_trajectories
+from scots_core.metrics import MetricsConfig
 
 DATASET = "pointmaze-medium-stitch-v0"
+# the cpu profile, shortened: about 5 minutes on 2 cores instead of about 15
+DEMO_OVERRIDES = {
+    "embed": {"steps": 1500},
+    "invdyn": {"steps": 1000},
+    "stitcher": {"steps": 1500},
+    "stitch": {"num_train": 200, "num_val": 20},
+}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("demo-out"))
-    parser.add_argument("--episodes", type=int, default=500)
+    parser.add_argument("--episodes", type=int, default=1000)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     console = Console()
@@ -34,17 +40,13 @@ def main() -> None:
     t0 = time.perf_counter()
     cfg = default_generate_config(DATASET, episodes=args.episodes, seed=0)
     train, _ = generate_dataset(cfg, args.out / "data")
-    t_gen = time.perf_counter() - t0
+    console.print(f"generated {train} ({args.episodes} episodes) in {time.perf_counter() - t0:.1f} s")
 
-    env = make_env(DATASET)
-    dataset = load_npz(train)
-    results = {"original": dataset_metrics(dataset, env)}
-    plot = plot_trajectories({"original": dataset}, env.geometry, args.out / "trajectories.png")
-    (args.out / "metrics.json").write_text(json.dumps(results, indent=2))
-    env.close()
-
-    console.print(metrics_table(results, title=f"{DATASET}: {args.episodes} episodes (generated in {t_gen:.1f} s)"))
-    console.print(f"dataset: {train}\nplot: {plot}\nmetrics: {args.out / 'metrics.json'}")
+    spec = augment_spec("cpu", seed=0, overrides=DEMO_OVERRIDES, dataset=DATASET)
+    result = augment(train, args.out / "augmented", spec, metrics_cfg=MetricsConfig(replay_samples=5000))
+    console.print(metrics_table(result.metrics, title=f"{DATASET}: original vs SCoTS-augmented (demo settings)"))
+    console.print({stage: round(seconds, 1) for stage, seconds in result.timings.items()})
+    console.print(f"augmented: {result.train_path}\nplot: {result.plot_path}\nmanifest: {result.manifest_path}")
 
 
 if __name__ == "__main__":

@@ -67,10 +67,13 @@ def ddim_inpaint(
     steps: int,
     temperature: float,
     noise: torch.Tensor,
+    clip: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Sample windows [B, H, D] whose first/last states are `first`/`last` [B, D] (normalised).
 
-    `noise` [B, H, D] is the standard-normal initial draw (the caller owns the randomness)."""
+    `noise` [B, H, D] is the standard-normal initial draw (the caller owns the randomness). With `clip`
+    = (lo, hi) [D], x̂0 is clamped to the data's box and ε re-derived from it: near t = 1, α ≈ 0.0066, so an
+    ε error is amplified ~150x in x̂0; a briefly trained (CPU-budget) model needs this, the paper's does not."""
     grid = torch.linspace(1.0, T_MIN, steps + 1)
     x = noise * temperature
     x[:, 0], x[:, -1] = first, last
@@ -80,6 +83,9 @@ def ddim_inpaint(
         a_next, s_next = alpha_sigma(t_next)
         eps = model(x, t_now.expand(b))
         x0_hat = (x - s_now * eps) / a_now
+        if clip is not None:
+            x0_hat = torch.maximum(torch.minimum(x0_hat, clip[1]), clip[0])
+            eps = (x - a_now * x0_hat) / s_now
         x = a_next * x0_hat + s_next * eps
         x[:, 0], x[:, -1] = first, last
     return x
@@ -92,6 +98,7 @@ class StitcherModel:
     ema: DiT1D
     normalizer: Normalizer
     cfg: StitcherConfig
+    bounds: tuple[np.ndarray, np.ndarray] | None = None  # normalised per-dim (min, max) of the training data
 
     def sample(self, first: np.ndarray, last: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Raw-unit windows [B, H, D] bridging raw `first` -> `last` [B, D]; endpoints exact."""
@@ -102,15 +109,11 @@ class StitcherModel:
         """As `sample`, with the standard-normal initial draw [B, H, D] given."""
         f = torch.from_numpy(self.normalizer.normalize(first))
         g = torch.from_numpy(self.normalizer.normalize(last))
-        x = ddim_inpaint(
-            self.ema,
-            f,
-            g,
-            self.cfg.horizon,
-            self.cfg.sample_steps,
-            self.cfg.temperature,
-            torch.from_numpy(noise),
-        ).numpy()
+        clip = None
+        if self.cfg.clip_denoised and self.bounds is not None:
+            clip = (torch.from_numpy(self.bounds[0]), torch.from_numpy(self.bounds[1]))
+        h, steps, temp = self.cfg.horizon, self.cfg.sample_steps, self.cfg.temperature
+        x = ddim_inpaint(self.ema, f, g, h, steps, temp, torch.from_numpy(noise), clip).numpy()
         out = self.normalizer.unnormalize(x)
         out[:, 0], out[:, -1] = first, last  # exact in raw units (no normalise round trip)
         return out
@@ -162,11 +165,12 @@ def train_stitcher(
             for p, ep in zip(model.parameters(), ema.parameters(), strict=True):
                 ep.lerp_(p, 1 - cfg.ema)
         if step % cfg.log_every == 0 or step == cfg.steps:
-            info = {"stitcher/loss": float(loss), "stitcher/lr": float(sched.get_last_lr()[0])}
+            info = {"stitcher/loss": float(loss.detach()), "stitcher/lr": float(sched.get_last_lr()[0])}
             history.append((step, info))
             if on_log is not None:
                 on_log(step, info)
-    return StitcherResult(StitcherModel(ema, normalizer, cfg), history)
+    bounds = (obs.min(0).values.numpy(), obs.max(0).values.numpy())
+    return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds), history)
 
 
 def sampling_flops(model: DiT1D, horizon: int, windows: int, steps: int) -> float:

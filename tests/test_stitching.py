@@ -10,6 +10,7 @@ from scots_core.stitching import (
     WindowPool,
     build_pool,
     compose,
+    make_index,
     novelty,
     score_candidates,
     standardise,
@@ -34,13 +35,17 @@ def test_novelty_is_mean_distance_to_k_nearest_visited():
     np.testing.assert_allclose(novelty(ends, memory, 1)[0, 1], 9.0)
 
 
-def test_faiss_index_is_exact():
+@pytest.mark.parametrize("backend", ["faiss", "kdtree"])
+def test_knn_indexes_are_exact(backend):
     rng = np.random.default_rng(0)
     db = rng.normal(size=(2000, 8)).astype(np.float32)
     q = rng.normal(size=(50, 8)).astype(np.float32)
-    got = FaissFlatIndex(db, margin=5).search(q, 10)
+    got = make_index(backend, db, margin=5).search(q, 10)
     d = ((q[:, None, :].astype(np.float64) - db[None].astype(np.float64)) ** 2).sum(-1)
     np.testing.assert_array_equal(got, np.argsort(d, axis=1, kind="stable")[:, :10])
+    # a query answered alone gets the same neighbours as inside a batch
+    index = make_index(backend, db, margin=5)
+    np.testing.assert_array_equal(index.search(q[7:8], 10), got[7:8])
 
 
 def hand_pool() -> WindowPool:
@@ -99,9 +104,10 @@ def random_walk_dataset(episodes=30, length=60, seed=0) -> Dataset:
     return Dataset(observations=obs, actions=np.zeros_like(obs), terminals=terminals)
 
 
+@pytest.mark.parametrize("backend", ["faiss", "kdtree"])
 @pytest.mark.parametrize("memory", ["endpoints", "all_states"])
 @pytest.mark.parametrize("space", ["latent", "raw"])
-def test_any_chunking_gives_byte_identical_trajectories(memory, space):
+def test_any_chunking_gives_byte_identical_trajectories(memory, space, backend):
     ds = random_walk_dataset()
     proj = np.random.default_rng(1).normal(size=(2, 6)).astype(np.float32)
 
@@ -110,12 +116,14 @@ def test_any_chunking_gives_byte_identical_trajectories(memory, space):
 
     cfg = StitchConfig(min_xy_displacement=0.5, segments=6, novelty_memory=memory, score_space=space)
     pool = build_pool(ds, embed_fn, 8, cfg, seed=0)
-    index = FaissFlatIndex(pool.phi_first, margin=cfg.rerank_margin)
+    index = make_index(backend, pool.phi_first, margin=cfg.rerank_margin)
     whole = stitch_chunk(pool, index, cfg, 7, 0, 24, embed_fn).windows
     parts = [stitch_chunk(pool, index, cfg, 7, a, b - a, embed_fn).windows for a, b in ((10, 24), (0, 1), (1, 10))]
     chunked = np.concatenate([parts[1], parts[2], parts[0]])
     assert compose(pool, whole).tobytes() == compose(pool, chunked).tobytes()
     assert len(np.unique(whole[:, -1])) > 5  # different directions -> different trajectories
+    other = make_index("kdtree" if backend == "faiss" else "faiss", pool.phi_first, margin=cfg.rerank_margin)
+    assert (stitch_chunk(pool, other, cfg, 7, 0, 24, embed_fn).windows == whole).all()  # backends agree
 
 
 def test_compose_length_rule_and_junctions():

@@ -1,0 +1,145 @@
+"""Benchmark: batched lockstep stitching vs a straightforward per-trajectory loop, side by side.
+
+The per-trajectory loop is what the authors' release does per segment step: one φ forward of the current
+endpoint, one exact faiss search with a single query (k = 10), φ forwards of the 10 candidates' first and last
+states, distances to the visited set, scores, argmax. It runs with faiss on 1 thread (its best setting,
+per the performance notes). The batched loop (`scots_core.stitching.stitch_chunk`) advances a whole chunk of
+trajectories per step with one batched search and precomputed pool embeddings.
+
+Both use the same pool and the same φ (the paper's 512-512-512 -> 32 MLP; weights do not change the cost).
+The baseline is timed on a subset of trajectories (it would take hours on all), so both are reported as
+segment steps per second. Usage:
+    .venv/bin/python bench/bench_stitch.py [--pools 100000 300000 1000000] [--trajs 100 1000 5500]
+Data: the generated pointmaze-{medium,large}-stitch-v0 npz files in runs/data (make them with `scots generate`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+from pathlib import Path
+
+import faiss
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+
+from scots_core.config import StitchConfig
+from scots_core.datasets import concat, load_npz
+from scots_core.embedding import embed
+from scots_core.nets import MLP
+from scots_core.stitching import FaissFlatIndex, WindowPool, build_pool, novelty, score_candidates, stitch_chunk
+
+
+def per_trajectory_loop(
+    pool: WindowPool, phi: MLP, index: faiss.IndexFlatL2, cfg: StitchConfig, seed: int, trajs: int, segments: int
+) -> np.ndarray:
+    """One trajectory at a time, one query per step, φ evaluated on the fly (the release's structure)."""
+    out = np.empty((trajs, segments), dtype=np.int64)
+    first_states, last_states = pool.first, pool.last
+    for i in range(trajs):
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5717C4, i]))
+        w0 = int(rng.integers(pool.size))
+        z = rng.standard_normal(pool.phi_first.shape[1])
+        z /= np.linalg.norm(z)
+        with torch.no_grad():
+            c = phi(torch.from_numpy(first_states[w0 : w0 + 1])).numpy()
+        visited = [c[0].astype(np.float64)]
+        for n in range(segments):
+            _, cand = index.search(c.astype(np.float32), cfg.k_neighbours)
+            cand = cand[0]
+            with torch.no_grad():
+                beg = phi(torch.from_numpy(first_states[cand])).numpy()
+                end = phi(torch.from_numpy(last_states[cand])).numpy()
+            prog = (end.astype(np.float64) - beg) @ z
+            nov = novelty(end[None], np.asarray(visited)[None], cfg.k_density)[0]
+            j = int(np.argmax(score_candidates(prog[None], nov[None], cfg.alpha, cfg.beta)[0]))
+            out[i, n] = cand[j]
+            c = end[j : j + 1]
+            visited.append(end[j].astype(np.float64))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--pools", type=int, nargs="+", default=[100_000, 300_000, 1_000_000])
+    parser.add_argument("--trajs", type=int, nargs="+", default=[100, 1000, 5500])
+    parser.add_argument("--baseline-trajs", type=int, default=20)
+    parser.add_argument("--segments", type=int, default=40)
+    parser.add_argument("--data", type=Path, default=Path("runs/data"))
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "stitch.json")
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    torch.manual_seed(0)
+
+    source = concat([load_npz(args.data / f"pointmaze-{m}-stitch-v0.npz") for m in ("medium", "large")])
+    phi = MLP(2, (512, 512, 512), 32).eval()  # the paper's φ architecture
+    rows = []
+    for pool_size in args.pools:
+        cfg = StitchConfig(min_xy_displacement=0.0, max_pool=pool_size, segments=args.segments, chunk_trajectories=1000)
+        t0 = time.perf_counter()
+        pool = build_pool(source, lambda x: embed(phi, x), 26, cfg, seed=0)
+        t_pool = time.perf_counter() - t0
+        if pool.size < pool_size:
+            print(f"note: only {pool.size} windows available for a pool of {pool_size}")
+
+        faiss.omp_set_num_threads(1)
+        raw_index = faiss.IndexFlatL2(32)
+        raw_index.add(pool.phi_first)
+        nb = args.baseline_trajs
+        t0 = time.perf_counter()
+        base = per_trajectory_loop(pool, phi, raw_index, cfg, 0, nb, args.segments)
+        base_rate = nb * args.segments / (time.perf_counter() - t0)
+
+        index = FaissFlatIndex(pool.phi_first, margin=cfg.rerank_margin, threads=2)
+        for trajs in args.trajs:
+            t0 = time.perf_counter()
+            chosen = []
+            for first in range(0, trajs, cfg.chunk_trajectories):
+                count = min(cfg.chunk_trajectories, trajs - first)
+                chosen.append(stitch_chunk(pool, index, cfg, 0, first, count).windows)
+            dt = time.perf_counter() - t0
+            batched = np.concatenate(chosen)
+            agree = float(np.mean(batched[:nb] == base[: min(nb, trajs)])) if trajs >= nb else float("nan")
+            rate = trajs * args.segments / dt
+            rows.append(
+                {
+                    "pool_windows": pool.size,
+                    "trajectories": trajs,
+                    "segments": args.segments,
+                    "pool_build_s": t_pool,
+                    "batched_s": dt,
+                    "batched_steps_per_s": rate,
+                    "baseline_steps_per_s": base_rate,
+                    "baseline_trajectories_timed": nb,
+                    "speedup": rate / base_rate,
+                    "choice_agreement_with_baseline": agree,
+                }
+            )
+            print(rows[-1], flush=True)
+
+    table = Table(title="stitching: batched lockstep vs per-trajectory loop (segment steps / s)")
+    for col in ("pool", "trajs", "batched s", "batched steps/s", "baseline steps/s", "speedup", "same choices"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(
+            f"{r['pool_windows']:,}",
+            str(r["trajectories"]),
+            f"{r['batched_s']:.1f}",
+            f"{r['batched_steps_per_s']:,.0f}",
+            f"{r['baseline_steps_per_s']:,.0f}",
+            f"{r['speedup']:.0f}x",
+            f"{r['choice_agreement_with_baseline']:.3f}",
+        )
+    Console().print(table)
+    result = {"rows": rows, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "threads": 2}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
