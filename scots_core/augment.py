@@ -1,9 +1,14 @@
 """The augmentation pipeline: dataset in, SCoTS-augmented OGBench npz (+ val), checkpoints, manifest out.
 
-train (or reuse) φ, inverse dynamics and the stitcher -> window pool + exact KNN index -> stitch chunks ->
-refine -> label actions -> `<name>-augmented.npz` and `<name>-augmented-val.npz`, with the dataset metrics of
-the original, the unrefined stitch and the augmented data side by side. Everything is written into a
-staging folder and moved into place at the end, so a failure leaves no partial artefact.
+Stages (each a function here, called in sequence by `augment` and one by one by the Ray workers):
+    train_models   φ, inverse dynamics and the stitcher (or reuse given checkpoints) -> checkpoints/
+    stitch_part    trajectories [first, first + count): pool + exact KNN + lockstep stitching -> raw states
+    refine_part    the same trajectories refined (every window regenerated, endpoints fixed)
+    finalize       label actions, write `<name>-augmented.npz` / `-val.npz`, metrics (original vs unrefined vs
+                   augmented), plot and manifest
+A part depends only on (spec, dataset, checkpoints, first, count), so any split into parts gives the same files
+as the local run with the same `stitch.chunk_trajectories`. The local run stages everything in a hidden folder
+and moves it into place at the end: a failure leaves no partial artefact.
 """
 
 from __future__ import annotations
@@ -25,85 +30,40 @@ from typing import Any
 import numpy as np
 import torch
 
-from scots_core.config import (
-    AugmentSpec,
-    EmbedConfig,
-    InvDynConfig,
-    StitcherConfig,
-    canonical_json,
-    config_hash,
+from scots_core.checkpoints import (
+    load_embedding,
+    load_invdyn,
+    load_stitcher,
+    save_embedding,
+    save_invdyn,
+    save_stitcher,
 )
+from scots_core.config import AugmentSpec, canonical_json, config_hash
 from scots_core.datasets import Dataset, Normalizer, load_npz, save_npz, val_path
-from scots_core.diffusion import StitcherModel, build_dit, train_stitcher
+from scots_core.diffusion import StitcherModel, train_stitcher
 from scots_core.embedding import embed, train_embedding
-from scots_core.envs import make_env, parse_env_id
+from scots_core.envs import MazeEnv, make_env, parse_env_id
 from scots_core.invdyn import InverseDynamics, train_inverse_dynamics
 from scots_core.metrics import MetricsConfig, dataset_metrics, replay_error
 from scots_core.nets import MLP
 from scots_core.plots import plot_trajectories
 from scots_core.refine import refine_trajectories, to_dataset
-from scots_core.stitching import build_pool, compose, junction_rows, make_index, segments_for, stitch_chunk
+from scots_core.stitching import (
+    KnnIndex,
+    WindowPool,
+    build_pool,
+    compose,
+    junction_rows,
+    make_index,
+    segments_for,
+    stitch_chunk,
+)
 
 log = logging.getLogger(__name__)
 
 ProgressFn = Callable[[str, int, int], None]  # (stage, done, total)
 MetricFn = Callable[[int, dict[str, float]], None]  # (step, {key: value})
-
-
-# --- checkpoints ----------------------------------------------------------------------------------
-def save_embedding(path: Path, encoder: MLP, cfg: EmbedConfig, obs_dim: int) -> None:
-    torch.save({"state": encoder.state_dict(), "cfg": cfg.model_dump(mode="json"), "obs_dim": obs_dim}, path)
-
-
-def load_embedding(path: Path) -> tuple[MLP, EmbedConfig]:
-    ck = torch.load(path, weights_only=True)
-    cfg = EmbedConfig.model_validate(ck["cfg"])
-    mlp = MLP(ck["obs_dim"], tuple(cfg.hidden), cfg.latent_dim)
-    mlp.load_state_dict(ck["state"])
-    return mlp.eval(), cfg
-
-
-def save_invdyn(path: Path, model: InverseDynamics, cfg: InvDynConfig, norm: Normalizer, dims: tuple[int, int]) -> None:
-    torch.save(
-        {
-            "state": model.state_dict(),
-            "cfg": cfg.model_dump(mode="json"),
-            "norm": norm.to_dict(),
-            "dims": dims,
-            "delta_scale": None if model.delta_scale is None else model.delta_scale.tolist(),
-        },
-        path,
-    )
-
-
-def load_invdyn(path: Path) -> tuple[InverseDynamics, Normalizer]:
-    ck = torch.load(path, weights_only=True)
-    cfg = InvDynConfig.model_validate(ck["cfg"])
-    model = InverseDynamics(ck["dims"][0], ck["dims"][1], cfg.hidden, cfg.dropout, ck["delta_scale"])
-    model.load_state_dict(ck["state"], strict=False)
-    return model.eval(), Normalizer.from_dict(ck["norm"])
-
-
-def save_stitcher(path: Path, model: StitcherModel, obs_dim: int) -> None:
-    torch.save(
-        {
-            "state": model.ema.state_dict(),
-            "cfg": model.cfg.model_dump(mode="json"),
-            "norm": model.normalizer.to_dict(),
-            "obs_dim": obs_dim,
-            "bounds": None if model.bounds is None else [b.tolist() for b in model.bounds],
-        },
-        path,
-    )
-
-
-def load_stitcher(path: Path) -> StitcherModel:
-    ck = torch.load(path, weights_only=True)
-    cfg = StitcherConfig.model_validate(ck["cfg"])
-    dit = build_dit(ck["obs_dim"], cfg)
-    dit.load_state_dict(ck["state"])
-    bounds = None if ck.get("bounds") is None else tuple(np.asarray(b, np.float32) for b in ck["bounds"])
-    return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg, bounds)  # type: ignore[arg-type]
+CHECKPOINT_FILES = {"phi": "phi.pt", "invdyn": "invdyn.pt", "stitcher": "stitcher.pt"}
 
 
 def sha256_file(path: Path) -> str:
@@ -121,6 +81,7 @@ def package_versions() -> dict[str, str]:
         "numpy",
         "torch",
         "faiss-cpu",
+        "scipy",
         "ogbench",
         "mujoco",
         "gymnasium",
@@ -134,13 +95,188 @@ def package_versions() -> dict[str, str]:
 
 
 @dataclass
+class Models:
+    encoder: MLP
+    invdyn: InverseDynamics
+    invdyn_norm: Normalizer
+    stitcher: StitcherModel
+
+
+# --- stage 1: the learned parts -----------------------------------------------------------------------
+def train_models(
+    original: Dataset,
+    spec: AugmentSpec,
+    ck_dir: Path,
+    checkpoints: dict[str, Path] | None = None,
+    on_metrics: Callable[[str, int, dict[str, float]], None] | None = None,
+) -> dict[str, float]:
+    """Train (or copy the given) φ, inverse dynamics and stitcher into `ck_dir`; returns seconds per stage."""
+    torch.set_num_threads(spec.threads)
+    checkpoints = checkpoints or {}
+    ck_dir.mkdir(parents=True, exist_ok=True)
+    normalizer = Normalizer.fit(original.observations)
+    timings: dict[str, float] = {}
+
+    def hook(stage: str) -> MetricFn | None:
+        if on_metrics is None:
+            return None
+        return lambda step, info: on_metrics(stage, step, info)
+
+    t0 = time.perf_counter()
+    if "phi" in checkpoints:
+        encoder, _ = load_embedding(checkpoints["phi"])
+    else:
+        encoder = train_embedding(original, spec.embed, spec.seed, hook("embed")).encoder
+    save_embedding(ck_dir / CHECKPOINT_FILES["phi"], encoder, spec.embed, original.obs_dim)
+    timings["embed"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if "invdyn" in checkpoints:
+        invdyn, inv_norm = load_invdyn(checkpoints["invdyn"])
+    else:
+        invdyn = train_inverse_dynamics(original, normalizer, spec.invdyn, spec.seed, hook("invdyn")).model
+        inv_norm = normalizer
+    dims = (original.obs_dim, original.act_dim)
+    save_invdyn(ck_dir / CHECKPOINT_FILES["invdyn"], invdyn, spec.invdyn, inv_norm, dims)
+    timings["invdyn"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if "stitcher" in checkpoints:
+        stitcher = load_stitcher(checkpoints["stitcher"])
+    else:
+        stitcher = train_stitcher(original, normalizer, spec.stitcher, spec.seed, hook("stitcher")).model
+    save_stitcher(ck_dir / CHECKPOINT_FILES["stitcher"], stitcher, original.obs_dim)
+    timings["stitcher"] = time.perf_counter() - t0
+    return timings
+
+
+def load_models(ck_dir: Path) -> Models:
+    encoder, _ = load_embedding(ck_dir / CHECKPOINT_FILES["phi"])
+    invdyn, inv_norm = load_invdyn(ck_dir / CHECKPOINT_FILES["invdyn"])
+    return Models(encoder, invdyn, inv_norm, load_stitcher(ck_dir / CHECKPOINT_FILES["stitcher"]))
+
+
+# --- stages 2 and 3: stitching and refinement parts -----------------------------------------------------
+def make_pool(original: Dataset, models: Models, spec: AugmentSpec) -> tuple[WindowPool, KnnIndex]:
+    pool = build_pool(original, lambda x: embed(models.encoder, x), models.stitcher.cfg.horizon, spec.stitch, spec.seed)
+    return pool, make_index(spec.stitch.knn_backend, pool.phi_first, spec.stitch.rerank_margin, spec.threads)
+
+
+def stitch_part(
+    pool: WindowPool, index: KnnIndex, models: Models, spec: AugmentSpec, first: int, count: int
+) -> np.ndarray:
+    """Unrefined trajectories [count, L, obs] of ids first..first+count-1."""
+    res = stitch_chunk(pool, index, spec.stitch, spec.seed, first, count, lambda x: embed(models.encoder, x))
+    return compose(pool, res.windows)
+
+
+def refine_part(stitched: np.ndarray, models: Models, spec: AugmentSpec, first: int) -> np.ndarray:
+    torch.set_num_threads(spec.threads)
+    if not spec.refine.enabled:
+        return stitched
+    return refine_trajectories(models.stitcher, stitched, spec.refine, spec.seed, first)
+
+
+def chunk_ranges(spec: AugmentSpec) -> list[tuple[int, int]]:
+    """(first, count) of every stitching/refinement part, train trajectories first then val."""
+    total = spec.stitch.num_train + spec.stitch.num_val
+    step = spec.stitch.chunk_trajectories
+    return [(first, min(step, total - first)) for first in range(0, total, step)]
+
+
+# --- stage 4: outputs ------------------------------------------------------------------------------------
+def junction_error(dataset: Dataset, env: MazeEnv, segments: int, horizon: int, samples: int) -> dict[str, float]:
+    """Replay error restricted to the transitions that cross from one chosen window into the next."""
+    offsets = junction_rows(segments, horizon)
+    if len(offsets) == 0:
+        return {}
+    rows = (dataset.episode_starts[:, None] + offsets[None, :]).reshape(-1)
+    pairs = np.stack([rows, rows + 1], axis=1).reshape(-1)  # 2-row episodes (s_t, s_t+1)
+    term = np.zeros(len(pairs), dtype=bool)
+    term[1::2] = True
+    sub = Dataset(observations=dataset.observations[pairs], actions=dataset.actions[pairs], terminals=term)
+    err = replay_error(sub, env, samples=samples)
+    return {k.replace("data/replay_error", "data/junction_error"): v for k, v in err.items() if "transitions" not in k}
+
+
+def finalize(
+    original: Dataset,
+    name: str,
+    env_id: str,
+    stitched: np.ndarray,
+    refined: np.ndarray,
+    models: Models,
+    spec: AugmentSpec,
+    out_dir: Path,
+    metrics_cfg: MetricsConfig | None = None,
+) -> dict[str, Any]:
+    """Write the augmented train/val npz, the plot and the metrics into `out_dir`; returns the metrics."""
+    n_train = spec.stitch.num_train
+    aug_train = to_dataset(refined[:n_train], models.invdyn, models.invdyn_norm)
+    aug_val = to_dataset(refined[n_train:], models.invdyn, models.invdyn_norm) if spec.stitch.num_val else aug_train
+    raw_stitch = to_dataset(stitched[:n_train], models.invdyn, models.invdyn_norm)
+    train_path = save_npz(out_dir / f"{name}-augmented.npz", aug_train)
+    save_npz(val_path(train_path), aug_val)
+    mcfg = metrics_cfg or MetricsConfig()
+    h = models.stitcher.cfg.horizon
+    env = make_env(env_id)
+    try:
+        metrics = {
+            "original": dataset_metrics(original, env, mcfg),
+            "stitched (unrefined)": dataset_metrics(raw_stitch, env, mcfg),
+            "augmented": dataset_metrics(aug_train, env, mcfg),
+        }
+        for key, ds in (("stitched (unrefined)", raw_stitch), ("augmented", aug_train)):
+            metrics[key].update(junction_error(ds, env, segments_for(spec.stitch, h), h, mcfg.replay_samples))
+        plot_trajectories(
+            {"original": original, "augmented (SCoTS)": aug_train}, env.geometry, out_dir / f"{name}-augmented.png"
+        )
+    finally:
+        env.close()
+    return metrics
+
+
+def write_manifest(
+    out_dir: Path,
+    dataset_path: Path,
+    env_id: str,
+    spec: AugmentSpec,
+    metrics: dict[str, Any],
+    timings: dict[str, float],
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """manifest.json: sha256 and size of every file under out_dir, shapes, spec, config hash, versions."""
+    files = sorted(p for p in out_dir.rglob("*") if p.is_file() and p.name != "manifest.json")
+    shapes = {}
+    for p in files:
+        if p.suffix == ".npz":
+            with np.load(p) as npz:
+                shapes[p.name] = {k.removesuffix(".npy"): list(npz[k].shape) for k in npz.files}
+    manifest: dict[str, Any] = {
+        "kind": "augment",
+        "input": {"path": str(dataset_path), "sha256": sha256_file(dataset_path), "env": env_id},
+        "spec": json.loads(canonical_json(spec)),
+        "config_hash": config_hash(spec),
+        "files": {str(p.relative_to(out_dir)): {"sha256": sha256_file(p), "bytes": p.stat().st_size} for p in files},
+        "shapes": shapes,
+        "metrics": metrics,
+        "timings_s": timings,
+        "versions": package_versions(),
+        **(extra or {}),
+    }
+    path = out_dir / "manifest.json"
+    path.write_text(json.dumps(manifest, indent=2))
+    return path
+
+
+@dataclass
 class AugmentResult:
     train_path: Path
     val_path: Path
     manifest_path: Path
+    plot_path: Path
     metrics: dict[str, dict[str, float]]
     timings: dict[str, float]
-    plot_path: Path | None = None
     history: dict[str, list[tuple[int, dict[str, float]]]] = field(default_factory=dict)
 
 
@@ -151,154 +287,57 @@ def augment(
     env_name: str | None = None,
     checkpoints: dict[str, Path] | None = None,
     progress: ProgressFn | None = None,
-    on_metrics: MetricFn | None = None,
     metrics_cfg: MetricsConfig | None = None,
 ) -> AugmentResult:
-    """Run the whole pipeline; `checkpoints` may hold `phi`, `invdyn`, `stitcher` paths to reuse."""
+    """The whole pipeline in this process; `checkpoints` may hold `phi`, `invdyn`, `stitcher` paths to reuse."""
     torch.set_num_threads(spec.threads)
-    checkpoints = checkpoints or {}
     name = dataset_path.name.removesuffix(".npz")
     env_id = parse_env_id(env_name or name)[1]  # fail before any work on an unknown env
     report = progress or (lambda stage, done, total: None)
-    timings: dict[str, float] = {}
-    history: dict[str, list[tuple[int, dict[str, float]]]] = {}
-
-    def timed(stage: str, t0: float) -> None:
-        timings[stage] = time.perf_counter() - t0
-        log.info("%s: %.1f s", stage, timings[stage])
-
     original = load_npz(dataset_path)
     out_dir.mkdir(parents=True, exist_ok=True)
     stage_dir = Path(tempfile.mkdtemp(prefix=".augment-", dir=out_dir))
+    history: dict[str, list[tuple[int, dict[str, float]]]] = {}
+    totals = {"embed": spec.embed.steps, "invdyn": spec.invdyn.steps, "stitcher": spec.stitcher.steps}
+
+    def on_metrics(stage: str, step: int, info: dict[str, float]) -> None:
+        history.setdefault(stage, []).append((step, info))
+        report(stage, step, totals[stage])
+
     try:
-        ck_dir = stage_dir / "checkpoints"
-        ck_dir.mkdir()
-        normalizer = Normalizer.fit(original.observations)
-
-        def logger(stage: str, total: int) -> MetricFn:
-            history[stage] = []
-
-            def fn(step: int, info: dict[str, float]) -> None:
-                history[stage].append((step, info))
-                report(stage, step, total)
-                if on_metrics is not None:
-                    on_metrics(step, info)
-
-            return fn
-
+        timings = train_models(original, spec, stage_dir / "checkpoints", checkpoints, on_metrics)
+        models = load_models(stage_dir / "checkpoints")
         t0 = time.perf_counter()
-        if "phi" in checkpoints:
-            encoder, _ = load_embedding(checkpoints["phi"])
-        else:
-            encoder = train_embedding(original, spec.embed, spec.seed, logger("embed", spec.embed.steps)).encoder
-        save_embedding(ck_dir / "phi.pt", encoder, spec.embed, original.obs_dim)
-        timed("embed", t0)
-
-        t0 = time.perf_counter()
-        if "invdyn" in checkpoints:
-            invdyn, inv_norm = load_invdyn(checkpoints["invdyn"])
-        else:
-            invdyn = train_inverse_dynamics(
-                original, normalizer, spec.invdyn, spec.seed, logger("invdyn", spec.invdyn.steps)
-            ).model
-            inv_norm = normalizer
-        save_invdyn(ck_dir / "invdyn.pt", invdyn, spec.invdyn, inv_norm, (original.obs_dim, original.act_dim))
-        timed("invdyn", t0)
-
-        t0 = time.perf_counter()
-        if "stitcher" in checkpoints:
-            stitcher = load_stitcher(checkpoints["stitcher"])
-        else:
-            stitcher = train_stitcher(
-                original, normalizer, spec.stitcher, spec.seed, logger("stitcher", spec.stitcher.steps)
-            ).model
-        save_stitcher(ck_dir / "stitcher.pt", stitcher, original.obs_dim)
-        timed("stitcher", t0)
-
-        t0 = time.perf_counter()
-        h = stitcher.cfg.horizon
-        pool = build_pool(original, lambda x: embed(encoder, x), h, spec.stitch, spec.seed)
-        index = make_index(spec.stitch.knn_backend, pool.phi_first, spec.stitch.rerank_margin, spec.threads)
-        timed("pool", t0)
-
+        pool, index = make_pool(original, models, spec)
+        timings["pool"] = time.perf_counter() - t0
+        stitched, refined = [], []
+        timings["stitch"] = timings["refine"] = 0.0
         total = spec.stitch.num_train + spec.stitch.num_val
-        chunk = spec.stitch.chunk_trajectories
-        stitched_parts, refined_parts = [], []
-        t_stitch = t_refine = 0.0
-        for first in range(0, total, chunk):
-            count = min(chunk, total - first)
+        for first, count in chunk_ranges(spec):
             t0 = time.perf_counter()
-            res = stitch_chunk(pool, index, spec.stitch, spec.seed, first, count, lambda x: embed(encoder, x))
-            trajs = compose(pool, res.windows)
-            t_stitch += time.perf_counter() - t0
+            stitched.append(stitch_part(pool, index, models, spec, first, count))
+            timings["stitch"] += time.perf_counter() - t0
             report("stitch", first + count, total)
             t0 = time.perf_counter()
-            refined = (
-                refine_trajectories(stitcher, trajs, spec.refine, spec.seed, first) if spec.refine.enabled else trajs
-            )
-            t_refine += time.perf_counter() - t0
+            refined.append(refine_part(stitched[-1], models, spec, first))
+            timings["refine"] += time.perf_counter() - t0
             report("refine", first + count, total)
-            stitched_parts.append(trajs)
-            refined_parts.append(refined)
-        timings["stitch"], timings["refine"] = t_stitch, t_refine
-        stitched = np.concatenate(stitched_parts)
-        refined_all = np.concatenate(refined_parts)
-
         t0 = time.perf_counter()
-        n_train = spec.stitch.num_train
-        aug_train = to_dataset(refined_all[:n_train], invdyn, inv_norm)
-        aug_val = to_dataset(refined_all[n_train:], invdyn, inv_norm) if spec.stitch.num_val else None
-        raw_stitch = to_dataset(stitched[:n_train], invdyn, inv_norm)
-        train_path = save_npz(stage_dir / f"{name}-augmented.npz", aug_train)
-        vpath = val_path(train_path)
-        save_npz(vpath, aug_val if aug_val is not None else aug_train)
-        timed("label_and_write", t0)
-
-        t0 = time.perf_counter()
-        env = make_env(env_id)
-        try:
-            mcfg = metrics_cfg or MetricsConfig()
-            metrics = {
-                "original": dataset_metrics(original, env, mcfg),
-                "stitched (unrefined)": dataset_metrics(raw_stitch, env, mcfg),
-                "augmented": dataset_metrics(aug_train, env, mcfg),
-            }
-            metrics["stitched (unrefined)"].update(
-                junction_error(raw_stitch, env, segments_for(spec.stitch, h), h, mcfg.replay_samples)
-            )
-            metrics["augmented"].update(
-                junction_error(aug_train, env, segments_for(spec.stitch, h), h, mcfg.replay_samples)
-            )
-            plot_path = plot_trajectories(
-                {"original": original, "augmented (SCoTS)": aug_train},
-                env.geometry,
-                stage_dir / f"{name}-augmented.png",
-            )
-        finally:
-            env.close()
-        timed("metrics", t0)
-
-        files = sorted(p for p in stage_dir.rglob("*") if p.is_file())
-        manifest: dict[str, Any] = {
-            "kind": "augment",
-            "input": {"path": str(dataset_path), "sha256": sha256_file(dataset_path), "env": env_id},
-            "spec": json.loads(canonical_json(spec)),
-            "config_hash": config_hash(spec),
-            "checkpoints_reused": {k: str(v) for k, v in checkpoints.items()},
-            "files": {
-                str(p.relative_to(stage_dir)): {"sha256": sha256_file(p), "bytes": p.stat().st_size} for p in files
-            },
-            "shapes": {
-                "train": {k: list(v.shape) for k, v in aug_train.arrays().items()},
-                "val": {k: list(v.shape) for k, v in (aug_val or aug_train).arrays().items()},
-            },
-            "pool": {"windows": pool.size, "candidates": pool.candidates_total},
-            "metrics": metrics,
-            "timings_s": timings,
-            "versions": package_versions(),
-            "threads": spec.threads,
-        }
-        (stage_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        metrics = finalize(
+            original,
+            name,
+            env_id,
+            np.concatenate(stitched),
+            np.concatenate(refined),
+            models,
+            spec,
+            stage_dir,
+            metrics_cfg,
+        )
+        timings["finalize"] = time.perf_counter() - t0
+        extra = {"pool": {"windows": pool.size, "candidates": pool.candidates_total}}
+        extra["checkpoints_reused"] = {k: str(v) for k, v in (checkpoints or {}).items()}
+        write_manifest(stage_dir, dataset_path, env_id, spec, metrics, timings, extra)
         # move into place: files first, manifest last (its presence marks a complete artefact)
         for p in sorted(stage_dir.rglob("*"), key=lambda p: (p.name == "manifest.json", str(p))):
             if p.is_file():
@@ -307,27 +346,13 @@ def augment(
                 os.replace(p, dest)
     finally:
         shutil.rmtree(stage_dir, ignore_errors=True)
+    train_path = out_dir / f"{name}-augmented.npz"
     return AugmentResult(
-        train_path=out_dir / train_path.name,
-        val_path=out_dir / vpath.name,
+        train_path=train_path,
+        val_path=val_path(train_path),
         manifest_path=out_dir / "manifest.json",
+        plot_path=out_dir / f"{name}-augmented.png",
         metrics=metrics,
         timings=timings,
-        plot_path=out_dir / plot_path.name,
         history=history,
     )
-
-
-def junction_error(dataset: Dataset, env: Any, segments: int, horizon: int, samples: int) -> dict[str, float]:
-    """Replay error restricted to the transitions that cross from one chosen window into the next."""
-    offsets = junction_rows(segments, horizon)
-    if len(offsets) == 0:
-        return {}
-    rows = (dataset.episode_starts[:, None] + offsets[None, :]).reshape(-1)
-    # a dataset of 2-row episodes (s_t, s_t+1) at the junctions, replayed like any other
-    pairs = np.stack([rows, rows + 1], axis=1).reshape(-1)
-    term = np.zeros(len(pairs), dtype=bool)
-    term[1::2] = True
-    sub = Dataset(observations=dataset.observations[pairs], actions=dataset.actions[pairs], terminals=term)
-    err = replay_error(sub, env, samples=samples)
-    return {k.replace("data/replay_error", "data/junction_error"): v for k, v in err.items() if "transitions" not in k}

@@ -24,3 +24,15 @@ def stitch_small(medium_env):
     """12 episodes of pointmaze-medium-stitch (OGBench protocol), generated once."""
     cfg = default_generate_config("pointmaze-medium-stitch-v0", episodes=12, seed=3)
     return cfg, generate_episodes(cfg, "train", 0, 12, env=medium_env)
+
+
+@pytest.fixture(scope="session")
+def ray_session():
+    """One local Ray for the whole session (ray.init costs ~2.5 s): 2 CPUs, tasks ask for 0.5."""
+    import ray
+
+    from workers.ray_tasks import ensure_ray
+
+    ensure_ray(None, num_cpus=2)
+    yield
+    ray.shutdown()

@@ -1,0 +1,69 @@
+"""Checkpoint files of the three learned stages (torch state dicts + their resolved configs)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from scots_core.config import EmbedConfig, InvDynConfig, StitcherConfig
+from scots_core.datasets import Normalizer
+from scots_core.diffusion import StitcherModel, build_dit
+from scots_core.invdyn import InverseDynamics
+from scots_core.nets import MLP
+
+
+def save_embedding(path: Path, encoder: MLP, cfg: EmbedConfig, obs_dim: int) -> None:
+    torch.save({"state": encoder.state_dict(), "cfg": cfg.model_dump(mode="json"), "obs_dim": obs_dim}, path)
+
+
+def load_embedding(path: Path) -> tuple[MLP, EmbedConfig]:
+    ck = torch.load(path, weights_only=True)
+    cfg = EmbedConfig.model_validate(ck["cfg"])
+    mlp = MLP(ck["obs_dim"], tuple(cfg.hidden), cfg.latent_dim)
+    mlp.load_state_dict(ck["state"])
+    return mlp.eval(), cfg
+
+
+def save_invdyn(path: Path, model: InverseDynamics, cfg: InvDynConfig, norm: Normalizer, dims: tuple[int, int]) -> None:
+    torch.save(
+        {
+            "state": model.state_dict(),
+            "cfg": cfg.model_dump(mode="json"),
+            "norm": norm.to_dict(),
+            "dims": dims,
+            "delta_scale": None if model.delta_scale is None else model.delta_scale.tolist(),
+        },
+        path,
+    )
+
+
+def load_invdyn(path: Path) -> tuple[InverseDynamics, Normalizer]:
+    ck = torch.load(path, weights_only=True)
+    cfg = InvDynConfig.model_validate(ck["cfg"])
+    model = InverseDynamics(ck["dims"][0], ck["dims"][1], cfg.hidden, cfg.dropout, ck["delta_scale"])
+    model.load_state_dict(ck["state"], strict=False)
+    return model.eval(), Normalizer.from_dict(ck["norm"])
+
+
+def save_stitcher(path: Path, model: StitcherModel, obs_dim: int) -> None:
+    torch.save(
+        {
+            "state": model.ema.state_dict(),
+            "cfg": model.cfg.model_dump(mode="json"),
+            "norm": model.normalizer.to_dict(),
+            "obs_dim": obs_dim,
+            "bounds": None if model.bounds is None else [b.tolist() for b in model.bounds],
+        },
+        path,
+    )
+
+
+def load_stitcher(path: Path) -> StitcherModel:
+    ck = torch.load(path, weights_only=True)
+    cfg = StitcherConfig.model_validate(ck["cfg"])
+    dit = build_dit(ck["obs_dim"], cfg)
+    dit.load_state_dict(ck["state"])
+    bounds = None if ck.get("bounds") is None else tuple(np.asarray(b, np.float32) for b in ck["bounds"])
+    return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg, bounds)  # type: ignore[arg-type]

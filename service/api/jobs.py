@@ -1,0 +1,175 @@
+"""/v1/jobs: submit, list, inspect, cancel, logs."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import AsyncIterator
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Header, HTTPException, Query, Request, Response, status
+from fastapi.responses import StreamingResponse
+from pydantic import ValidationError
+from sqlalchemy.orm import Session
+
+from service import repo
+from service.api.deps import AuthDep, SessionDep
+from service.models import Artifact, Job, JobStatus
+from service.schemas import (
+    AugmentJob,
+    GenerateJob,
+    JobList,
+    JobOut,
+    JobRequest,
+    LogsOut,
+    StageProgress,
+    SweepJob,
+    spec_hash,
+)
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+
+def resolve_spec(session: Session, spec: GenerateJob | AugmentJob | SweepJob) -> dict[str, Any]:
+    """The fully resolved spec stored with the job (profiles applied), or a 422 naming the field."""
+    try:
+        if isinstance(spec, AugmentJob):
+            art = session.get(Artifact, spec.dataset_id)
+            if art is None or art.kind != "dataset":
+                raise HTTPException(422, f"spec.dataset_id: no dataset artefact '{spec.dataset_id}'")
+            return spec.resolved(art.name)
+        return spec.resolved()
+    except (ValidationError, ValueError) as exc:
+        raise HTTPException(422, f"spec: {exc}") from exc
+
+
+def submit_spec(
+    session: Session, spec: GenerateJob | AugmentJob | SweepJob, key: str | None, parent_id: str | None = None
+) -> tuple[Job, bool]:
+    resolved = resolve_spec(session, spec)
+    chash = spec_hash(resolved)
+    return repo.create_job(session, spec.kind, resolved, chash, key or f"{spec.kind}:{chash}", parent_id)
+
+
+def to_out(session: Session, job: Job) -> JobOut:
+    return JobOut(
+        id=job.id,
+        kind=job.kind,
+        status=job.status,
+        message=job.message,
+        spec=job.spec,
+        config_hash=job.config_hash,
+        parent_id=job.parent_id,
+        result=job.result,
+        progress={k: StageProgress(**v) for k, v in repo.stage_progress(session, job.id).items()},
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
+        children=[c.id for c in repo.children_of(session, job.id)] if job.kind == "sweep" else [],
+    )
+
+
+@router.post("", response_model=JobOut, status_code=201)
+def create_job(
+    body: JobRequest,
+    session: SessionDep,
+    _: AuthDep,
+    response: Response,
+    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=200)] = None,
+) -> JobOut:
+    """Submit a job. The same Idempotency-Key (default: kind + config hash, seed included) returns the existing
+    job (200); the same key with a different body is a 409."""
+    try:
+        job, created = submit_spec(session, body.spec, idempotency_key)
+    except repo.ConflictError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    if not created:
+        response.status_code = 200
+    return to_out(session, job)
+
+
+@router.get("", response_model=JobList)
+def list_jobs(
+    request: Request,
+    session: SessionDep,
+    kind: str | None = None,
+    status_: Annotated[str | None, Query(alias="status")] = None,
+    sweep: Annotated[str | None, Query(description="Children of this sweep job")] = None,
+    sort: Annotated[str, Query(pattern="^-?created_at$")] = "-created_at",
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    page_token: str | None = None,
+) -> JobList:
+    """Filter by kind, status, sweep and params (`param.<key>=<json value>`, e.g. param.augment.seed=0)."""
+    if status_ is not None and status_ not in {s.value for s in JobStatus}:
+        raise HTTPException(422, f"status: '{status_}' is not one of {[s.value for s in JobStatus]}")
+    params = {k.removeprefix("param."): v for k, v in request.query_params.items() if k.startswith("param.")}
+    try:
+        jobs, token = repo.list_jobs(session, kind, status_, sweep, params, sort.startswith("-"), limit, page_token)
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from exc
+    return JobList(jobs=[to_out(session, j) for j in jobs], next_page_token=token)
+
+
+def _job_or_404(session: Session, job_id: str) -> Job:
+    job = repo.get_job(session, job_id)
+    if job is None:
+        raise HTTPException(404, f"no job '{job_id}'")
+    return job
+
+
+@router.get("/{job_id}", response_model=JobOut)
+def get_job(job_id: str, session: SessionDep) -> JobOut:
+    return to_out(session, _job_or_404(session, job_id))
+
+
+@router.post("/{job_id}/cancel", response_model=JobOut)
+def cancel_job(job_id: str, session: SessionDep, _: AuthDep) -> JobOut:
+    """PENDING jobs are cancelled at once; RUNNING ones when the dispatcher has stopped their tasks."""
+    job = _job_or_404(session, job_id)
+    if JobStatus(job.status).is_terminal():
+        raise HTTPException(409, f"job {job_id} is already {job.status}")
+    job.cancel_requested = True
+    session.flush()
+    repo.transition(session, job_id, [JobStatus.PENDING], JobStatus.CANCELLED, "cancelled before it started")
+    for child in repo.children_of(session, job_id):
+        child.cancel_requested = True
+        repo.transition(session, child.id, [JobStatus.PENDING], JobStatus.CANCELLED, "cancelled with its sweep")
+    session.flush()
+    session.refresh(job)
+    return to_out(session, job)
+
+
+@router.get("/{job_id}/logs", response_model=LogsOut)
+async def job_logs(
+    job_id: str,
+    request: Request,
+    offset: Annotated[int, Query(ge=0, description="Return lines after this id (next_offset of the last call)")] = 0,
+    follow: Annotated[bool, Query(description="Stream NDJSON lines until the job ends")] = False,
+) -> Any:
+    factory = request.app.state.session_factory
+
+    def read(after: int) -> tuple[list[dict[str, Any]], int, bool]:
+        with factory() as s:
+            job = _job_or_404(s, job_id)
+            lines = repo.read_logs(s, job_id, after)
+            done = JobStatus(job.status).is_terminal()
+        out = [
+            {"id": ln.id, "time": ln.created_at.isoformat(), "level": ln.level, "message": ln.message} for ln in lines
+        ]
+        return out, (lines[-1].id if lines else after), done
+
+    lines, nxt, done = read(offset)
+    if not follow:
+        return LogsOut(lines=lines, next_offset=nxt)
+
+    async def stream() -> AsyncIterator[bytes]:
+        after, batch, finished = nxt, lines, done
+        while True:
+            for line in batch:
+                yield (json.dumps(line) + "\n").encode()
+            if finished or await request.is_disconnected():
+                return
+            await asyncio.sleep(0.5)
+            batch, after, finished = await asyncio.to_thread(read, after)
+
+    return StreamingResponse(stream(), media_type="application/x-ndjson")

@@ -1,0 +1,223 @@
+"""How each job kind becomes stages of chunks, and what a finished job leaves in the record.
+
+A plan is pure bookkeeping: it names the worker task and the arguments (paths under the job's folder) of
+every chunk of the next stage, given the results of the stages before. The dispatcher runs them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+from scots_core.config import AugmentSpec
+from scots_core.envs import parse_env_id
+from scots_core.generate import GenerateConfig
+from service import repo
+from service.models import Artifact, Job
+
+Payload = dict[str, Any]
+Stage = tuple[str, list[Payload]]
+
+
+class PlanError(Exception):
+    """The job cannot be planned (e.g. its input artefact is gone); the job fails with this message."""
+
+
+def job_dir(data_dir: Path, job_id: str) -> Path:
+    return (data_dir / "jobs" / job_id).resolve()
+
+
+def _chunk(task: str, **kwargs: Any) -> Payload:
+    return {"task": task, "kwargs": kwargs}
+
+
+def flatten(prefix: str, value: Any, out: dict[str, Any]) -> dict[str, Any]:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            flatten(f"{prefix}.{k}" if prefix else k, v, out)
+    else:
+        out[prefix] = value
+    return out
+
+
+# --- generate ------------------------------------------------------------------------------------------
+def plan_generate(job: Job, data_dir: Path, stage: str | None, results: dict[str, list[dict]]) -> Stage | None:
+    cfg = GenerateConfig.model_validate(job.spec["generate"])
+    step = int(job.spec["chunk_episodes"])
+    root = job_dir(data_dir, job.id)
+    if stage is None:
+        payloads = [
+            _chunk(
+                "generate_chunk",
+                cfg=job.spec["generate"],
+                split=split,
+                first=first,
+                count=min(step, total - first),
+                out=str(root / "parts" / f"{split}-{first:07d}.npz"),
+            )
+            for split, total in (("train", cfg.episodes), ("val", cfg.val_episodes))
+            for first in range(0, total, step)
+        ]
+        return "episodes", payloads
+    if stage == "episodes":
+        parts = [r["files"][0]["path"] for r in results["episodes"]]
+        train = [p for p in parts if Path(p).name.startswith("train-")]
+        val = [p for p in parts if Path(p).name.startswith("val-")]
+        return "assemble", [
+            _chunk(
+                "generate_assemble",
+                cfg=job.spec["generate"],
+                train_parts=train,
+                val_parts=val,
+                out_dir=str(root / "out"),
+            )
+        ]
+    return None
+
+
+def finish_generate(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
+    out = results["assemble"][0]
+    cfg = GenerateConfig.model_validate(job.spec["generate"])
+    ids = []
+    for entry, kind in zip(out["files"], ("dataset", "dataset-val"), strict=True):
+        art = repo.add_artifact(
+            session,
+            job.id,
+            kind,
+            Path(entry["path"]).name,
+            str(Path(entry["path"]).relative_to(data_dir.resolve())),
+            entry["sha256"],
+            entry["bytes"],
+            {"dataset": cfg.dataset, "env": parse_env_id(cfg.dataset)[1], "config_hash": job.config_hash},
+        )
+        ids.append(art.id)
+    repo.append_metrics(session, job.id, [(k, 0, v) for k, v in out["metrics"].items()])
+    repo.write_params(session, job.id, flatten("", {"generate": job.spec["generate"]}, {}))
+    return {"dataset_id": ids[0], "val_dataset_id": ids[1], "metrics": out["metrics"]}
+
+
+# --- augment -------------------------------------------------------------------------------------------
+def _input_dataset(session: Session, job: Job, data_dir: Path) -> tuple[Path, str]:
+    art = session.get(Artifact, job.spec["dataset_id"])
+    if art is None or art.kind != "dataset":
+        raise PlanError(f"dataset_id '{job.spec['dataset_id']}' is not a dataset artefact")
+    path = (data_dir / art.path).resolve()
+    if not path.is_file():
+        raise PlanError(f"dataset artefact {art.id} is missing its file")
+    return path, art.name.removesuffix(".npz")
+
+
+def plan_augment(
+    session: Session, job: Job, data_dir: Path, stage: str | None, results: dict[str, list[dict]]
+) -> Stage | None:
+    from scots_core.augment import chunk_ranges
+
+    spec = AugmentSpec.model_validate(job.spec["augment"])
+    dataset, name = _input_dataset(session, job, data_dir)
+    root = job_dir(data_dir, job.id)
+    ck = str(root / "out" / "checkpoints")
+    env_id = (session.get(Artifact, job.spec["dataset_id"]).meta or {}).get("env") or parse_env_id(name)[1]  # type: ignore[union-attr]
+    ranges = chunk_ranges(spec)
+    if stage is None:
+        return "train", [
+            _chunk("augment_train", dataset=str(dataset), spec=job.spec["augment"], ck_dir=ck, checkpoints={})
+        ]
+    if stage == "train":
+        return "stitch", [
+            _chunk(
+                "augment_stitch",
+                dataset=str(dataset),
+                spec=job.spec["augment"],
+                ck_dir=ck,
+                first=first,
+                count=count,
+                out=str(root / "parts" / f"stitched-{first:07d}.npy"),
+            )
+            for first, count in ranges
+        ]
+    if stage == "stitch":
+        return "refine", [
+            _chunk(
+                "augment_refine",
+                spec=job.spec["augment"],
+                ck_dir=ck,
+                first=first,
+                stitched=r["files"][0]["path"],
+                out=str(root / "parts" / f"refined-{first:07d}.npy"),
+            )
+            for (first, _), r in zip(ranges, results["stitch"], strict=True)
+        ]
+    if stage == "refine":
+        return "finalize", [
+            _chunk(
+                "augment_finalize",
+                dataset=str(dataset),
+                name=name,
+                env_id=env_id,
+                spec=job.spec["augment"],
+                ck_dir=ck,
+                stitched_parts=[r["files"][0]["path"] for r in results["stitch"]],
+                refined_parts=[r["files"][0]["path"] for r in results["refine"]],
+                out_dir=str(root / "out"),
+                replay_samples=int(job.spec["replay_samples"]),
+            )
+        ]
+    return None
+
+
+def finish_augment(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
+    out = results["finalize"][0]
+    root = data_dir.resolve()
+    kinds = ("dataset", "dataset-val", "plot", "manifest")
+    ids: dict[str, str] = {}
+    for entry, kind in zip(out["files"], kinds, strict=True):
+        p = Path(entry["path"])
+        meta = {"config_hash": job.config_hash, "source_dataset_id": job.spec["dataset_id"]}
+        art = repo.add_artifact(
+            session, job.id, kind, p.name, str(p.relative_to(root)), entry["sha256"], entry["bytes"], meta
+        )
+        ids[kind] = art.id
+    for entry in results["train"][0]["files"]:
+        p = Path(entry["path"])
+        repo.add_artifact(
+            session,
+            job.id,
+            "checkpoint",
+            p.name,
+            str(p.relative_to(root)),
+            entry["sha256"],
+            entry["bytes"],
+            {"config_hash": job.config_hash},
+        )
+    rows = [(key, step, value) for stage, step, info in results["train"][0]["history"] for key, value in info.items()]
+    for label, prefix in (("augmented", ""), ("original", "original/"), ("stitched (unrefined)", "unrefined/")):
+        rows += [(prefix + k, 0, v) for k, v in out["metrics"][label].items()]
+    repo.append_metrics(session, job.id, rows)
+    repo.write_params(
+        session, job.id, flatten("", {"augment": job.spec["augment"]}, {}) | {"dataset_id": job.spec["dataset_id"]}
+    )
+    return {
+        "dataset_id": ids["dataset"],
+        "val_dataset_id": ids["dataset-val"],
+        "plot_id": ids["plot"],
+        "manifest_id": ids["manifest"],
+        "metrics": out["metrics"]["augmented"],
+    }
+
+
+def next_stage(
+    session: Session, job: Job, data_dir: Path, stage: str | None, results: dict[str, list[dict]]
+) -> Stage | None:
+    if job.kind == "generate":
+        return plan_generate(job, data_dir, stage, results)
+    if job.kind == "augment":
+        return plan_augment(session, job, data_dir, stage, results)
+    raise PlanError(f"job kind '{job.kind}' has no stages")
+
+
+def finish(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
+    if job.kind == "generate":
+        return finish_generate(session, job, data_dir, results)
+    return finish_augment(session, job, data_dir, results)

@@ -1,0 +1,246 @@
+"""Repository functions: every read and write of the record goes through here.
+
+Status changes use one compare-and-set (`UPDATE ... WHERE id = ? AND status IN (...)`); terminal states are
+final because no transition starts from one.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import uuid
+from collections.abc import Iterable, Sequence
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+
+from service.models import TERMINAL, Artifact, Chunk, ChunkStatus, Job, JobStatus, LogLine, Metric, Param, utcnow
+
+
+class ConflictError(Exception):
+    """The same idempotency key was used with a different body."""
+
+
+class WriteOnceError(Exception):
+    """A param was written again with a different value."""
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex[:16]
+
+
+# --- jobs ----------------------------------------------------------------------------------------------
+def create_job(
+    session: Session,
+    kind: str,
+    spec: dict[str, Any],
+    config_hash: str,
+    idempotency_key: str,
+    parent_id: str | None = None,
+) -> tuple[Job, bool]:
+    """Insert a PENDING job, or return the existing one with the same key (`created` False)."""
+    existing = session.scalar(select(Job).where(Job.idempotency_key == idempotency_key))
+    if existing is not None:
+        if existing.config_hash != config_hash or existing.kind != kind:
+            raise ConflictError(
+                f"Idempotency-Key '{idempotency_key}' was used for job {existing.id} with a different body"
+            )
+        return existing, False
+    job = Job(
+        id=new_id(),
+        kind=kind,
+        status=JobStatus.PENDING,
+        spec=spec,
+        config_hash=config_hash,
+        idempotency_key=idempotency_key,
+        parent_id=parent_id,
+        message="waiting for the dispatcher",
+        created_at=utcnow(),
+    )
+    session.add(job)
+    session.flush()
+    return job, True
+
+
+def transition(
+    session: Session, job_id: str, from_states: Iterable[JobStatus], to: JobStatus, message: str | None = None
+) -> bool:
+    """Compare-and-set the job's status; False if it was not in `from_states` (someone else moved it)."""
+    sources = [s for s in from_states if s not in TERMINAL]
+    values: dict[str, Any] = {"status": to}
+    if message is not None:
+        values["message"] = message
+    if to == JobStatus.RUNNING:
+        values["started_at"] = utcnow()
+    if to in TERMINAL:
+        values["finished_at"] = utcnow()
+    res = session.execute(update(Job).where(Job.id == job_id, Job.status.in_(sources)).values(**values))
+    return res.rowcount == 1  # type: ignore[attr-defined]
+
+
+def get_job(session: Session, job_id: str) -> Job | None:
+    return session.get(Job, job_id)
+
+
+def _encode_token(created_at: datetime, job_id: str) -> str:
+    return base64.urlsafe_b64encode(json.dumps([created_at.isoformat(), job_id]).encode()).decode()
+
+
+def _decode_token(token: str) -> tuple[datetime, str]:
+    try:
+        ts, job_id = json.loads(base64.urlsafe_b64decode(token.encode()))
+        return datetime.fromisoformat(ts), str(job_id)
+    except (ValueError, TypeError) as exc:
+        raise ValueError("page_token is not a token returned by this API") from exc
+
+
+def list_jobs(
+    session: Session,
+    kind: str | None = None,
+    status: str | None = None,
+    parent_id: str | None = None,
+    params: dict[str, str] | None = None,
+    newest_first: bool = True,
+    limit: int = 50,
+    page_token: str | None = None,
+) -> tuple[list[Job], str | None]:
+    """Filtered, keyset-paginated jobs; the token is opaque to clients."""
+    q = select(Job)
+    if kind:
+        q = q.where(Job.kind == kind)
+    if status:
+        q = q.where(Job.status == status)
+    if parent_id:
+        q = q.where(Job.parent_id == parent_id)
+    for key, value in (params or {}).items():
+        sub = select(Param.job_id).where(Param.key == key, Param.value == value)
+        q = q.where(Job.id.in_(sub))
+    order = (Job.created_at.desc(), Job.id.desc()) if newest_first else (Job.created_at.asc(), Job.id.asc())
+    if page_token:
+        ts, jid = _decode_token(page_token)
+        if newest_first:
+            q = q.where((Job.created_at < ts) | ((Job.created_at == ts) & (Job.id < jid)))
+        else:
+            q = q.where((Job.created_at > ts) | ((Job.created_at == ts) & (Job.id > jid)))
+    rows = list(session.scalars(q.order_by(*order).limit(limit + 1)))
+    token = _encode_token(rows[limit - 1].created_at, rows[limit - 1].id) if len(rows) > limit else None
+    return rows[:limit], token
+
+
+def children_of(session: Session, job_id: str) -> list[Job]:
+    return list(session.scalars(select(Job).where(Job.parent_id == job_id).order_by(Job.created_at, Job.id)))
+
+
+# --- chunks --------------------------------------------------------------------------------------------
+def add_chunks(session: Session, job_id: str, stage: str, payloads: Sequence[dict[str, Any]]) -> None:
+    for i, payload in enumerate(payloads):
+        session.add(Chunk(job_id=job_id, stage=stage, chunk_index=i, status=ChunkStatus.PENDING, payload=payload))
+    session.flush()
+
+
+def chunks_of(session: Session, job_id: str, stage: str | None = None) -> list[Chunk]:
+    q = select(Chunk).where(Chunk.job_id == job_id)
+    if stage is not None:
+        q = q.where(Chunk.stage == stage)
+    return list(session.scalars(q.order_by(Chunk.id)))
+
+
+def lease_chunk(session: Session, chunk_id: int, lease_seconds: float) -> bool:
+    """PENDING -> RUNNING with a lease; counts an attempt."""
+    now = utcnow()
+    res = session.execute(
+        update(Chunk)
+        .where(Chunk.id == chunk_id, Chunk.status == ChunkStatus.PENDING)
+        .values(
+            status=ChunkStatus.RUNNING,
+            attempts=Chunk.attempts + 1,
+            started_at=now,
+            lease_expires_at=now + timedelta(seconds=lease_seconds),
+        )
+    )
+    return res.rowcount == 1  # type: ignore[attr-defined]
+
+
+def finish_chunk(session: Session, chunk_id: int, result: dict[str, Any]) -> bool:
+    res = session.execute(
+        update(Chunk)
+        .where(Chunk.id == chunk_id, Chunk.status == ChunkStatus.RUNNING)
+        .values(status=ChunkStatus.SUCCEEDED, result=result, finished_at=utcnow(), lease_expires_at=None)
+    )
+    return res.rowcount == 1  # type: ignore[attr-defined]
+
+
+def fail_chunk(session: Session, chunk_id: int, error: str, max_attempts: int) -> str:
+    """RUNNING -> PENDING (retry) or FAILED when attempts are used up; returns the new status."""
+    chunk = session.get(Chunk, chunk_id)
+    if chunk is None or chunk.status != ChunkStatus.RUNNING:
+        return chunk.status if chunk else "missing"
+    new = ChunkStatus.PENDING if chunk.attempts < max_attempts else ChunkStatus.FAILED
+    session.execute(
+        update(Chunk)
+        .where(Chunk.id == chunk_id, Chunk.status == ChunkStatus.RUNNING)
+        .values(status=new, error=error[-4000:], lease_expires_at=None)
+    )
+    return new
+
+
+def requeue_running_chunks(session: Session) -> int:
+    """On start-up: chunks a previous server was running have no live task any more; run them again."""
+    res = session.execute(
+        update(Chunk)
+        .where(Chunk.status == ChunkStatus.RUNNING)
+        .values(status=ChunkStatus.PENDING, lease_expires_at=None, error="requeued after a server restart")
+    )
+    return int(res.rowcount)  # type: ignore[attr-defined]
+
+
+def stage_progress(session: Session, job_id: str) -> dict[str, dict[str, int]]:
+    rows = session.execute(
+        select(Chunk.stage, Chunk.status, func.count())
+        .where(Chunk.job_id == job_id)
+        .group_by(Chunk.stage, Chunk.status)
+    )
+    out: dict[str, dict[str, int]] = {}
+    for stage, status, n in rows:
+        entry = out.setdefault(stage, {"total": 0, "succeeded": 0, "running": 0, "pending": 0, "failed": 0})
+        entry["total"] += n
+        entry[status.lower()] += n
+    return out
+
+
+# --- artefacts, metrics, params, logs -------------------------------------------------------------------
+def add_artifact(
+    session: Session, job_id: str | None, kind: str, name: str, path: str, sha256: str, size: int, meta: dict
+) -> Artifact:
+    art = Artifact(
+        id=new_id(), job_id=job_id, kind=kind, name=name, path=path, sha256=sha256, size_bytes=size, meta=meta
+    )
+    session.add(art)
+    session.flush()
+    return art
+
+
+def append_metrics(session: Session, job_id: str, rows: Iterable[tuple[str, int, float]]) -> None:
+    session.add_all(Metric(job_id=job_id, key=k, step=int(s), value=float(v)) for k, s, v in rows)
+
+
+def write_params(session: Session, job_id: str, params: dict[str, Any]) -> None:
+    existing = {p.key: p.value for p in session.scalars(select(Param).where(Param.job_id == job_id))}
+    for key, value in params.items():
+        text = json.dumps(value, sort_keys=True)
+        if key in existing:
+            if existing[key] != text:
+                raise WriteOnceError(f"param '{key}' of job {job_id} is already {existing[key]}")
+            continue
+        session.add(Param(job_id=job_id, key=key, value=text))
+
+
+def add_log(session: Session, job_id: str, message: str, level: str = "INFO") -> None:
+    session.add(LogLine(job_id=job_id, message=message, level=level))
+
+
+def read_logs(session: Session, job_id: str, offset: int, limit: int = 1000) -> list[LogLine]:
+    q = select(LogLine).where(LogLine.job_id == job_id, LogLine.id > offset).order_by(LogLine.id).limit(limit)
+    return list(session.scalars(q))

@@ -1,0 +1,54 @@
+"""Service settings from the environment (`SCOTS_` prefix; Ray's own `RAY_ADDRESS` unprefixed)."""
+
+from __future__ import annotations
+
+import secrets
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import AliasChoices, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="SCOTS_", extra="ignore")
+
+    data_dir: Path = Field(Path("scots-data"), description="Artefacts, uploads and (by default) the SQLite file")
+    database_url: str | None = Field(None, description="SQLAlchemy URL; default sqlite:///<data_dir>/scots.db")
+    token: str | None = Field(None, description="Bearer token for mutating endpoints; generated if unset")
+    ray_address: str | None = Field(
+        None,
+        validation_alias=AliasChoices("RAY_ADDRESS", "SCOTS_RAY_ADDRESS"),
+        description="Ray cluster to join; unset = start a local Ray with this machine's CPUs",
+    )
+    ray_num_cpus: float | None = Field(None, description="CPUs of the local Ray (default: all)")
+    host: str = Field("127.0.0.1", description="Bind address of `scots serve`")
+    port: int = Field(8000, description="Port of `scots serve`")
+    lease_seconds: float = Field(600.0, gt=0, description="A running chunk not heard of for this long is retried")
+    max_attempts: int = Field(3, gt=0, description="Attempts per chunk before its job fails")
+    poll_seconds: float = Field(0.5, gt=0, description="Dispatcher loop period")
+    task_cpus: float = Field(0.5, gt=0, description="Ray CPUs requested per chunk task (fractional on purpose)")
+    max_upload_mib: int = Field(2048, gt=0, description="Largest accepted dataset upload")
+    start_dispatcher: bool = Field(True, description="Run the dispatcher inside the API process")
+
+    @property
+    def db_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'scots.db').resolve()}"
+
+    def resolved_token(self) -> str:
+        """The configured token, or one generated on first start and kept in data_dir/token."""
+        if self.token:
+            return self.token
+        path = self.data_dir / "token"
+        if path.exists():
+            return path.read_text().strip()
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        token = secrets.token_urlsafe(24)
+        path.write_text(token)
+        path.chmod(0o600)
+        return token
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,144 @@
+"""Chunk tasks: thin wrappers that read inputs from paths, call `scots_core`, write outputs atomically and
+return a small JSON-able manifest. No algorithm logic lives here.
+
+Each function is plain Python (callable in-process for tests); `workers.ray_tasks` runs them as Ray tasks.
+Paths are absolute and chosen by the dispatcher under the service's data directory.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scots_core.augment import (
+    finalize,
+    load_models,
+    make_pool,
+    refine_part,
+    sha256_file,
+    stitch_part,
+    train_models,
+    write_manifest,
+)
+from scots_core.config import AugmentSpec
+from scots_core.datasets import concat, load_npz, save_npz, val_path
+from scots_core.envs import make_env
+from scots_core.generate import GenerateConfig, generate_episodes
+from scots_core.metrics import MetricsConfig, dataset_metrics
+
+
+def _save_array(path: Path, arr: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "wb") as fh:
+        np.save(fh, arr, allow_pickle=False)
+    os.replace(tmp, path)
+
+
+def _file_entry(path: Path) -> dict[str, Any]:
+    return {"path": str(path), "sha256": sha256_file(path), "bytes": path.stat().st_size}
+
+
+# --- generate ------------------------------------------------------------------------------------------
+def generate_chunk(cfg: dict[str, Any], split: str, first: int, count: int, out: str) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    gen = GenerateConfig.model_validate(cfg)
+    part = generate_episodes(gen, split, first, count)
+    path = save_npz(Path(out), part)
+    return {"files": [_file_entry(path)], "seconds": time.perf_counter() - t0}
+
+
+def generate_assemble(
+    cfg: dict[str, Any], train_parts: list[str], val_parts: list[str], out_dir: str
+) -> dict[str, Any]:
+    gen = GenerateConfig.model_validate(cfg)
+    train = save_npz(Path(out_dir) / f"{gen.dataset}.npz", concat([load_npz(p) for p in train_parts]))
+    val = save_npz(val_path(train), concat([load_npz(p) for p in val_parts]))
+    env = make_env(gen.dataset)
+    try:
+        metrics = dataset_metrics(load_npz(train), env, MetricsConfig())
+    finally:
+        env.close()
+    for p in (*train_parts, *val_parts):
+        Path(p).unlink(missing_ok=True)
+    return {"files": [_file_entry(train), _file_entry(val)], "metrics": metrics, "datasets": [str(train), str(val)]}
+
+
+# --- augment -------------------------------------------------------------------------------------------
+def augment_train(dataset: str, spec: dict[str, Any], ck_dir: str, checkpoints: dict[str, str]) -> dict[str, Any]:
+    s = AugmentSpec.model_validate(spec)
+    history: list[tuple[str, int, dict[str, float]]] = []
+    timings = train_models(
+        load_npz(dataset),
+        s,
+        Path(ck_dir),
+        {k: Path(v) for k, v in checkpoints.items()},
+        on_metrics=lambda stage, step, info: history.append((stage, step, info)),
+    )
+    files = [_file_entry(p) for p in sorted(Path(ck_dir).glob("*.pt"))]
+    return {"files": files, "timings": timings, "history": history}
+
+
+def augment_stitch(dataset: str, spec: dict[str, Any], ck_dir: str, first: int, count: int, out: str) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    s = AugmentSpec.model_validate(spec)
+    models = load_models(Path(ck_dir))
+    pool, index = make_pool(load_npz(dataset), models, s)
+    _save_array(Path(out), stitch_part(pool, index, models, s, first, count))
+    return {"files": [_file_entry(Path(out))], "seconds": time.perf_counter() - t0, "pool_windows": pool.size}
+
+
+def augment_refine(spec: dict[str, Any], ck_dir: str, first: int, stitched: str, out: str) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    s = AugmentSpec.model_validate(spec)
+    models = load_models(Path(ck_dir))
+    _save_array(Path(out), refine_part(np.load(stitched), models, s, first))
+    return {"files": [_file_entry(Path(out))], "seconds": time.perf_counter() - t0}
+
+
+def augment_finalize(
+    dataset: str,
+    name: str,
+    env_id: str,
+    spec: dict[str, Any],
+    ck_dir: str,
+    stitched_parts: list[str],
+    refined_parts: list[str],
+    out_dir: str,
+    replay_samples: int,
+) -> dict[str, Any]:
+    s = AugmentSpec.model_validate(spec)
+    models = load_models(Path(ck_dir))
+    stitched = np.concatenate([np.load(p) for p in stitched_parts])
+    refined = np.concatenate([np.load(p) for p in refined_parts])
+    out = Path(out_dir)
+    metrics = finalize(
+        load_npz(dataset), name, env_id, stitched, refined, models, s, out, MetricsConfig(replay_samples=replay_samples)
+    )
+    for p in (*stitched_parts, *refined_parts):
+        Path(p).unlink(missing_ok=True)
+    manifest = write_manifest(out, Path(dataset), env_id, s, metrics, {})
+    train = out / f"{name}-augmented.npz"
+    files = [_file_entry(p) for p in (train, val_path(train), out / f"{name}-augmented.png", manifest)]
+    return {"files": files, "metrics": metrics, "datasets": [str(train), str(val_path(train))]}
+
+
+TASKS: dict[str, Callable[..., dict[str, Any]]] = {
+    "generate_chunk": generate_chunk,
+    "generate_assemble": generate_assemble,
+    "augment_train": augment_train,
+    "augment_stitch": augment_stitch,
+    "augment_refine": augment_refine,
+    "augment_finalize": augment_finalize,
+}
+
+
+def run_task(name: str, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Entry point of every chunk: look up the task by name and call it with its payload."""
+    return TASKS[name](**kwargs)
