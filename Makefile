@@ -27,7 +27,7 @@ test: $(STAMP) lint
 	$(BIN)/pytest -q
 
 demo: $(STAMP)
-	$(BIN)/python -m scots_core.demo --out demo-out
+	$(BIN)/python -m service.demo
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_generate.py

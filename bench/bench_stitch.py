@@ -31,7 +31,7 @@ from scots_core.config import StitchConfig
 from scots_core.datasets import concat, load_npz
 from scots_core.embedding import embed
 from scots_core.nets import MLP
-from scots_core.stitching import FaissFlatIndex, WindowPool, build_pool, novelty, score_candidates, stitch_chunk
+from scots_core.stitching import WindowPool, build_pool, make_index, novelty, score_candidates, stitch_chunk
 
 
 def per_trajectory_loop(
@@ -68,6 +68,10 @@ def main() -> None:
     parser.add_argument("--pools", type=int, nargs="+", default=[100_000, 300_000, 1_000_000])
     parser.add_argument("--trajs", type=int, nargs="+", default=[100, 1000, 5500])
     parser.add_argument("--baseline-trajs", type=int, default=20)
+    parser.add_argument("--backends", nargs="+", default=["faiss", "kdtree"])
+    parser.add_argument(
+        "--faiss-max-trajs", type=int, default=1000, help="faiss costs the same per query at any count: skip bigger"
+    )
     parser.add_argument("--segments", type=int, default=40)
     parser.add_argument("--data", type=Path, default=Path("runs/data"))
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "stitch.json")
@@ -94,8 +98,11 @@ def main() -> None:
         base = per_trajectory_loop(pool, phi, raw_index, cfg, 0, nb, args.segments)
         base_rate = nb * args.segments / (time.perf_counter() - t0)
 
-        index = FaissFlatIndex(pool.phi_first, margin=cfg.rerank_margin, threads=2)
-        for trajs in args.trajs:
+        grid = [(b, t) for b in args.backends for t in args.trajs if b != "faiss" or t <= args.faiss_max_trajs]
+        for backend, trajs in grid:
+            t0 = time.perf_counter()
+            index = make_index(backend, pool.phi_first, cfg.rerank_margin, threads=2)
+            t_index = time.perf_counter() - t0
             t0 = time.perf_counter()
             chosen = []
             for first in range(0, trajs, cfg.chunk_trajectories):
@@ -108,6 +115,8 @@ def main() -> None:
             rows.append(
                 {
                     "pool_windows": pool.size,
+                    "backend": backend,
+                    "index_build_s": t_index,
                     "trajectories": trajs,
                     "segments": args.segments,
                     "pool_build_s": t_pool,
@@ -122,11 +131,12 @@ def main() -> None:
             print(rows[-1], flush=True)
 
     table = Table(title="stitching: batched lockstep vs per-trajectory loop (segment steps / s)")
-    for col in ("pool", "trajs", "batched s", "batched steps/s", "baseline steps/s", "speedup", "same choices"):
+    for col in ("pool", "index", "trajs", "batched s", "batched steps/s", "baseline steps/s", "speedup", "same"):
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(
             f"{r['pool_windows']:,}",
+            r["backend"],
             str(r["trajectories"]),
             f"{r['batched_s']:.1f}",
             f"{r['batched_steps_per_s']:,.0f}",

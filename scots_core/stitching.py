@@ -149,9 +149,14 @@ def standardise(x: np.ndarray) -> np.ndarray:
 
 
 def novelty(ends: np.ndarray, memory: np.ndarray, k_density: int) -> np.ndarray:
-    """Mean distance from each candidate end [B, K, d] to its k_density nearest of memory [B, M, d]."""
-    diff = ends[:, :, None, :].astype(np.float64) - memory[:, None, :, :].astype(np.float64)
-    dist = np.sqrt(np.einsum("bkmd,bkmd->bkm", diff, diff))
+    """Mean distance from each candidate end [B, K, d] to its k_density nearest of memory [B, M, d].
+
+    Squared distances as |e|² + |m|² - 2 e·m with one float64 matmul per row (no [B, K, M, d] temporary);
+    each row is its own product, so a row's result does not depend on the others in the batch."""
+    e = ends.astype(np.float64, copy=False)
+    m = memory.astype(np.float64, copy=False)
+    d2 = (e * e).sum(-1)[:, :, None] + (m * m).sum(-1)[:, None, :] - 2.0 * np.matmul(e, m.transpose(0, 2, 1))
+    dist = np.sqrt(np.maximum(d2, 0.0))
     kd = min(k_density, memory.shape[1])
     if kd < memory.shape[1]:
         dist = np.partition(dist, kd - 1, axis=-1)[..., :kd]
@@ -207,7 +212,7 @@ def stitch_chunk(
         raise ValueError("novelty_memory='all_states' in latent space needs embed_fn")
 
     per_step = 1 if cfg.novelty_memory == "endpoints" else h - 1
-    memory = np.empty((b, 1 + n_seg * per_step, dim), dtype=np.float32)
+    memory = np.empty((b, 1 + n_seg * per_step, dim), dtype=np.float64)
     memory[:, 0] = beg_all[w0]
     filled = 1
     query = pool.phi_first[w0]

@@ -39,6 +39,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             if app.state.dispatcher is not None:
                 app.state.dispatcher.stop()
+                if not settings.ray_address:  # we started this Ray: do not leave its processes behind
+                    import ray
+
+                    ray.shutdown()
             engine.dispose()
 
     app = FastAPI(title="SCoTS experiment service", version="0.1.0", lifespan=lifespan)

@@ -58,6 +58,7 @@ class Dispatcher:
         for ref in self.inflight.values():
             ray.cancel(ref, force=True)
         self.inflight.clear()
+        log.info("dispatcher stopped")
 
     def _run(self) -> None:
         while not self._stop.is_set():
