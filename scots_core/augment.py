@@ -21,7 +21,7 @@ import platform
 import shutil
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -109,8 +109,13 @@ def train_models(
     ck_dir: Path,
     checkpoints: dict[str, Path] | None = None,
     on_metrics: Callable[[str, int, dict[str, float]], None] | None = None,
+    only: Collection[str] | None = None,
 ) -> dict[str, float]:
-    """Train (or copy the given) φ, inverse dynamics and stitcher into `ck_dir`; returns seconds per stage."""
+    """Train (or copy the given) φ, inverse dynamics and stitcher into `ck_dir`; returns seconds per stage.
+
+    The three are independent given the dataset (each seeds itself), so `only` trains a subset: the service
+    runs them as three parallel chunks and gets the same checkpoints as this sequential call."""
+    wanted = set(only) if only is not None else set(CHECKPOINT_FILES)
     torch.set_num_threads(spec.threads)
     checkpoints = checkpoints or {}
     ck_dir.mkdir(parents=True, exist_ok=True)
@@ -122,31 +127,33 @@ def train_models(
             return None
         return lambda step, info: on_metrics(stage, step, info)
 
-    t0 = time.perf_counter()
-    if "phi" in checkpoints:
-        encoder, _ = load_embedding(checkpoints["phi"])
-    else:
-        encoder = train_embedding(original, spec.embed, spec.seed, hook("embed")).encoder
-    save_embedding(ck_dir / CHECKPOINT_FILES["phi"], encoder, spec.embed, original.obs_dim)
-    timings["embed"] = time.perf_counter() - t0
+    def phi() -> None:
+        if "phi" in checkpoints:
+            encoder, _ = load_embedding(checkpoints["phi"])
+        else:
+            encoder = train_embedding(original, spec.embed, spec.seed, hook("embed")).encoder
+        save_embedding(ck_dir / CHECKPOINT_FILES["phi"], encoder, spec.embed, original.obs_dim)
 
-    t0 = time.perf_counter()
-    if "invdyn" in checkpoints:
-        invdyn, inv_norm = load_invdyn(checkpoints["invdyn"])
-    else:
-        invdyn = train_inverse_dynamics(original, normalizer, spec.invdyn, spec.seed, hook("invdyn")).model
-        inv_norm = normalizer
-    dims = (original.obs_dim, original.act_dim)
-    save_invdyn(ck_dir / CHECKPOINT_FILES["invdyn"], invdyn, spec.invdyn, inv_norm, dims)
-    timings["invdyn"] = time.perf_counter() - t0
+    def invdyn() -> None:
+        if "invdyn" in checkpoints:
+            model, norm = load_invdyn(checkpoints["invdyn"])
+        else:
+            model = train_inverse_dynamics(original, normalizer, spec.invdyn, spec.seed, hook("invdyn")).model
+            norm = normalizer
+        save_invdyn(ck_dir / CHECKPOINT_FILES["invdyn"], model, spec.invdyn, norm, (original.obs_dim, original.act_dim))
 
-    t0 = time.perf_counter()
-    if "stitcher" in checkpoints:
-        stitcher = load_stitcher(checkpoints["stitcher"])
-    else:
-        stitcher = train_stitcher(original, normalizer, spec.stitcher, spec.seed, hook("stitcher")).model
-    save_stitcher(ck_dir / CHECKPOINT_FILES["stitcher"], stitcher, original.obs_dim)
-    timings["stitcher"] = time.perf_counter() - t0
+    def stitcher() -> None:
+        if "stitcher" in checkpoints:
+            model = load_stitcher(checkpoints["stitcher"])
+        else:
+            model = train_stitcher(original, normalizer, spec.stitcher, spec.seed, hook("stitcher")).model
+        save_stitcher(ck_dir / CHECKPOINT_FILES["stitcher"], model, original.obs_dim)
+
+    for part, run in (("phi", phi), ("invdyn", invdyn), ("stitcher", stitcher)):
+        if part in wanted:
+            t0 = time.perf_counter()
+            run()
+            timings[part] = time.perf_counter() - t0
     return timings
 
 

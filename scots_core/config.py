@@ -128,10 +128,14 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "stitcher": {
             "d_model": 128,
             "depth": 4,
-            "steps": 3000,
+            "steps": 4000,
             "batch_size": 64,
             "ema": 0.999,
             "clip_denoised": True,
+            # measured on the cpu-trained stitcher (replay error of windows bridging real endpoints):
+            # temperature 0.5 -> 0.109, 0.2 -> 0.045, 0.1 -> 0.039; 10 DDIM steps cost half of 20 for +10 %
+            "temperature": 0.2,
+            "sample_steps": 10,
             "log_every": 250,
         },
         "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000, "knn_backend": "kdtree"},

@@ -82,7 +82,11 @@ def main() -> None:
 
         print("\nResults (GET /v1/results/table, one augment run; mean ± std over seeds, n):")
         for metric in METRICS:
-            for prefix, label in (("original/", "original"), ("", "SCoTS-augmented")):
+            for prefix, label in (
+                ("original/", "original"),
+                ("unrefined/", "stitched, unrefined"),
+                ("", "SCoTS-augmented"),
+            ):
                 table = client(
                     "results",
                     "table",
@@ -97,7 +101,7 @@ def main() -> None:
                     env=env,
                 )
                 row = table.strip().splitlines()[-1]
-                print(f"{label:16} {metric:32} {row}")
+                print(f"{label:20} {metric:32} {row}")
         arts = json.loads(httpx.get(f"{env['SCOTS_URL']}/v1/artifacts", params={"kind": "plot"}).text)
         print(
             f"\nplot artefact: {arts[-1]['id']} -> {data_dir / 'jobs' / arts[-1]['job_id'] / 'out' / arts[-1]['name']}"

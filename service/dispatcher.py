@@ -42,6 +42,12 @@ class Dispatcher:
         self._thread: threading.Thread | None = None
 
     # --- lifecycle -------------------------------------------------------------------------------
+    @property
+    def max_node_cpus(self) -> float:
+        """The most CPUs one node has: a task asking for more would never be scheduled."""
+        nodes = [n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n.get("Alive")]
+        return max(nodes, default=1.0) or self.settings.task_cpus
+
     def start(self) -> None:
         ensure_ray(self.settings.ray_address, self.settings.ray_num_cpus)
         with self.factory.begin() as s:
@@ -138,7 +144,8 @@ class Dispatcher:
             for chunk in s.scalars(q):
                 if repo.lease_chunk(s, chunk.id, self.settings.lease_seconds):
                     payload = chunk.payload
-                    self.inflight[chunk.id] = submit(payload["task"], payload["kwargs"], self.settings.task_cpus)
+                    cpus = min(payload.get("cpus") or self.settings.task_cpus, self.max_node_cpus)
+                    self.inflight[chunk.id] = submit(payload["task"], payload["kwargs"], cpus)
                     self._log(
                         s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] submitted (attempt {chunk.attempts + 1})"
                     )

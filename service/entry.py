@@ -26,7 +26,9 @@ def serve(
     token = settings.resolved_token()
     if not settings.token:
         typer.echo(f"SCOTS_TOKEN not set; using the generated token in {settings.data_dir / 'token'}: {token}")
-    uvicorn.run(create_app(settings), host=host or settings.host, port=port or settings.port, log_level="info")
+    uvicorn.run(
+        create_app(settings), host=host or settings.host, port=port or settings.port, log_level="info", access_log=False
+    )
 
 
 def main() -> None:

@@ -29,8 +29,9 @@ def job_dir(data_dir: Path, job_id: str) -> Path:
     return (data_dir / "jobs" / job_id).resolve()
 
 
-def _chunk(task: str, **kwargs: Any) -> Payload:
-    return {"task": task, "kwargs": kwargs}
+def _chunk(task: str, cpus: float | None = None, **kwargs: Any) -> Payload:
+    """A chunk payload; `cpus` asks Ray for as many CPUs as the task runs threads (None: the default share)."""
+    return {"task": task, "kwargs": kwargs, "cpus": cpus}
 
 
 def flatten(prefix: str, value: Any, out: dict[str, Any]) -> dict[str, Any]:
@@ -99,14 +100,16 @@ def finish_generate(session: Session, job: Job, data_dir: Path, results: dict[st
 
 
 # --- augment -------------------------------------------------------------------------------------------
-def _input_dataset(session: Session, job: Job, data_dir: Path) -> tuple[Path, str]:
+def _input_dataset(session: Session, job: Job, data_dir: Path) -> tuple[Path, str, str]:
+    """(path, name, env id) of the augment job's input dataset artefact."""
     art = session.get(Artifact, job.spec["dataset_id"])
     if art is None or art.kind != "dataset":
         raise PlanError(f"dataset_id '{job.spec['dataset_id']}' is not a dataset artefact")
     path = (data_dir / art.path).resolve()
     if not path.is_file():
         raise PlanError(f"dataset artefact {art.id} is missing its file")
-    return path, art.name.removesuffix(".npz")
+    name = art.name.removesuffix(".npz")
+    return path, name, (art.meta or {}).get("env") or parse_env_id(name)[1]
 
 
 def plan_augment(
@@ -115,19 +118,28 @@ def plan_augment(
     from scots_core.augment import chunk_ranges
 
     spec = AugmentSpec.model_validate(job.spec["augment"])
-    dataset, name = _input_dataset(session, job, data_dir)
+    dataset, name, env_id = _input_dataset(session, job, data_dir)
     root = job_dir(data_dir, job.id)
     ck = str(root / "out" / "checkpoints")
-    env_id = (session.get(Artifact, job.spec["dataset_id"]).meta or {}).get("env") or parse_env_id(name)[1]  # type: ignore[union-attr]
     ranges = chunk_ranges(spec)
-    if stage is None:
+    if stage is None:  # φ, inverse dynamics and stitcher are independent: three parallel chunks
         return "train", [
-            _chunk("augment_train", dataset=str(dataset), spec=job.spec["augment"], ck_dir=ck, checkpoints={})
+            _chunk(
+                "augment_train",
+                cpus=spec.threads,
+                dataset=str(dataset),
+                spec=job.spec["augment"],
+                ck_dir=ck,
+                checkpoints={},
+                only=[part],
+            )
+            for part in ("stitcher", "phi", "invdyn")
         ]
     if stage == "train":
         return "stitch", [
             _chunk(
                 "augment_stitch",
+                cpus=spec.threads,
                 dataset=str(dataset),
                 spec=job.spec["augment"],
                 ck_dir=ck,
@@ -141,6 +153,7 @@ def plan_augment(
         return "refine", [
             _chunk(
                 "augment_refine",
+                cpus=spec.threads,
                 spec=job.spec["augment"],
                 ck_dir=ck,
                 first=first,
@@ -153,6 +166,7 @@ def plan_augment(
         return "finalize", [
             _chunk(
                 "augment_finalize",
+                cpus=spec.threads,
                 dataset=str(dataset),
                 name=name,
                 env_id=env_id,
@@ -179,7 +193,7 @@ def finish_augment(session: Session, job: Job, data_dir: Path, results: dict[str
             session, job.id, kind, p.name, str(p.relative_to(root)), entry["sha256"], entry["bytes"], meta
         )
         ids[kind] = art.id
-    for entry in results["train"][0]["files"]:
+    for entry in (e for r in results["train"] for e in r["files"]):
         p = Path(entry["path"])
         repo.add_artifact(
             session,
@@ -191,7 +205,12 @@ def finish_augment(session: Session, job: Job, data_dir: Path, results: dict[str
             entry["bytes"],
             {"config_hash": job.config_hash},
         )
-    rows = [(key, step, value) for stage, step, info in results["train"][0]["history"] for key, value in info.items()]
+    rows = [
+        (key, step, value)
+        for r in results["train"]
+        for _stage, step, info in r["history"]
+        for key, value in info.items()
+    ]
     for label, prefix in (("augmented", ""), ("original", "original/"), ("stitched (unrefined)", "unrefined/")):
         rows += [(prefix + k, 0, v) for k, v in out["metrics"][label].items()]
     repo.append_metrics(session, job.id, rows)

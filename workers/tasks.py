@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from scots_core.augment import (
+    CHECKPOINT_FILES,
     finalize,
     load_models,
     make_pool,
@@ -71,7 +72,9 @@ def generate_assemble(
 
 
 # --- augment -------------------------------------------------------------------------------------------
-def augment_train(dataset: str, spec: dict[str, Any], ck_dir: str, checkpoints: dict[str, str]) -> dict[str, Any]:
+def augment_train(
+    dataset: str, spec: dict[str, Any], ck_dir: str, checkpoints: dict[str, str], only: list[str] | None = None
+) -> dict[str, Any]:
     s = AugmentSpec.model_validate(spec)
     history: list[tuple[str, int, dict[str, float]]] = []
     timings = train_models(
@@ -80,8 +83,10 @@ def augment_train(dataset: str, spec: dict[str, Any], ck_dir: str, checkpoints: 
         Path(ck_dir),
         {k: Path(v) for k, v in checkpoints.items()},
         on_metrics=lambda stage, step, info: history.append((stage, step, info)),
+        only=only,
     )
-    files = [_file_entry(p) for p in sorted(Path(ck_dir).glob("*.pt"))]
+    names = [CHECKPOINT_FILES[k] for k in (only or CHECKPOINT_FILES)]
+    files = [_file_entry(Path(ck_dir) / name) for name in names]
     return {"files": files, "timings": timings, "history": history}
 
 
