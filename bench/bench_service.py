@@ -10,11 +10,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -24,15 +19,9 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-ROOT = Path(__file__).resolve().parent.parent
-BIN = Path(sys.executable).parent
+from service.localserver import local_server
+
 TOKEN = "bench"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def seed_runs(data_dir: Path, runs: int) -> str:
@@ -131,35 +120,15 @@ def main() -> None:
     job_id = seed_runs(data_dir, args.runs)
     t_seed = time.perf_counter() - t0
 
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "SCOTS_DATA_DIR": str(data_dir), "SCOTS_TOKEN": TOKEN, "SCOTS_START_DISPATCHER": "false"}
-    log = (data_dir / "server.log").open("w")
-    server = subprocess.Popen(
-        [str(BIN / "scots"), "serve", "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT
-    )
-    try:
-        for _ in range(200):
-            try:
-                if httpx.get(f"{url}/v1/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        lat = np.array(asyncio.run(hammer(url, job_id, args.clients, args.requests)))
+    with local_server(data_dir, TOKEN, extra_env={"SCOTS_START_DISPATCHER": "false"}) as server:
+        lat = np.array(asyncio.run(hammer(server.url, job_id, args.clients, args.requests)))
         table_times = []
+        params = {"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"}
         for _ in range(5):
             t0 = time.perf_counter()
-            r = httpx.get(
-                f"{url}/v1/results/table",
-                params={"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"},
-                timeout=120,
-            )
+            r = httpx.get(f"{server.url}/v1/results/table", params=params, timeout=120)
             table_times.append(time.perf_counter() - t0)
             assert r.status_code == 200 and sum(row["n"] for row in r.json()) == args.runs
-    finally:
-        server.send_signal(signal.SIGTERM)
-        server.wait(timeout=60)
-        log.close()
     scaling = stitch_scaling(args.data)
     result = {
         "status_latency_ms": {

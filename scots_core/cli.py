@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, NoReturn
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from scots_core.datasets import load_npz
@@ -27,6 +29,21 @@ err_console = Console(stderr=True)
 def _fail(message: str) -> NoReturn:
     err_console.print(f"[bold red]error:[/] {message}")
     raise typer.Exit(code=2)
+
+
+@contextmanager
+def stage_bars() -> Iterator[Callable[[str, int, int], None]]:
+    """Rich progress bars, one per stage name, fed by a `progress(stage, done, total)` callback."""
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=console) as bar:
+        tasks: dict[str, TaskID] = {}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done)
+
+        yield progress
 
 
 def metrics_table(results: dict[str, dict[str, float]], title: str = "dataset metrics") -> Table:
@@ -61,20 +78,7 @@ def generate(
         _fail(str(exc))
     except ValueError as exc:
         _fail(f"invalid option: {exc}")
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-    ) as bar:
-        tasks: dict[str, int] = {}
-
-        def progress(split: str, done: int, total: int) -> None:
-            if split not in tasks:
-                tasks[split] = bar.add_task(f"{split} episodes", total=total)
-            bar.update(tasks[split], completed=done)
-
+    with stage_bars() as progress:
         train, val = generate_dataset(cfg, out, chunk_episodes=chunk, progress=progress)
     console.print(f"wrote {train} and {val}")
     console.print_json(cfg.model_dump_json())
@@ -139,20 +143,7 @@ def augment(
         if not path.is_file():
             _fail(f"--{key}: no such checkpoint: {path}")
     console.print(f"profile {profile}, config hash {config_hash(spec)[:12]}")
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-    ) as bar:
-        tasks: dict[str, int] = {}
-
-        def progress(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done)
-
+    with stage_bars() as progress:
         try:
             result = run_augment(
                 dataset,

@@ -4,21 +4,13 @@ then SIGTERM: the server must exit cleanly (Ray's own SIGTERM handler must not s
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
 import subprocess
-import sys
-import time
-from pathlib import Path
 
 import httpx
 import pytest
 
 from scots_core.datasets import save_npz
-
-BIN = Path(sys.executable).parent
-ROOT = Path(__file__).resolve().parent.parent
+from service.localserver import BIN, ROOT, local_server
 
 
 def run_client(*args: str, env: dict[str, str], check: bool = True) -> subprocess.CompletedProcess:
@@ -29,37 +21,12 @@ def run_client(*args: str, env: dict[str, str], check: bool = True) -> subproces
 
 @pytest.fixture
 def server(tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {
-        **os.environ,
-        "SCOTS_DATA_DIR": str(tmp_path / "data"),
-        "SCOTS_TOKEN": "e2e",
-        "SCOTS_URL": f"http://127.0.0.1:{port}",
-        "SCOTS_RAY_NUM_CPUS": "2",
-    }
-    log = (tmp_path / "server.log").open("w")
-    proc = subprocess.Popen(
-        [str(BIN / "scots"), "serve", "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT
-    )
-    for _ in range(200):
-        try:
-            if httpx.get(f"{env['SCOTS_URL']}/v1/health", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            time.sleep(0.3)
-    else:
-        proc.kill()
-        raise AssertionError((tmp_path / "server.log").read_text())
-    yield env, proc, tmp_path / "server.log"
-    if proc.poll() is None:
-        proc.kill()
-    log.close()
+    with local_server(tmp_path / "data", token="e2e", extra_env={"SCOTS_RAY_NUM_CPUS": "2"}) as srv:
+        yield srv
 
 
 def test_client_against_a_real_server_then_clean_shutdown(server, tmp_path, stitch_small):
-    env, proc, log = server
+    env = server.env
     _, ds = stitch_small
     src = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
     up = run_client("artifacts", "upload", str(src), env=env)
@@ -86,9 +53,7 @@ def test_client_against_a_real_server_then_clean_shutdown(server, tmp_path, stit
     bad = run_client("submit", str(tmp_path / "bad.yaml"), env=env, check=False)
     assert bad.returncode == 2 and "422" in bad.stderr
 
-    proc.send_signal(signal.SIGTERM)
-    rc = proc.wait(timeout=60)
-    text = log.read_text()
+    rc, text = server.stop()  # SIGTERM
     # uvicorn shuts down gracefully, then re-raises the captured SIGTERM (exit -15), as a supervisor expects
-    assert rc in (0, -signal.SIGTERM), text[-3000:]
-    assert "dispatcher stopped" in text and "Application shutdown complete" in text, text[-3000:]
+    assert server.stopped_cleanly(rc, text), text[-3000:]
+    assert "dispatcher stopped" in text, text[-3000:]
