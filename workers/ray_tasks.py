@@ -13,8 +13,15 @@ from workers.tasks import run_task
 
 log = logging.getLogger(__name__)
 
+
+def run_task_on_node(name: str, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """`run_task`, with the id of the node that ran it (for logs and the multi-node test)."""
+    return {**run_task(name, kwargs), "node": ray.get_runtime_context().get_node_id()}
+
+
+run_task_on_node.__name__ = "run_task"  # the worker's process title while busy: ray::run_task
 # Our dispatcher counts attempts and retries itself (it is the record); Ray must not retry behind its back.
-_remote_run_task = ray.remote(max_retries=0)(run_task)
+_remote_run_task = ray.remote(max_retries=0)(run_task_on_node)
 
 
 def ensure_ray(address: str | None, num_cpus: float | None = None) -> None:
