@@ -35,6 +35,17 @@ def matmul_peak(threads: int, n: int = 2048, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t0)
 
 
+def row(stage: str, batch: int, seconds: float, flops: float, peak: float) -> dict:
+    return {
+        "stage": stage,
+        "batch": batch,
+        "seconds": seconds,
+        "flops": flops,
+        "gflops_per_s": flops / seconds / 1e9,
+        "fraction_of_matmul_peak": flops / seconds / peak,
+    }
+
+
 def timed(fn, reps: int) -> float:
     fn()
     t0 = time.perf_counter()
@@ -69,16 +80,7 @@ def main() -> None:
             t = torch.full((batch,), 0.5)
             with torch.no_grad():
                 dt = timed(lambda m=model, x=x, t=t: m(x, t), reps=3)
-            rows.append(
-                {
-                    "stage": f"refine pass ({name} DiT)",
-                    "batch": batch,
-                    "seconds": dt,
-                    "flops": f * batch,
-                    "gflops_per_s": f * batch / dt / 1e9,
-                    "fraction_of_matmul_peak": f * batch / dt / peak,
-                }
-            )
+            rows.append(row(f"refine pass ({name} DiT)", batch, dt, f * batch, peak))
         # a full sampling call: sample_steps passes and nothing else
         batch = 200
         first = torch.randn(batch, 2)
@@ -89,14 +91,13 @@ def main() -> None:
 
         dt = timed(call, reps=1)
         rows.append(
-            {
-                "stage": f"refine DDIM call ({name} DiT, {cfg.sample_steps} passes)",
-                "batch": batch,
-                "seconds": dt,
-                "flops": f * batch * cfg.sample_steps,
-                "gflops_per_s": f * batch * cfg.sample_steps / dt / 1e9,
-                "fraction_of_matmul_peak": f * batch * cfg.sample_steps / dt / peak,
-            }
+            row(
+                f"refine DDIM call ({name} DiT, {cfg.sample_steps} passes)",
+                batch,
+                dt,
+                f * batch * cfg.sample_steps,
+                peak,
+            )
         )
     data = walk_dataset()
     norm = Normalizer.fit(data.observations)
@@ -107,16 +108,7 @@ def main() -> None:
         train_stitcher(data, norm, c, seed=0)
         dt = (time.perf_counter() - t0) / steps
         fl = 3 * build_dit(2, cfg).flops_per_window(cfg.horizon) * cfg.batch_size
-        rows.append(
-            {
-                "stage": f"stitcher train step ({name})",
-                "batch": cfg.batch_size,
-                "seconds": dt,
-                "flops": fl,
-                "gflops_per_s": fl / dt / 1e9,
-                "fraction_of_matmul_peak": fl / dt / peak,
-            }
-        )
+        rows.append(row(f"stitcher train step ({name})", cfg.batch_size, dt, fl, peak))
     for name, ecfg in {"paper": augment_spec("paper").embed, "cpu": augment_spec("cpu").embed}.items():
         steps = 10
         c: EmbedConfig = ecfg.model_copy(update={"steps": steps, "log_every": 10**9})
@@ -127,16 +119,7 @@ def main() -> None:
         mlp = sum(2 * a * b for a, b in itertools.pairwise(dims))
         # 2 members; online forward on 2B rows (s, g) with backward (x3), target forward on 3B rows
         fl = 2 * mlp * c.batch_size * (2 * 3 + 3)
-        rows.append(
-            {
-                "stage": f"φ train step ({name})",
-                "batch": c.batch_size,
-                "seconds": dt,
-                "flops": fl,
-                "gflops_per_s": fl / dt / 1e9,
-                "fraction_of_matmul_peak": fl / dt / peak,
-            }
-        )
+        rows.append(row(f"φ train step ({name})", c.batch_size, dt, fl, peak))
     table = Table(title=f"compute vs dense matmul peak {peak / 1e9:.0f} GFLOP/s ({args.threads} threads)")
     for col in ("stage", "batch", "ms", "GFLOP/s", "% of peak"):
         table.add_column(col, justify="right")

@@ -23,6 +23,7 @@ import torch
 from scots_core.config import StitcherConfig
 from scots_core.datasets import Dataset, Normalizer
 from scots_core.nets import DiT1D
+from scots_core.training import TrainLog
 
 BETA0, BETA1, T_MIN = 0.1, 20.0, 1e-3
 
@@ -147,7 +148,7 @@ def train_stitcher(
     ema = copy.deepcopy(model).requires_grad_(False).eval()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1))
-    history: list[tuple[int, dict[str, float]]] = []
+    log = TrainLog(cfg.log_every, cfg.steps, on_log)
     model.train()
     for step in range(1, cfg.steps + 1):
         rows = torch.from_numpy(rng.choice(starts, size=cfg.batch_size))[:, None] + offsets
@@ -164,13 +165,10 @@ def train_stitcher(
         with torch.no_grad():
             for p, ep in zip(model.parameters(), ema.parameters(), strict=True):
                 ep.lerp_(p, 1 - cfg.ema)
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            info = {"stitcher/loss": float(loss.detach()), "stitcher/lr": float(sched.get_last_lr()[0])}
-            history.append((step, info))
-            if on_log is not None:
-                on_log(step, info)
+        if log.due(step):
+            log.add(step, {"stitcher/loss": float(loss.detach()), "stitcher/lr": float(sched.get_last_lr()[0])})
     bounds = (obs.min(0).values.numpy(), obs.max(0).values.numpy())
-    return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds), history)
+    return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds), log.rows)
 
 
 def sampling_flops(model: DiT1D, horizon: int, windows: int, steps: int) -> float:

@@ -22,6 +22,7 @@ import torch
 from scots_core.config import EmbedConfig
 from scots_core.datasets import Dataset
 from scots_core.nets import MLP, EnsembleMLP
+from scots_core.training import TrainLog
 
 
 @dataclass
@@ -117,7 +118,7 @@ def train_embedding(
     online = EnsembleMLP(2, dataset.obs_dim, cfg.hidden, cfg.latent_dim)
     target = copy.deepcopy(online).requires_grad_(False)
     opt = torch.optim.Adam(online.parameters(), lr=cfg.lr)
-    history: list[tuple[int, dict[str, float]]] = []
+    log = TrainLog(cfg.log_every, cfg.steps, on_log)
     for step in range(1, cfg.steps + 1):
         np_batch = sampler.sample(rng, cfg.batch_size, cfg.discount, cfg.p_trajgoal, cfg.p_randomgoal)
         batch = {k: torch.from_numpy(v) for k, v in np_batch.items()}
@@ -128,11 +129,9 @@ def train_embedding(
         with torch.no_grad():
             for p, tp in zip(online.parameters(), target.parameters(), strict=True):
                 tp.lerp_(p, cfg.tau)
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            history.append((step, info))
-            if on_log is not None:
-                on_log(step, info)
-    return EmbeddingResult(online.member(0).eval(), history)
+        if log.due(step):
+            log.add(step, info)
+    return EmbeddingResult(online.member(0).eval(), log.rows)
 
 
 @torch.no_grad()

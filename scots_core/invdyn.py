@@ -16,6 +16,7 @@ from torch import nn
 
 from scots_core.config import InvDynConfig
 from scots_core.datasets import Dataset, Normalizer
+from scots_core.training import TrainLog
 
 
 class InverseDynamics(nn.Module):
@@ -80,7 +81,7 @@ def train_inverse_dynamics(
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1), eta_min=0.0)
     offsets = torch.arange(cfg.window - 1)
-    history: list[tuple[int, dict[str, float]]] = []
+    log = TrainLog(cfg.log_every, cfg.steps, on_log)
     model.train()
     for step in range(1, cfg.steps + 1):
         rows = (torch.from_numpy(rng.choice(starts, size=cfg.batch_windows))[:, None] + offsets).reshape(-1)
@@ -90,12 +91,9 @@ def train_inverse_dynamics(
         loss.backward()
         opt.step()
         sched.step()
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            info = {"invdyn/loss": float(loss.detach()), "invdyn/lr": float(sched.get_last_lr()[0])}
-            history.append((step, info))
-            if on_log is not None:
-                on_log(step, info)
-    return InvDynResult(model.eval(), history)
+        if log.due(step):
+            log.add(step, {"invdyn/loss": float(loss.detach()), "invdyn/lr": float(sched.get_last_lr()[0])})
+    return InvDynResult(model.eval(), log.rows)
 
 
 @torch.no_grad()

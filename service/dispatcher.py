@@ -42,11 +42,11 @@ class Dispatcher:
         self._thread: threading.Thread | None = None
 
     # --- lifecycle -------------------------------------------------------------------------------
-    @property
-    def max_node_cpus(self) -> float:
+    @staticmethod
+    def max_node_cpus() -> float:
         """The most CPUs one node has: a task asking for more would never be scheduled."""
         nodes = [n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n.get("Alive")]
-        return max(nodes, default=1.0) or self.settings.task_cpus
+        return max(nodes, default=1.0) or 1.0
 
     def start(self) -> None:
         ensure_ray(self.settings.ray_address, self.settings.ray_num_cpus)
@@ -141,10 +141,12 @@ class Dispatcher:
                 .where(Chunk.status == ChunkStatus.PENDING, Job.status == JobStatus.RUNNING)
                 .order_by(Chunk.id)
             )
-            for chunk in s.scalars(q):
+            chunks = list(s.scalars(q))
+            largest = self.max_node_cpus() if chunks else 0.0  # one cluster query per pass, not per chunk
+            for chunk in chunks:
                 if repo.lease_chunk(s, chunk.id, self.settings.lease_seconds):
                     payload = chunk.payload
-                    cpus = min(payload.get("cpus") or self.settings.task_cpus, self.max_node_cpus)
+                    cpus = min(payload.get("cpus") or self.settings.task_cpus, largest)
                     self.inflight[chunk.id] = submit(payload["task"], payload["kwargs"], cpus)
                     self._log(
                         s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] submitted (attempt {chunk.attempts + 1})"

@@ -11,6 +11,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -90,11 +91,18 @@ def augment_train(
     return {"files": files, "timings": timings, "history": history}
 
 
+@lru_cache(maxsize=1)
+def _pool(dataset: str, spec_json: str, ck_dir: str) -> tuple[Any, Any, Any]:
+    """A Ray worker process runs many stitch chunks of one job: embed the pool and build its index once."""
+    s = AugmentSpec.model_validate_json(spec_json)
+    models = load_models(Path(ck_dir))
+    return (models, *make_pool(load_npz(dataset), models, s))
+
+
 def augment_stitch(dataset: str, spec: dict[str, Any], ck_dir: str, first: int, count: int, out: str) -> dict[str, Any]:
     t0 = time.perf_counter()
     s = AugmentSpec.model_validate(spec)
-    models = load_models(Path(ck_dir))
-    pool, index = make_pool(load_npz(dataset), models, s)
+    models, pool, index = _pool(dataset, s.model_dump_json(), ck_dir)
     _save_array(Path(out), stitch_part(pool, index, models, s, first, count))
     return {"files": [_file_entry(Path(out))], "seconds": time.perf_counter() - t0, "pool_windows": pool.size}
 
