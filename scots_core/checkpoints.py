@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -47,23 +48,28 @@ def load_invdyn(path: Path) -> tuple[InverseDynamics, Normalizer]:
     return model.eval(), Normalizer.from_dict(ck["norm"])
 
 
-def save_stitcher(path: Path, model: StitcherModel, obs_dim: int) -> None:
-    torch.save(
-        {
-            "state": model.ema.state_dict(),
-            "cfg": model.cfg.model_dump(mode="json"),
-            "norm": model.normalizer.to_dict(),
-            "obs_dim": obs_dim,
-            "bounds": None if model.bounds is None else [b.tolist() for b in model.bounds],
-        },
-        path,
-    )
+def stitcher_state(model: StitcherModel, obs_dim: int) -> dict[str, Any]:
+    """A diffusion model as plain tensors + JSON (what `torch.load(weights_only=True)` accepts)."""
+    return {
+        "state": model.ema.state_dict(),
+        "cfg": model.cfg.model_dump(mode="json"),
+        "norm": model.normalizer.to_dict(),
+        "obs_dim": obs_dim,
+        "bounds": None if model.bounds is None else [b.tolist() for b in model.bounds],
+    }
 
 
-def load_stitcher(path: Path) -> StitcherModel:
-    ck = torch.load(path, weights_only=True)
+def stitcher_from_state(ck: dict[str, Any]) -> StitcherModel:
     cfg = StitcherConfig.model_validate(ck["cfg"])
     dit = build_dit(ck["obs_dim"], cfg)
     dit.load_state_dict(ck["state"])
     bounds = None if ck.get("bounds") is None else tuple(np.asarray(b, np.float32) for b in ck["bounds"])
     return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg, bounds)  # type: ignore[arg-type]
+
+
+def save_stitcher(path: Path, model: StitcherModel, obs_dim: int) -> None:
+    torch.save(stitcher_state(model, obs_dim), path)
+
+
+def load_stitcher(path: Path) -> StitcherModel:
+    return stitcher_from_state(torch.load(path, weights_only=True))

@@ -1,4 +1,4 @@
-"""`scots`: the local, server-less command line (generate, metrics; later stages add commands)."""
+"""`scots`: the local, server-less command line (generate, metrics, augment, train, evaluate)."""
 
 from __future__ import annotations
 
@@ -159,6 +159,122 @@ def augment(
     console.print(metrics_table(result.metrics, title=f"original vs SCoTS ({profile} profile)"))
     console.print({k: round(v, 1) for k, v in result.timings.items()})
     console.print(f"wrote {result.train_path}, {result.val_path}, {result.manifest_path}, {result.plot_path}")
+
+
+@app.command()
+def train(
+    agent: Annotated[str, typer.Argument(help="gcbc | gciql | hiql | crl | qrl | hd")],
+    dataset: Annotated[list[Path], typer.Option("--dataset", help="OGBench npz (repeat to concatenate)")],
+    out: Annotated[Path, typer.Option("--out", help="Checkpoint directory")],
+    profile: Annotated[str, typer.Option(help="smoke | cpu | paper")] = "cpu",
+    seed: Annotated[int, typer.Option(help="Seed of the networks and the batches")] = 0,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override, e.g. alpha=0.01 (repeatable)")] = None,
+    controller: Annotated[
+        Path | None, typer.Option(help="hd only: a trained GCIQL/CRL checkpoint dir as low-level controller")
+    ] = None,
+) -> None:
+    """Train an agent (or the HD planner) on one or more datasets; writes DIR/agent.pt + config.json."""
+    from scots_core.agents import agent_config, save_checkpoint
+    from scots_core.agents import train as train_agent
+    from scots_core.agents.registry import load_trained
+    from scots_core.config import config_hash, parse_overrides
+
+    try:
+        cfg = agent_config(agent, profile, dataset[0], parse_overrides(set_ or []))  # type: ignore[arg-type]
+    except (ValueError, UnknownNameError) as exc:
+        _fail(str(exc))
+    if controller is not None and agent != "hd":
+        _fail("--controller is only for the hd agent")
+    for p in dataset:
+        if not p.is_file():
+            _fail(f"--dataset: no such file: {p}")
+    try:
+        datasets = [load_npz(p) for p in dataset]
+    except DatasetError as exc:
+        _fail(str(exc))
+    if len({(d.obs_dim, d.act_dim) for d in datasets}) > 1:
+        _fail("--dataset: the datasets have different observation/action sizes")
+    ctrl = None
+    if controller is not None:
+        try:
+            ctrl = load_trained(controller).agent
+        except FileNotFoundError as exc:
+            _fail(f"--controller: {exc}")
+        if ctrl is None:
+            _fail("--controller must be a GCRL agent checkpoint, not hd")
+    console.print(f"{agent}: profile {profile}, config hash {config_hash(cfg)[:12]}")
+    with stage_bars() as progress:
+        total = cfg.steps if hasattr(cfg, "steps") else 0
+
+        def on_log(step: int, info: dict[str, float]) -> None:
+            if total:
+                progress(agent, step, total)
+
+        trained = train_agent(cfg, datasets, seed, on_log, controller=ctrl)
+    meta = {
+        "datasets": [str(p) for p in dataset],
+        "seed": seed,
+        "profile": profile,
+        "config_hash": config_hash(trained.cfg),
+        "train_seconds": trained.seconds,
+    }
+    save_checkpoint(out, trained, meta)
+    last = trained.history[-1][1] if trained.history else {}
+    console.print({k: round(v, 4) for k, v in last.items()})
+    console.print(f"trained in {trained.seconds:.1f} s; wrote {out}/agent.pt")
+
+
+@app.command()
+def evaluate(
+    checkpoint: Annotated[Path, typer.Argument(help="Checkpoint directory written by `scots train`")],
+    env: Annotated[str, typer.Option("--env", help="Env id, e.g. pointmaze-medium-v0")],
+    episodes: Annotated[int, typer.Option(help="Episodes per task")] = 50,
+    tasks: Annotated[str, typer.Option(help="Task ids: 1-5, 2, 1,3")] = "1-5",
+    seed: Annotated[int, typer.Option(help="Seed of env resets and planner noise")] = 0,
+    max_steps: Annotated[int, typer.Option(help="Step budget per episode (OGBench: 1000)")] = 1000,
+    workers: Annotated[int, typer.Option(help="Parallel worker processes, one env each")] = 1,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write JSON here (default DIR/eval-ENV.json)")] = None,
+    plot: Annotated[Path | None, typer.Option(help="Rollout PNG (default DIR/eval-ENV.png)")] = None,
+) -> None:
+    """MuJoCo success rate on OGBench's evaluation tasks; prints JSON (per task and overall) + a PNG."""
+    from scots_core.evaluate import evaluate_checkpoint, parse_tasks, results_json
+    from scots_core.plots import plot_rollouts
+
+    try:
+        task_ids = parse_tasks(tasks)
+        maze_env = make_env(env)
+    except (ValueError, UnknownNameError) as exc:
+        _fail(str(exc))
+    geometry = maze_env.geometry
+    maze_env.close()
+    if not (checkpoint / "agent.pt").is_file():
+        _fail(f"{checkpoint} is not a checkpoint directory (no agent.pt)")
+    if episodes < 1 or max_steps < 1 or workers < 1:
+        _fail("--episodes, --max-steps and --workers must be >= 1")
+    with stage_bars() as progress:
+        summary, results = evaluate_checkpoint(
+            checkpoint,
+            env,
+            episodes,
+            task_ids,
+            seed,
+            max_steps,
+            workers,
+            progress=lambda d, t: progress("evaluate", d, t),
+        )
+    summary["checkpoint"] = str(checkpoint)
+    summary["episodes_detail"] = results_json(results)
+    json_out = json_out or checkpoint / f"eval-{env}.json"
+    json_out.write_text(json.dumps(summary, indent=2))
+    paths: dict[int, list[tuple[list[list[float]], bool]]] = {}
+    for r in results:
+        if r.path is not None:
+            paths.setdefault(r.task_id, []).append((r.path, r.success))
+    plot = plot or checkpoint / f"eval-{env}.png"
+    plot_rollouts(paths, geometry, plot, title=f"{checkpoint.name} on {env}: success {summary['success']:.2f}")
+    short = {k: v for k, v in summary.items() if k != "episodes_detail"}
+    print(json.dumps(short, indent=2))
+    err_console.print(f"json: {json_out}\nplot: {plot}")
 
 
 def main() -> None:

@@ -136,14 +136,19 @@ def train_stitcher(
     cfg: StitcherConfig,
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
+    stride: int = 1,
+    prefix: str = "stitcher",
 ) -> StitcherResult:
+    """Train on windows of H states `stride` rows apart ((H-1)·stride + 1 rows of one episode each); the
+    stitcher uses stride 1, the Hierarchical Diffuser's high level uses stride 25 (subgoals)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xD1F]))
-    starts = dataset.window_starts(cfg.horizon)
+    span = (cfg.horizon - 1) * stride + 1
+    starts = dataset.window_starts(span)
     if len(starts) == 0:
-        raise ValueError(f"no episode has {cfg.horizon} rows: lower stitcher.horizon")
+        raise ValueError(f"no episode has {span} rows: lower {prefix}.horizon")
     obs = torch.from_numpy(normalizer.normalize(dataset.observations))
-    offsets = torch.arange(cfg.horizon)
+    offsets = torch.arange(cfg.horizon) * stride
     model = build_dit(dataset.obs_dim, cfg)
     ema = copy.deepcopy(model).requires_grad_(False).eval()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -166,7 +171,7 @@ def train_stitcher(
             for p, ep in zip(model.parameters(), ema.parameters(), strict=True):
                 ep.lerp_(p, 1 - cfg.ema)
         if log.due(step):
-            log.add(step, {"stitcher/loss": float(loss.detach()), "stitcher/lr": float(sched.get_last_lr()[0])})
+            log.add(step, {f"{prefix}/loss": float(loss.detach()), f"{prefix}/lr": float(sched.get_last_lr()[0])})
     bounds = (obs.min(0).values.numpy(), obs.max(0).values.numpy())
     return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds), log.rows)
 

@@ -57,3 +57,29 @@ def plot_trajectories(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_rollouts(
+    paths: dict[int, list[tuple[list[list[float]], bool]]], geo: MazeGeometry, path: str | Path, title: str = ""
+) -> Path:
+    """Evaluation rollouts over the maze, one colour per task; successes solid, failures dashed.
+    `paths` maps task id -> [(xy per step, success), ...]."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    draw_maze(ax, geo)
+    cmap = plt.get_cmap("tab10")
+    for task_id, rollouts in sorted(paths.items()):
+        for k, (xy_list, success) in enumerate(rollouts):
+            xy = np.asarray(xy_list)
+            label = f"task {task_id}" if k == 0 else None
+            ax.plot(
+                xy[:, 0], xy[:, 1], "-" if success else "--", color=cmap(task_id - 1), lw=1.1, alpha=0.9, label=label
+            )
+    if paths:
+        ax.legend(fontsize=7, loc="upper right")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,85 @@
+"""CRL: contrastive RL, a bilinear critic trained by binary NCE, and a DDPG+BC actor on its logit.
+
+Critic: twin encoders φ_i(s, a), ψ_i(g) to `latent_dim`; logits_i[j, k] = φ_i(s_j, a_j)·ψ_i(g_k) / sqrt(latent_dim)
+over a batch whose goal k = j is a future state of transition j (positives on the diagonal) and the other
+goals of the batch are negatives:
+    L_C = mean over i, j, k of BCE(logits_i[j, k], 1[j = k]).
+Actor (the older CRL that SCoTS uses, actor_log_q): maximise log Q = min_i logit_i(s, μ, g) with
+    L_π = -log Q / stopgrad(mean |log Q|) - α log π(a | s, g);  the critic gets no gradient from L_π.
+Value goals: 100 % geometric future; actor goals per dataset type.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from pydantic import Field
+
+from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, ddpg_bc_loss
+from scots_core.nets import EnsembleMLP
+
+
+class CRLConfig(AgentConfig):
+    agent: Literal["crl"] = Field("crl", description="Agent name")
+    alpha: float = Field(0.1, ge=0, description="BC coefficient α (0.03 pointmaze, 0.1 antmaze stitch, 0.003 explore)")
+    latent_dim: int = Field(512, gt=0, description="Dimension of φ(s, a) and ψ(g)")
+    value_p_cur: float = Field(0.0, ge=0, le=1, description="Value goals: probability of the current state")
+    value_p_traj: float = Field(1.0, ge=0, le=1, description="Value goals: probability of a future state")
+    value_p_random: float = Field(0.0, ge=0, le=1, description="Value goals: probability of a random state")
+
+
+class CRL(GCAgent):
+    name = "crl"
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: CRLConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.sa_encoder = EnsembleMLP(2, obs_dim + act_dim, cfg.hidden, cfg.latent_dim)
+        self.g_encoder = EnsembleMLP(2, obs_dim, cfg.hidden, cfg.latent_dim)
+        self.actor = GaussianActor(2 * obs_dim, cfg.hidden, act_dim)
+
+    def logits(self, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """[2, B, B] pairwise logits of every (s_j, a_j) against every goal g_k."""
+        phi = self.sa_encoder(torch.cat([s, a], -1))
+        psi = self.g_encoder(g)
+        return phi @ psi.transpose(1, 2) / math.sqrt(self.cfg.latent_dim)
+
+    def log_q(self, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """[2, B] matched logits φ_i(s_j, a_j)·ψ_i(g_j) / sqrt(d)."""
+        phi = self.sa_encoder(torch.cat([s, a], -1))
+        psi = self.g_encoder(g)
+        return (phi * psi).sum(-1) / math.sqrt(self.cfg.latent_dim)
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        s, a, g = batch["observations"], batch["actions"], batch["value_goals"]
+        logits = self.logits(s, a, g)
+        eye = torch.eye(len(s)).expand_as(logits)
+        critic_loss = F.binary_cross_entropy_with_logits(logits, eye)
+        diag = torch.diagonal(logits, dim1=1, dim2=2).detach()
+        correct = (logits.detach().argmax(-1) == torch.arange(len(s))).float().mean()
+
+        ga = batch["actor_goals"]
+        mean = self.actor(torch.cat([s, ga], -1))
+        self.sa_encoder.requires_grad_(False)
+        self.g_encoder.requires_grad_(False)
+        q_pi = self.log_q(s, mean.clamp(-1, 1), ga).min(0).values
+        self.sa_encoder.requires_grad_(True)
+        self.g_encoder.requires_grad_(True)
+        actor_loss, actor_info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
+
+        info = {
+            "critic/loss": float(critic_loss.detach()),
+            "critic/logits_pos": float(diag.mean()),
+            "critic/logits_neg": float((logits.detach().sum((1, 2)) - diag.sum(-1)).mean() / (len(s) ** 2 - len(s))),
+            "critic/accuracy": float(correct),
+            "actor/loss": float(actor_loss.detach()),
+            **actor_info,
+        }
+        return critic_loss + actor_loss, info
+
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        return self.actor(torch.cat([observations, goals], -1)).clamp(-1, 1)

@@ -1,0 +1,120 @@
+"""Hierarchical Diffuser (HD) as SCoTS runs it: two boundary-conditioned DiT diffusers on xy + a GC controller.
+
+Training (both levels on the same xy data, each on its own window index, normaliser fitted on that xy):
+    high level: H_h subgoals `subgoal_stride` (25) steps apart = windows of (H_h - 1)·25 + 1 dense rows
+                subsampled every 25 rows;
+    low level:  H_l = 26 dense xy states.
+Both are the stitcher's model and loss (ε-prediction, endpoints fixed by inpainting, mask strategy, EMA).
+When no episode is long enough for H_h subgoals (the original 201-row stitch episodes: at most 9), the
+high horizon is lowered to what fits and the resolved config records it.
+
+Planning, at step 0 and every `replan_every` steps: sample H_h subgoals from the current xy to the goal
+xy, then one 26-state segment between each consecutive pair (one batch), and join the segments without
+their duplicate joints: (H_h - 1)·25 + 1 dense xy points.
+Execution: the controller (GCIQL for pointmaze) is given the current observation with its xy replaced by
+plan[p]; the pointer p starts at `pointer_step` (10) and advances by it, clamped to the plan's end,
+whenever ||xy - plan[p]|| <= `goal_tol`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from scots_core.agents.common import GCAgent
+from scots_core.agents.gciql import GCIQLConfig
+from scots_core.config import StitcherConfig
+from scots_core.datasets import Dataset, Normalizer
+from scots_core.diffusion import StitcherModel, train_stitcher
+
+_LEVEL = {"steps": 1_000_000, "batch_size": 64}
+
+
+class HDConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    agent: Literal["hd"] = Field("hd", description="Agent name")
+    high: StitcherConfig = Field(
+        default_factory=lambda: StitcherConfig(horizon=21, **_LEVEL),
+        description="High-level diffuser over subgoals (horizon 21; 41 for giant)",
+    )
+    low: StitcherConfig = Field(
+        default_factory=lambda: StitcherConfig(horizon=26, **_LEVEL), description="Low-level diffuser, dense xy"
+    )
+    subgoal_stride: int = Field(25, gt=0, description="Dense steps between consecutive high-level subgoals")
+    replan_every: int = Field(50, gt=0, description="Env steps between plans")
+    pointer_step: int = Field(10, gt=0, description="Subgoal pointer start and advance (low_horizon; 5 for CRL)")
+    goal_tol: float = Field(1.0, gt=0, description="Pointer advances when xy is this close to the subgoal")
+    controller: GCIQLConfig = Field(
+        default_factory=GCIQLConfig, description="Low-level controller, trained when none is given"
+    )
+    threads: int = Field(2, gt=0, description="torch threads while training")
+
+
+def xy_dataset(dataset: Dataset) -> Dataset:
+    """The dataset reduced to xy observations (the planner's state space)."""
+    return Dataset(np.ascontiguousarray(dataset.observations[:, :2]), dataset.actions, dataset.terminals)
+
+
+def fitted_high_horizon(dataset: Dataset, cfg: HDConfig) -> int:
+    """The configured high horizon, lowered to the most subgoals one episode holds."""
+    longest = int(dataset.episode_lengths.max())
+    return min(cfg.high.horizon, (longest - 1) // cfg.subgoal_stride + 1)
+
+
+def train_hd_diffusers(
+    dataset: Dataset,
+    cfg: HDConfig,
+    seed: int,
+    on_log: Callable[[int, dict[str, float]], None] | None = None,
+) -> tuple[StitcherModel, StitcherModel, HDConfig]:
+    """(high, low, resolved cfg); both levels are trained on `dataset`'s xy."""
+    torch.set_num_threads(cfg.threads)
+    xy = xy_dataset(dataset)
+    h = fitted_high_horizon(xy, cfg)
+    if h < 3:
+        raise ValueError(f"episodes too short for the high level: need >= {2 * cfg.subgoal_stride + 1} rows")
+    if h != cfg.high.horizon:
+        cfg = cfg.model_copy(update={"high": cfg.high.model_copy(update={"horizon": h})})
+    norm = Normalizer.fit(xy.observations)
+    high = train_stitcher(xy, norm, cfg.high, seed, on_log, stride=cfg.subgoal_stride, prefix="hd_high").model
+    low = train_stitcher(xy, norm, cfg.low, seed + 1, on_log, prefix="hd_low").model
+    return high, low, cfg
+
+
+class HDPlanner:
+    """Stateful policy: `reset(goal, rng)` per episode, then `act(obs)` every step."""
+
+    def __init__(self, high: StitcherModel, low: StitcherModel, controller: GCAgent, cfg: HDConfig):
+        self.high, self.low, self.controller, self.cfg = high, low, controller, cfg
+        self.plan_xy = np.zeros((0, 2))
+        self.pointer, self.t = 0, 0
+        self.goal = np.zeros(2)
+        self.rng = np.random.default_rng(0)
+
+    def plan(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Dense xy plan [(H_h - 1)·stride + 1, 2] from xy to goal_xy."""
+        sub = self.high.sample(xy[None].astype(np.float32), goal_xy[None].astype(np.float32), rng)[0]  # [H_h, 2]
+        seg = self.low.sample(sub[:-1], sub[1:], rng)  # [H_h - 1, 26, 2]
+        return np.concatenate([seg[:, :-1].reshape(-1, 2), sub[-1:]])
+
+    def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
+        self.goal, self.rng, self.t = np.asarray(goal, np.float64), rng, 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        xy = obs[:2]
+        if self.t % self.cfg.replan_every == 0:
+            self.plan_xy = self.plan(xy, self.goal[:2], self.rng)
+            self.pointer = min(self.cfg.pointer_step, len(self.plan_xy) - 1)
+        elif np.linalg.norm(xy - self.plan_xy[self.pointer]) <= self.cfg.goal_tol:
+            self.pointer = min(self.pointer + self.cfg.pointer_step, len(self.plan_xy) - 1)
+        self.t += 1
+        sub_goal = np.array(obs, np.float32)
+        sub_goal[:2] = self.plan_xy[self.pointer]
+        with torch.inference_mode():
+            o = torch.from_numpy(np.asarray(obs, np.float32)[None])
+            return self.controller.act(o, torch.from_numpy(sub_goal[None]))[0].numpy().astype(np.float64)

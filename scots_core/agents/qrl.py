@@ -1,0 +1,123 @@
+"""QRL: quasimetric RL. An IQE quasimetric d(φ(s), φ(g)) is pushed apart on random pairs while one-step
+transitions are held to distance <= 1 by a Lagrange multiplier; a latent dynamics model gives the actor Q.
+
+IQE: a latent of `latent_dim` = K·m is split into K components of m coordinates; component k's distance
+is the total length of the union of the intervals [x_i, max(x_i, y_i)], i = 1..m, and the components are
+combined as w·max_k + (1 - w)·mean_k with a learned w in (0, 1). d(x, x) = 0 and d obeys the triangle
+inequality but need not be symmetric.
+    L_d   = mean 100·softplus(5 - d(φ(s), φ(g))/100)          (g random: push apart, saturating)
+    c     = mean relu(d(φ(s), φ(s')) - 1)² - ε²               (one step costs at most 1)
+    L_λ   = stopgrad(λ)·c - λ·stopgrad(c),  λ = softplus(λ_raw)  (dual ascent on λ)
+    L_T   = mean d(ẑ', z') + d(z', ẑ'),  ẑ' = z + T([z; a]), z = stopgrad φ(s), z' = stopgrad φ(s')
+    L_π   = -Q / stopgrad(mean |Q|) - α log π(a | s, g),  Q = -d(z + T([z; μ]), φ(g)), φ and T frozen.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from pydantic import Field
+from torch import nn
+
+from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, ddpg_bc_loss
+from scots_core.nets import MLP
+
+
+class QRLConfig(AgentConfig):
+    agent: Literal["qrl"] = Field("qrl", description="Agent name")
+    alpha: float = Field(0.003, ge=0, description="BC coefficient α (0.0003 pointmaze, 0.003 antmaze, 0.001 explore)")
+    latent_dim: int = Field(512, gt=0, description="IQE latent size K·m")
+    components: int = Field(8, gt=0, description="IQE components K")
+    eps: float = Field(0.05, gt=0, description="Allowed root-mean-square excess of the one-step distance")
+    value_p_cur: float = Field(0.0, ge=0, le=1, description="Value goals: probability of the current state")
+    value_p_traj: float = Field(0.0, ge=0, le=1, description="Value goals: probability of a future state")
+    value_p_random: float = Field(1.0, ge=0, le=1, description="Value goals: probability of a random state")
+
+
+def interval_union_length(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Total length of the union of [x_i, max(x_i, y_i)] over the last dim: [..., m] -> [...]."""
+    lo, order = torch.sort(x, dim=-1)
+    hi = torch.gather(torch.maximum(x, y), -1, order)
+    reach = torch.cummax(hi, dim=-1).values  # furthest right end among intervals starting before i
+    prev = torch.cat([torch.full_like(reach[..., :1], -math.inf), reach[..., :-1]], -1)
+    return F.relu(hi - torch.maximum(lo, prev)).sum(-1)
+
+
+class IQE(nn.Module):
+    def __init__(self, latent_dim: int, components: int):
+        super().__init__()
+        if latent_dim % components:
+            raise ValueError(f"qrl.latent_dim ({latent_dim}) must be a multiple of qrl.components ({components})")
+        self.k = components
+        self.raw_weight = nn.Parameter(torch.tensor(0.0))
+
+    def components_of(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        shape = (*x.shape[:-1], self.k, x.shape[-1] // self.k)
+        return interval_union_length(x.reshape(shape), y.reshape(shape))  # [..., K]
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        d = self.components_of(x, y)
+        w = torch.sigmoid(self.raw_weight)
+        return w * d.max(-1).values + (1 - w) * d.mean(-1)
+
+
+class QRL(GCAgent):
+    name = "qrl"
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: QRLConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = MLP(obs_dim, cfg.hidden, cfg.latent_dim)
+        self.metric = IQE(cfg.latent_dim, cfg.components)
+        self.dynamics = MLP(cfg.latent_dim + act_dim, cfg.hidden, cfg.latent_dim)
+        self.raw_lam = nn.Parameter(torch.tensor(0.0))
+        self.actor = GaussianActor(2 * obs_dim, cfg.hidden, act_dim)
+
+    def next_latent(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return z + self.dynamics(torch.cat([z, a], -1))
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        s, a, s2, g = batch["observations"], batch["actions"], batch["next_observations"], batch["value_goals"]
+        b = len(s)
+        z_all = self.encoder(torch.cat([s, s2, g]))
+        z, z2, zg = z_all[:b], z_all[b : 2 * b], z_all[2 * b :]
+        d_neg = self.metric(z, zg)
+        d_pos = self.metric(z, z2)
+        dist_loss = (100.0 * F.softplus(5.0 - d_neg / 100.0)).mean()
+        c = (F.relu(d_pos - 1.0) ** 2).mean() - self.cfg.eps**2
+        lam = F.softplus(self.raw_lam)
+        lam_loss = lam.detach() * c - lam * c.detach()
+
+        zd, z2d = z.detach(), z2.detach()
+        self.metric.requires_grad_(False)
+        pred = self.next_latent(zd, a)
+        dyn_loss = (self.metric(pred, z2d) + self.metric(z2d, pred)).mean()
+
+        ga = batch["actor_goals"]
+        mean = self.actor(torch.cat([s, ga], -1))
+        self.dynamics.requires_grad_(False)
+        with torch.no_grad():
+            zs, zga = self.encoder(s), self.encoder(ga)
+        q_pi = -self.metric(self.next_latent(zs, mean.clamp(-1, 1)), zga)
+        self.dynamics.requires_grad_(True)
+        self.metric.requires_grad_(True)
+        actor_loss, actor_info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
+
+        info = {
+            "value/dist_loss": float(dist_loss.detach()),
+            "value/d_neg": float(d_neg.detach().mean()),
+            "value/d_pos": float(d_pos.detach().mean()),
+            "value/constraint": float(c.detach()),
+            "value/lambda": float(lam.detach()),
+            "dynamics/loss": float(dyn_loss.detach()),
+            "actor/loss": float(actor_loss.detach()),
+            **actor_info,
+        }
+        return dist_loss + lam_loss + dyn_loss + actor_loss, info
+
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        return self.actor(torch.cat([observations, goals], -1)).clamp(-1, 1)

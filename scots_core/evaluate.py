@@ -1,0 +1,194 @@
+"""MuJoCo evaluation on OGBench's 5 tasks: success from the env, per task and overall.
+
+An episode is (task_id, index). Its env reset seed and its policy randomness (HD's diffusion noise) come
+from SeedSequence([seed, task_id, index]) only, so any split of the episodes into chunks, run in any
+order by any number of workers (one env each, reused across episodes), gives the same results.
+An episode ends at the first step whose `info['success']` is 1 (the env terminates at the goal) or after
+`max_steps` steps (OGBench: 1000 for every pointmaze size; the SCoTS code gives HD 2000 on giant).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scots_core.agents import Policy, load_policy
+from scots_core.envs import MazeEnv, make_env
+
+
+@dataclass(frozen=True)
+class Episode:
+    task_id: int
+    index: int
+
+
+@dataclass
+class EpisodeResult:
+    task_id: int
+    index: int
+    success: bool
+    length: int  # steps taken (= max_steps when it failed)
+    path: list[list[float]] | None  # xy per step, kept for the first few episodes of each task (plots)
+
+
+class OraclePolicy:
+    """The noise-free data-collection expert: unit steps towards OGBench's BFS subgoal, straight to the goal
+    inside its cell. An upper reference for any learned policy, and a check of the evaluation loop."""
+
+    def __init__(self, env: MazeEnv):
+        self.geo = env.geometry
+        self.goal = np.zeros(2)
+        self.goal_cell = -1
+
+    def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
+        self.goal = np.asarray(goal[:2], np.float64)
+        self.goal_cell = self.geo.cell_of(self.goal[0], self.goal[1])
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        xy = obs[:2]
+        cur = self.geo.cell_of(xy[0], xy[1])
+        target = (
+            self.goal
+            if cur == self.goal_cell or cur < 0
+            else self.geo.cell_centres[self.geo.oracle_next_cell[self.goal_cell, cur]]
+        )
+        delta = target - xy
+        return delta / (np.linalg.norm(delta) + 1e-6)
+
+
+def episode_plan(tasks: Sequence[int], episodes: int) -> list[Episode]:
+    return [Episode(t, i) for t in tasks for i in range(episodes)]
+
+
+def parse_tasks(spec: str) -> list[int]:
+    """`1-5`, `2`, `1,3,5` or `1-2,5` -> sorted task ids, each in 1..5."""
+    out: set[int] = set()
+    for part in spec.split(","):
+        part = part.strip()
+        lo, _, hi = part.partition("-")
+        try:
+            a, b = int(lo), int(hi or lo)
+        except ValueError:
+            raise ValueError(f"tasks: '{spec}' is not like 1-5 or 1,3") from None
+        if not 1 <= a <= b <= 5:
+            raise ValueError(f"tasks: '{part}' is outside 1..5")
+        out.update(range(a, b + 1))
+    return sorted(out)
+
+
+def run_episodes(
+    policy: Policy, env: MazeEnv, episodes: Sequence[Episode], seed: int, max_steps: int, keep_paths: int = 2
+) -> list[EpisodeResult]:
+    """Roll out `episodes` one after another on the one `env`."""
+    results = []
+    for ep in episodes:
+        ss = np.random.SeedSequence([seed, ep.task_id, ep.index])
+        env_seed, policy_seed = ss.spawn(2)
+        obs, goal = env.reset_task(ep.task_id, int(env_seed.generate_state(1)[0]))
+        policy.reset(goal, np.random.default_rng(policy_seed))
+        keep = ep.index < keep_paths
+        path = [obs[:2].tolist()] if keep else None
+        success, steps = False, 0
+        while steps < max_steps:
+            obs, success, time_up = env.step(np.clip(policy.act(obs), -1.0, 1.0))
+            steps += 1
+            if path is not None:
+                path.append(obs[:2].tolist())
+            if success or time_up:
+                break
+        results.append(EpisodeResult(ep.task_id, ep.index, bool(success), steps, path))
+    return results
+
+
+def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
+    """Overall and per-task success rate and episode lengths (OGBench's overall = mean over tasks)."""
+    tasks = sorted({r.task_id for r in results})
+    per_task = {}
+    for t in tasks:
+        rs = [r for r in results if r.task_id == t]
+        lengths = [r.length for r in rs]
+        per_task[str(t)] = {
+            "success": float(np.mean([r.success for r in rs])),
+            "episodes": len(rs),
+            "length_mean": float(np.mean(lengths)),
+            "length_success_mean": float(np.mean([r.length for r in rs if r.success]))
+            if any(r.success for r in rs)
+            else None,
+        }
+    return {
+        "success": float(np.mean([v["success"] for v in per_task.values()])) if per_task else 0.0,
+        "episodes": len(results),
+        "tasks": per_task,
+    }
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(checkpoint: str, env_name: str, max_steps: int, threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    _WORKER["policy"] = load_policy(Path(checkpoint))
+    _WORKER["env"] = make_env(env_name, max_episode_steps=max_steps, terminate_at_goal=True)
+
+
+def _worker_run(args: tuple[list[Episode], int, int, int]) -> list[EpisodeResult]:
+    episodes, seed, max_steps, keep = args
+    return run_episodes(_WORKER["policy"], _WORKER["env"], episodes, seed, max_steps, keep)
+
+
+def evaluate_checkpoint(
+    checkpoint: Path,
+    env_name: str,
+    episodes: int,
+    tasks: Sequence[int] = (1, 2, 3, 4, 5),
+    seed: int = 0,
+    max_steps: int = 1000,
+    workers: int = 1,
+    keep_paths: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[dict[str, Any], list[EpisodeResult]]:
+    """Evaluate a checkpoint directory; `workers` > 1 runs episode chunks in that many processes."""
+    plan = episode_plan(tasks, episodes)
+    t0 = time.perf_counter()
+    results: list[EpisodeResult] = []
+    if workers <= 1:
+        _worker_init(str(checkpoint), env_name, max_steps, 1)
+        try:
+            for k, ep in enumerate(plan):
+                results += _worker_run(([ep], seed, max_steps, keep_paths))
+                if progress is not None:
+                    progress(k + 1, len(plan))
+        finally:
+            _WORKER.pop("env").close()
+    else:
+        chunks = [plan[i::workers] for i in range(workers)]
+        ctx = mp.get_context("spawn")  # MuJoCo envs and torch threads do not survive fork
+        with ctx.Pool(workers, _worker_init, (str(checkpoint), env_name, max_steps, 1)) as pool:
+            for part in pool.imap_unordered(_worker_run, [(c, seed, max_steps, keep_paths) for c in chunks]):
+                results += part
+                if progress is not None:
+                    progress(len(results), len(plan))
+    results.sort(key=lambda r: (r.task_id, r.index))
+    summary = summarize(results)
+    elapsed = time.perf_counter() - t0
+    summary.update(
+        env=env_name,
+        seed=seed,
+        max_steps=max_steps,
+        workers=workers,
+        seconds=elapsed,
+        episodes_per_s=len(results) / elapsed if elapsed > 0 else 0.0,
+    )
+    return summary, results
+
+
+def results_json(results: Sequence[EpisodeResult]) -> list[dict[str, Any]]:
+    return [{k: v for k, v in asdict(r).items() if k != "path"} for r in results]

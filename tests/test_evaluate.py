@@ -1,0 +1,133 @@
+"""Evaluation on OGBench's tasks with real MuJoCo rollouts; agents through `scots train` / `scots evaluate`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from scots_core.cli import app
+from scots_core.envs import make_env
+from scots_core.evaluate import OraclePolicy, episode_plan, evaluate_checkpoint, parse_tasks, run_episodes, summarize
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def eval_env():
+    env = make_env("pointmaze-medium-v0", max_episode_steps=1000, terminate_at_goal=True)
+    yield env
+    env.close()
+
+
+def test_parse_tasks():
+    assert parse_tasks("1-5") == [1, 2, 3, 4, 5]
+    assert parse_tasks("2") == [2]
+    assert parse_tasks("1-2,5") == [1, 2, 5]
+    for bad in ("0-3", "6", "a", "3-1"):
+        with pytest.raises(ValueError, match="tasks"):
+            parse_tasks(bad)
+
+
+def test_oracle_solves_every_task_and_the_episode_stops_at_success(eval_env):
+    results = run_episodes(OraclePolicy(eval_env), eval_env, episode_plan([1, 2, 3, 4, 5], 2), seed=0, max_steps=1000)
+    assert all(r.success for r in results)
+    summary = summarize(results)
+    assert summary["success"] == 1.0 and summary["episodes"] == 10
+    # task 3 is 2 cells from start to goal, task 1 crosses the maze: the lengths say so
+    assert summary["tasks"]["3"]["length_mean"] < summary["tasks"]["1"]["length_mean"] < 400
+    path = np.asarray(results[0].path)
+    goal_dist = np.linalg.norm(path[-1] - path[0])
+    assert len(path) == results[0].length + 1 and goal_dist > 10
+
+
+class _Still:
+    def reset(self, goal, rng):
+        pass
+
+    def act(self, obs):
+        return np.zeros(2)
+
+
+def test_a_policy_that_never_moves_fails_with_full_length(eval_env):
+    results = run_episodes(_Still(), eval_env, episode_plan([1], 2), seed=0, max_steps=50)
+    assert [r.success for r in results] == [False, False] and [r.length for r in results] == [50, 50]
+
+
+def test_evaluation_is_reproducible_and_identical_across_worker_counts(tmp_path, stitch_small):
+    from scots_core.datasets import save_npz
+
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    ck = tmp_path / "hd"
+    res = runner.invoke(app, ["train", "hd", "--dataset", str(data), "--out", str(ck), "--profile", "smoke"])
+    assert res.exit_code == 0, res.output
+    _one, r1 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=1)
+    _two, r2 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=2)
+    assert [(r.task_id, r.index, r.success, r.length, r.path) for r in r1] == [
+        (r.task_id, r.index, r.success, r.length, r.path) for r in r2
+    ]
+    _other, r3 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=6, max_steps=60, workers=1)
+    assert [r.path for r in r3] != [r.path for r in r1]  # the seed matters
+
+
+@pytest.mark.parametrize("agent", ["gcbc", "gciql", "hiql", "crl", "qrl", "hd"])
+def test_every_agent_trains_and_evaluates_through_the_cli(tmp_path, stitch_small, agent):
+    from scots_core.datasets import save_npz
+
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    ck = tmp_path / agent
+    res = runner.invoke(
+        app,
+        [
+            "train",
+            agent,
+            "--dataset",
+            str(data),
+            "--dataset",
+            str(data),
+            "--out",
+            str(ck),
+            "--profile",
+            "smoke",
+            "--seed",
+            "1",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    config = json.loads((ck / "config.json").read_text())
+    assert config["agent"] == agent and config["seed"] == 1 and len(config["datasets"]) == 2
+    history = json.loads((ck / "train_metrics.json").read_text())
+    assert history and all(np.isfinite(v) for row in history for v in row.values() if isinstance(v, float))
+    res = runner.invoke(
+        app,
+        ["evaluate", str(ck), "--env", "pointmaze-medium-v0", "--episodes", "1", "--tasks", "2", "--max-steps", "30"],
+    )
+    assert res.exit_code == 0, res.output
+    out = json.loads((ck / "eval-pointmaze-medium-v0.json").read_text())
+    assert out["episodes"] == 1 and set(out["tasks"]) == {"2"} and 0.0 <= out["success"] <= 1.0
+    assert out["episodes_detail"][0]["length"] <= 30
+    assert (ck / "eval-pointmaze-medium-v0.png").stat().st_size > 5_000
+
+
+def _said(res) -> str:
+    return " ".join(res.output.split())  # rich wraps long messages
+
+
+def test_train_and_evaluate_errors_name_the_problem(tmp_path):
+    res = runner.invoke(app, ["train", "sac", "--dataset", "x.npz", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "unknown agent 'sac'" in _said(res)
+    res = runner.invoke(
+        app, ["train", "gciql", "--dataset", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "o")]
+    )
+    assert res.exit_code == 2 and "no such file" in _said(res)
+    res = runner.invoke(app, ["train", "gciql", "--dataset", "x.npz", "--out", str(tmp_path / "o"), "--set", "nope=1"])
+    assert res.exit_code == 2 and "nope" in _said(res)
+    res = runner.invoke(app, ["evaluate", str(tmp_path), "--env", "pointmaze-medium-v0"])
+    assert res.exit_code == 2 and "not a checkpoint directory" in _said(res)
+    res = runner.invoke(app, ["evaluate", str(tmp_path), "--env", "pointmaze-medium-v0", "--tasks", "7"])
+    assert res.exit_code == 2 and "outside 1..5" in _said(res)
+    assert not (tmp_path / "o").exists()

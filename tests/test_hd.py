@@ -1,0 +1,82 @@
+"""Hierarchical Diffuser: horizons, plan shape and endpoints, the subgoal pointer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from scots_core.agents import agent_config
+from scots_core.agents.common import GCAgent
+from scots_core.agents.hd import HDPlanner, fitted_high_horizon, train_hd_diffusers
+from scots_core.datasets import Dataset
+
+
+@pytest.fixture(scope="module")
+def hd_models(stitch_small):
+    _, ds = stitch_small
+    cfg = agent_config("hd", "smoke", "pointmaze-medium-stitch-v0.npz")
+    return ds, *train_hd_diffusers(ds, cfg, seed=0)
+
+
+def test_high_horizon_fits_the_longest_episode():
+    cfg = agent_config("hd", "paper", "pointmaze-medium-stitch-v0.npz")
+    for rows, expected in ((201, 9), (1001, 21), (2001, 21), (60, 3)):
+        terms = np.zeros(rows, bool)
+        terms[-1] = True
+        ds = Dataset(np.zeros((rows, 2), np.float32), np.zeros((rows, 2), np.float32), terms)
+        assert fitted_high_horizon(ds, cfg) == expected
+
+
+def test_plan_has_dense_length_and_exact_endpoints(hd_models):
+    _ds, high, low, cfg = hd_models
+    assert cfg.high.horizon == 9  # 201-row stitch episodes hold 9 subgoals 25 apart
+    planner = HDPlanner(high, low, _Recorder(), cfg)
+    start, goal = np.array([1.3, 0.7]), np.array([18.2, 19.9])
+    plan = planner.plan(start, goal, np.random.default_rng(0))
+    assert plan.shape == (8 * 25 + 1, 2)
+    np.testing.assert_allclose(plan[0], start, atol=1e-6)
+    np.testing.assert_allclose(plan[-1], goal, atol=1e-6)
+    again = planner.plan(start, goal, np.random.default_rng(0))
+    np.testing.assert_array_equal(plan, again)  # the episode's rng decides the plan
+
+
+class _Recorder(GCAgent):
+    """Records the goals the planner hands its controller; steps towards them."""
+
+    name = "recorder"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.goals: list[np.ndarray] = []
+
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        self.goals.append(goals[0].numpy().copy())
+        return torch.zeros_like(observations)
+
+
+def test_pointer_advances_by_pointer_step_and_replans(hd_models):
+    _, high, low, cfg = hd_models
+    rec = _Recorder()
+    planner = HDPlanner(high, low, rec, cfg)
+    line = np.stack([np.arange(101.0), np.zeros(101)], -1)  # a straight 101-point plan along x
+    calls = []
+
+    def fake_plan(xy, goal_xy, rng):
+        calls.append(xy.copy())
+        return line
+
+    planner.plan = fake_plan  # type: ignore[method-assign]
+    planner.reset(np.array([100.0, 0.0]), np.random.default_rng(0))
+    planner.act(np.array([0.0, 0.0]))  # step 0: plan, pointer = 10
+    assert rec.goals[-1][0] == 10
+    planner.act(np.array([5.0, 0.0]))  # 5 away from plan[10]: keep it
+    assert rec.goals[-1][0] == 10
+    planner.act(np.array([9.5, 0.0]))  # within goal_tol = 1: advance by 10
+    assert rec.goals[-1][0] == 20
+    for _ in range(47):
+        planner.act(rec.goals[-1].astype(np.float64))  # reach each subgoal in turn; clamped at the plan's end
+    assert rec.goals[-1][0] == 100
+    planner.act(np.array([99.5, 0.0]))  # step 50: replan, pointer back to 10
+    assert len(calls) == 2 and rec.goals[-1][0] == 10
