@@ -1,12 +1,13 @@
 """The dispatcher: turns job and chunk rows into Ray tasks and their results back into rows.
 
 One loop (a thread in the API process) does, every `poll_seconds`:
-  1. start PENDING jobs (plan their first stage; sweeps create their child jobs);
+  1. start PENDING jobs (plan their first stage; sweeps create their child jobs, pipelines their first);
   2. honour cancel requests (cancel the Ray tasks, CAS RUNNING -> CANCELLED);
   3. lease and submit PENDING chunks of RUNNING jobs (fractional CPUs);
   4. collect finished tasks: a result completes the chunk, an error (a raised exception or a dead worker)
      retries it until `max_attempts`, then fails the job; an expired lease counts as an error;
-  5. advance jobs whose current stage is complete (plan the next stage, or finish the job).
+  5. advance jobs whose current stage is complete (plan the next stage, or finish the job); pipelines submit
+     the child jobs of their next phase (service/pipeline.py).
 Ray is the executor, the database the record: on start-up every chunk a previous server left RUNNING is put
 back to PENDING, so a restart loses nothing, and since chunks are deterministic a re-run writes the same bytes.
 """
@@ -23,7 +24,7 @@ import ray
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service import plans, repo
+from service import pipeline, plans, repo
 from service.models import TERMINAL, Chunk, ChunkStatus, Job, JobStatus, utcnow
 from service.schemas import SweepJob
 from service.settings import Settings
@@ -96,9 +97,12 @@ class Dispatcher:
 
     def _start_pending_jobs(self) -> None:
         with self.factory.begin() as s:
-            for job in s.scalars(select(Job).where(Job.status == JobStatus.PENDING).order_by(Job.created_at)):
+            for job in list(s.scalars(select(Job).where(Job.status == JobStatus.PENDING).order_by(Job.created_at))):
                 if job.kind == "sweep":
                     self._expand_sweep(s, job)
+                    continue
+                if job.kind == "pipeline":
+                    self._advance_pipeline(s, job)
                     continue
                 try:
                     stage = plans.next_stage(s, job, self.data_dir, None, {})
@@ -191,9 +195,12 @@ class Dispatcher:
 
     def _advance_jobs(self) -> None:
         with self.factory.begin() as s:
-            for job in s.scalars(select(Job).where(Job.status == JobStatus.RUNNING)):
+            for job in list(s.scalars(select(Job).where(Job.status == JobStatus.RUNNING))):
                 if job.kind == "sweep":
                     self._advance_sweep(s, job)
+                    continue
+                if job.kind == "pipeline":
+                    self._advance_pipeline(s, job)
                     continue
                 chunks = repo.chunks_of(s, job.id)
                 if not chunks or any(c.status != ChunkStatus.SUCCEEDED for c in chunks):
@@ -216,6 +223,18 @@ class Dispatcher:
                 job.result = result
                 if repo.transition(s, job.id, [JobStatus.RUNNING], JobStatus.SUCCEEDED, "done"):
                     self._log(s, job.id, "succeeded")
+
+    def _advance_pipeline(self, s: Session, job: Job) -> None:
+        from service.api.jobs import submit_spec
+
+        try:
+            msg = pipeline.advance(s, job, lambda sess, spec, key, parent: submit_spec(sess, spec, key, parent))
+        except Exception as exc:  # e.g. a child spec the API rejects: the pipeline fails, saying why
+            detail = getattr(exc, "detail", None) or f"{type(exc).__name__}: {exc}"
+            self._fail_job(s, job, f"pipeline: {detail}")
+            return
+        if msg:
+            self._log(s, job.id, msg)
 
     def _advance_sweep(self, s: Session, job: Job) -> None:
         children = repo.children_of(s, job.id)

@@ -226,6 +226,150 @@ def finish_augment(session: Session, job: Job, data_dir: Path, results: dict[str
     }
 
 
+# --- train ---------------------------------------------------------------------------------------------
+def _dataset_paths(session: Session, ids: list[str], data_dir: Path) -> list[Artifact]:
+    arts = []
+    for i in ids:
+        art = session.get(Artifact, i)
+        if art is None or art.kind != "dataset" or not (data_dir / art.path).is_file():
+            raise PlanError(f"dataset artefact '{i}' is gone")
+        arts.append(art)
+    return arts
+
+
+def _env_of(art: Artifact) -> str | None:
+    from scots_core.agents import dataset_kind
+
+    env = (art.meta or {}).get("env")
+    if env:
+        return str(env)
+    kind = dataset_kind(art.name)
+    return kind.env_id if kind is not None else None
+
+
+def plan_train(session: Session, job: Job, data_dir: Path, stage: str | None) -> Stage | None:
+    if stage is not None:
+        return None
+    arts = _dataset_paths(session, job.spec["dataset_ids"], data_dir)
+    controller = None
+    if job.spec.get("controller_id"):
+        ck = session.get(Artifact, job.spec["controller_id"])
+        if ck is None:
+            raise PlanError(f"controller artefact '{job.spec['controller_id']}' is gone")
+        controller = str((data_dir / ck.path).resolve())
+    cfg = job.spec["train"]
+    return "train", [
+        _chunk(
+            "agent_train",
+            cpus=cfg.get("threads", 2),
+            cfg=cfg,
+            datasets=[str((data_dir / a.path).resolve()) for a in arts],
+            seed=int(job.spec["seed"]),
+            out_dir=str(job_dir(data_dir, job.id) / "out" / "checkpoint"),
+            controller=controller,
+        )
+    ]
+
+
+def finish_train(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
+    out = results["train"][0]
+    root = data_dir.resolve()
+    arts = _dataset_paths(session, job.spec["dataset_ids"], data_dir)
+    augmented = any("source_dataset_id" in (a.meta or {}) for a in arts)
+    env = _env_of(arts[0])
+    meta = {"agent": job.spec["agent"], "env": env, "config_hash": job.config_hash, "train_job_id": job.id}
+    ids = []
+    for entry in out["files"]:
+        p = Path(entry["path"])
+        kind = "checkpoint" if p.name == "agent.pt" else "checkpoint-file"
+        art = repo.add_artifact(
+            session, job.id, kind, p.name, str(p.relative_to(root)), entry["sha256"], entry["bytes"], meta
+        )
+        ids.append(art.id)
+    rows = [(f"train/{k}" if "/" not in k else k, step, v) for step, info in out["history"] for k, v in info.items()]
+    repo.append_metrics(session, job.id, rows)
+    params = {
+        "agent": job.spec["agent"],
+        "profile": job.spec["profile"],
+        "seed": job.spec["seed"],
+        "dataset": [a.name.removesuffix(".npz") for a in arts],
+        "dataset_ids": job.spec["dataset_ids"],
+        "augmented": augmented,
+        "env": env,
+    }
+    repo.write_params(session, job.id, params | flatten("train", out["config"], {}))
+    return {"checkpoint_id": ids[0], "seconds": out["seconds"], "augmented": augmented, "env": env}
+
+
+# --- evaluate ------------------------------------------------------------------------------------------
+def plan_evaluate(
+    session: Session, job: Job, data_dir: Path, stage: str | None, results: dict[str, list[dict]]
+) -> Stage | None:
+    spec = job.spec
+    ck = session.get(Artifact, spec["checkpoint_id"])
+    if ck is None or not (data_dir / ck.path).is_file():
+        raise PlanError(f"checkpoint artefact '{spec['checkpoint_id']}' is gone")
+    ck_dir = str((data_dir / ck.path).resolve().parent)
+    if stage is None:
+        plan = [[t, i] for t in spec["tasks"] for i in range(int(spec["episodes"]))]
+        step = int(spec["chunk_episodes"])
+        return "episodes", [
+            _chunk(
+                "evaluate_chunk",
+                cpus=0.5,
+                checkpoint_dir=ck_dir,
+                env=spec["env"],
+                episodes=plan[k : k + step],
+                seed=int(spec["seed"]),
+                max_steps=int(spec["max_steps"]),
+            )
+            for k in range(0, len(plan), step)
+        ]
+    if stage == "episodes":
+        return "summary", [
+            _chunk(
+                "evaluate_summarize",
+                cpus=0.5,
+                parts=[r["episodes"] for r in results["episodes"]],
+                env=spec["env"],
+                title=f"{(ck.meta or {}).get('agent', 'agent')} {ck.job_id}",
+                out_dir=str(job_dir(data_dir, job.id) / "out"),
+            )
+        ]
+    return None
+
+
+def finish_evaluate(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
+    out = results["summary"][0]
+    summary = out["summary"]
+    root = data_dir.resolve()
+    ids = {}
+    for entry, kind in zip(out["files"], ("eval", "plot"), strict=True):
+        p = Path(entry["path"])
+        meta = {"checkpoint_id": job.spec["checkpoint_id"], "config_hash": job.config_hash}
+        ids[kind] = repo.add_artifact(
+            session, job.id, kind, p.name, str(p.relative_to(root)), entry["sha256"], entry["bytes"], meta
+        ).id
+    rows = [("eval/success", 0, summary["success"])]
+    for task, t in summary["tasks"].items():
+        rows += [(f"eval/task{task}/success", 0, t["success"]), (f"eval/task{task}/length_mean", 0, t["length_mean"])]
+    repo.append_metrics(session, job.id, rows)
+    ck = session.get(Artifact, job.spec["checkpoint_id"])
+    train_params = repo.params_of(session, ck.job_id) if ck is not None and ck.job_id else {}
+    params = {k: v for k, v in train_params.items() if not k.startswith("train.")} | {
+        "checkpoint_id": job.spec["checkpoint_id"],
+        "eval.env": job.spec["env"],
+        "eval.episodes": job.spec["episodes"],
+        "eval.tasks": job.spec["tasks"],
+        "eval.seed": job.spec["seed"],
+        "eval.max_steps": job.spec["max_steps"],
+    }
+    if job.parent_id is not None:
+        params["pipeline"] = job.parent_id
+    repo.write_params(session, job.id, params)
+    return {"success": summary["success"], "tasks": summary["tasks"], "eval_id": ids["eval"], "plot_id": ids["plot"]}
+
+
 def next_stage(
     session: Session, job: Job, data_dir: Path, stage: str | None, results: dict[str, list[dict]]
 ) -> Stage | None:
@@ -233,10 +377,18 @@ def next_stage(
         return plan_generate(job, data_dir, stage, results)
     if job.kind == "augment":
         return plan_augment(session, job, data_dir, stage, results)
+    if job.kind == "train":
+        return plan_train(session, job, data_dir, stage)
+    if job.kind == "evaluate":
+        return plan_evaluate(session, job, data_dir, stage, results)
     raise PlanError(f"job kind '{job.kind}' has no stages")
 
 
 def finish(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
     if job.kind == "generate":
         return finish_generate(session, job, data_dir, results)
+    if job.kind == "train":
+        return finish_train(session, job, data_dir, results)
+    if job.kind == "evaluate":
+        return finish_evaluate(session, job, data_dir, results)
     return finish_augment(session, job, data_dir, results)

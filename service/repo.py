@@ -237,6 +237,10 @@ def write_params(session: Session, job_id: str, params: dict[str, Any]) -> None:
         session.add(Param(job_id=job_id, key=key, value=text))
 
 
+def params_of(session: Session, job_id: str) -> dict[str, Any]:
+    return {p.key: json.loads(p.value) for p in session.scalars(select(Param).where(Param.job_id == job_id))}
+
+
 def add_log(session: Session, job_id: str, message: str, level: str = "INFO") -> None:
     session.add(LogLine(job_id=job_id, message=message, level=level))
 

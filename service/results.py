@@ -88,6 +88,9 @@ def reduce_series(series: list[tuple[int, float]], how: Reduce) -> float:
 
 
 def _seed_of(params: dict[str, Any]) -> Any:
+    """The run's seed: `seed` itself, else the first `<stage>.seed` (e.g. `augment.seed`)."""
+    if "seed" in params:
+        return params["seed"]
     for key in sorted(params):
         if key == "seed" or key.endswith(".seed"):
             return params[key]

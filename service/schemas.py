@@ -9,8 +9,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from scots_core.agents import AGENTS, agent_config
 from scots_core.config import augment_spec, config_hash
-from scots_core.envs import parse_dataset_name
+from scots_core.envs import parse_dataset_name, parse_env_id
 from scots_core.generate import default_generate_config
 
 
@@ -63,19 +64,129 @@ class AugmentJob(_Spec):
         }
 
 
+AgentName = Literal["gcbc", "gciql", "hiql", "crl", "qrl", "hd"]
+assert set(AgentName.__args__) == set(AGENTS)  # type: ignore[attr-defined]
+
+
+class TrainJob(_Spec):
+    """Train a GCRL agent or the HD planner on one or more stored datasets (concatenated)."""
+
+    kind: Literal["train"] = "train"
+    agent: AgentName = Field(description="gcbc | gciql | hiql | crl | qrl | hd")
+    dataset_ids: list[str] = Field(min_length=1, description="Dataset artefact ids (original and/or augmented)")
+    profile: Literal["smoke", "cpu", "paper"] = Field("cpu", description="Config profile")
+    seed: int = Field(0, ge=0, description="Seed of the networks and batches")
+    overrides: dict[str, Any] = Field(default_factory=dict, description="Config overrides, e.g. {alpha: 0.01}")
+    controller_id: str | None = Field(
+        None, description="hd only: checkpoint artefact of a trained GCIQL/CRL used as low-level controller"
+    )
+
+    def resolved(self, dataset_names: list[str]) -> dict[str, Any]:
+        if self.controller_id is not None and self.agent != "hd":
+            raise ValueError("controller_id is only for agent hd")
+        cfg = agent_config(self.agent, self.profile, dataset_names[0], self.overrides)
+        return {
+            "kind": self.kind,
+            "agent": self.agent,
+            "dataset_ids": list(self.dataset_ids),
+            "profile": self.profile,
+            "seed": self.seed,
+            "train": cfg.model_dump(mode="json"),
+            "controller_id": self.controller_id,
+        }
+
+
+class EvaluateJob(_Spec):
+    """MuJoCo success of a trained checkpoint on OGBench's evaluation tasks, in parallel episode chunks."""
+
+    kind: Literal["evaluate"] = "evaluate"
+    checkpoint_id: str = Field(description="Checkpoint artefact id (the agent.pt of a train job)")
+    env: str | None = Field(None, description="Env id, e.g. pointmaze-medium-v0 (default: the training data's)")
+    episodes: int = Field(50, gt=0, le=1000, description="Episodes per task (OGBench: 50)")
+    tasks: list[int] = Field(default_factory=lambda: [1, 2, 3, 4, 5], min_length=1, description="Task ids, 1..5")
+    seed: int = Field(0, ge=0, description="Seed of env resets and planner noise")
+    max_steps: int = Field(1000, gt=0, description="Step budget per episode (OGBench: 1000)")
+    chunk_episodes: int = Field(25, gt=0, description="Episodes per chunk task (one env per worker)")
+
+    @field_validator("tasks")
+    @classmethod
+    def _task_ids(cls, v: list[int]) -> list[int]:
+        bad = [t for t in v if not 1 <= t <= 5]
+        if bad:
+            raise ValueError(f"task ids must be in 1..5, got {bad}")
+        return sorted(set(v))
+
+    @field_validator("env")
+    @classmethod
+    def _env(cls, v: str | None) -> str | None:
+        if v is not None:
+            parse_env_id(v)
+        return v
+
+    def resolved(self, env: str) -> dict[str, Any]:
+        return {**self.model_dump(mode="json"), "env": env}
+
+
+class PipelineJob(_Spec):
+    """The paper's experiment in one job: generate (or reuse) -> augment -> train on original and augmented
+    -> evaluate. Expands into child jobs as each phase finishes; its result is the success table."""
+
+    kind: Literal["pipeline"] = "pipeline"
+    dataset: str = Field(description="Dataset name, e.g. pointmaze-medium-stitch-v0")
+    dataset_id: str | None = Field(None, description="Reuse this stored dataset instead of generating it")
+    episodes: int | None = Field(None, gt=0, description="Generated training episodes (default: OGBench's)")
+    augment_profile: Literal["smoke", "cpu", "paper"] = Field("cpu", description="Profile of the augment job")
+    augment_overrides: dict[str, Any] = Field(default_factory=dict, description="Overrides of the augment job")
+    agents: list[AgentName] = Field(
+        default_factory=lambda: ["gciql"],  # type: ignore[arg-type]
+        min_length=1,
+        description="Agents to train",
+    )
+    train_profile: Literal["smoke", "cpu", "paper"] = Field("cpu", description="Profile of the train jobs")
+    train_overrides: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="Per-agent overrides, e.g. {gciql: {steps: 5000}}"
+    )
+    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1, description="Agent seeds")
+    aug_only: bool = Field(True, description="Augmented runs train on augmented data only (SCoTS's default)")
+    eval_episodes: int = Field(10, gt=0, description="Evaluation episodes per task")
+    eval_tasks: list[int] = Field(default_factory=lambda: [1, 2, 3, 4, 5], min_length=1, description="Task ids")
+    max_steps: int = Field(1000, gt=0, description="Evaluation step budget")
+    chunk_episodes: int = Field(25, gt=0, description="Evaluation episodes per chunk task")
+    seed: int = Field(0, ge=0, description="Seed of generation and augmentation")
+
+    @field_validator("dataset")
+    @classmethod
+    def _known(cls, v: str) -> str:
+        parse_dataset_name(v)
+        return v
+
+    def resolved(self) -> dict[str, Any]:
+        bad = set(self.train_overrides) - set(self.agents)
+        if bad:
+            raise ValueError(f"train_overrides: {sorted(bad)} not in agents")
+        augment_spec(self.augment_profile, self.seed, self.augment_overrides, dataset=self.dataset)
+        for agent in self.agents:
+            agent_config(agent, self.train_profile, f"{self.dataset}.npz", self.train_overrides.get(agent, {}))
+        EvaluateJob(checkpoint_id="-", tasks=self.eval_tasks, episodes=self.eval_episodes, max_steps=self.max_steps)
+        return self.model_dump(mode="json")
+
+
+ChildSpec = GenerateJob | AugmentJob | TrainJob | EvaluateJob | PipelineJob
+
+
 class SweepJob(_Spec):
     """A grid over config fields x seeds; expands into one child job per point."""
 
     kind: Literal["sweep"] = "sweep"
-    base: Annotated[GenerateJob | AugmentJob, Field(discriminator="kind")]
+    base: Annotated[GenerateJob | AugmentJob | TrainJob | EvaluateJob | PipelineJob, Field(discriminator="kind")]
     grid: dict[str, list[Any]] = Field(
         default_factory=dict, description="Dotted field -> values, e.g. {'overrides.stitch.beta': [0, 1, 2]}"
     )
     seeds: list[int] = Field(default_factory=lambda: [0], description="Seeds; each grid point runs once per seed")
 
-    def children(self) -> list[GenerateJob | AugmentJob]:
+    def children(self) -> list[ChildSpec]:
         keys = list(self.grid)
-        out: list[GenerateJob | AugmentJob] = []
+        out: list[ChildSpec] = []
         for values in itertools.product(*(self.grid[k] for k in keys)):
             for seed in self.seeds:
                 body = self.base.model_dump(mode="json")
@@ -93,7 +204,9 @@ class SweepJob(_Spec):
         return {"kind": self.kind, **self.model_dump(mode="json")}
 
 
-JobSpec = Annotated[GenerateJob | AugmentJob | SweepJob, Field(discriminator="kind")]
+JobSpec = Annotated[
+    GenerateJob | AugmentJob | TrainJob | EvaluateJob | PipelineJob | SweepJob, Field(discriminator="kind")
+]
 
 
 class JobRequest(BaseModel):

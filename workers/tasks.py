@@ -8,6 +8,7 @@ Paths are absolute and chosen by the dispatcher under the service's data directo
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 import time
 from collections.abc import Callable
@@ -142,6 +143,94 @@ def augment_finalize(
     return {"files": files, "metrics": metrics, "datasets": [str(train), str(val_path(train))]}
 
 
+# --- train ---------------------------------------------------------------------------------------------
+def agent_train(
+    cfg: dict[str, Any], datasets: list[str], seed: int, out_dir: str, controller: str | None = None
+) -> dict[str, Any]:
+    """Train an agent on the concatenated datasets; write its checkpoint directory (staged, then renamed)."""
+    from scots_core.agents import save_checkpoint, train
+    from scots_core.agents.registry import config_model, load_trained
+    from scots_core.config import config_hash
+
+    resolved = config_model(cfg)
+    ctrl = load_trained(Path(controller).parent).agent if controller else None
+    trained = train(resolved, [load_npz(p) for p in datasets], seed, controller=ctrl)
+    out = Path(out_dir)
+    stage = out.parent / f".{out.name}.staging"
+    shutil.rmtree(stage, ignore_errors=True)
+    meta = {
+        "datasets": datasets,
+        "seed": seed,
+        "config_hash": config_hash(trained.cfg),
+        "train_seconds": trained.seconds,
+    }
+    save_checkpoint(stage, trained, meta)
+    shutil.rmtree(out, ignore_errors=True)
+    os.replace(stage, out)
+    files = [_file_entry(out / name) for name in ("agent.pt", "config.json", "train_metrics.json")]
+    return {
+        "files": files,
+        "seconds": trained.seconds,
+        "history": trained.history,
+        "config": trained.cfg.model_dump(mode="json"),
+    }
+
+
+# --- evaluate ------------------------------------------------------------------------------------------
+@lru_cache(maxsize=2)
+def _policy_and_env(checkpoint_dir: str, env: str, max_steps: int) -> tuple[Any, Any]:
+    """One env (and policy) per worker process, reused by every evaluation chunk it runs."""
+    import torch
+
+    from scots_core.agents import load_policy
+    from scots_core.envs import make_env
+
+    torch.set_num_threads(1)
+    return load_policy(Path(checkpoint_dir)), make_env(env, max_episode_steps=max_steps, terminate_at_goal=True)
+
+
+def evaluate_chunk(
+    checkpoint_dir: str, env: str, episodes: list[list[int]], seed: int, max_steps: int, keep_paths: int = 2
+) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    from scots_core.evaluate import Episode, run_episodes
+
+    t0 = time.perf_counter()
+    policy, maze_env = _policy_and_env(checkpoint_dir, env, max_steps)
+    plan = [Episode(int(t), int(i)) for t, i in episodes]
+    results = run_episodes(policy, maze_env, plan, seed, max_steps, keep_paths)
+    return {"episodes": [asdict(r) for r in results], "seconds": time.perf_counter() - t0, "files": []}
+
+
+def evaluate_summarize(parts: list[list[dict[str, Any]]], env: str, title: str, out_dir: str) -> dict[str, Any]:
+    """Per-task and overall success from the chunks' episodes; eval.json + eval.png."""
+    import json
+
+    from scots_core.envs import maze_geometry
+    from scots_core.evaluate import EpisodeResult, summarize
+    from scots_core.plots import plot_rollouts
+
+    results = sorted((EpisodeResult(**e) for part in parts for e in part), key=lambda r: (r.task_id, r.index))
+    summary = summarize(results)
+    summary["env"] = env
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths: dict[int, list[tuple[list[list[float]], bool]]] = {}
+    for r in results:
+        if r.path is not None:
+            paths.setdefault(r.task_id, []).append((r.path, r.success))
+    png = plot_rollouts(
+        paths, maze_geometry(env), out / ".eval.png.tmp.png", title=f"{title}: success {summary['success']:.2f}"
+    )
+    os.replace(png, out / "eval.png")
+    detail = {**summary, "episodes_detail": [{k: v for k, v in vars(r).items() if k != "path"} for r in results]}
+    tmp = out / ".eval.json.tmp"
+    tmp.write_text(json.dumps(detail, indent=2))
+    os.replace(tmp, out / "eval.json")
+    return {"files": [_file_entry(out / "eval.json"), _file_entry(out / "eval.png")], "summary": summary}
+
+
 TASKS: dict[str, Callable[..., dict[str, Any]]] = {
     "generate_chunk": generate_chunk,
     "generate_assemble": generate_assemble,
@@ -149,6 +238,9 @@ TASKS: dict[str, Callable[..., dict[str, Any]]] = {
     "augment_stitch": augment_stitch,
     "augment_refine": augment_refine,
     "augment_finalize": augment_finalize,
+    "agent_train": agent_train,
+    "evaluate_chunk": evaluate_chunk,
+    "evaluate_summarize": evaluate_summarize,
 }
 
 

@@ -166,6 +166,13 @@ class Trained:
         return AgentPolicy(self.agent)
 
 
+def config_model(cfg: dict[str, Any]) -> AnyAgentConfig:
+    """A resolved config (JSON) back into its model."""
+    if cfg.get("agent") == "hd":
+        return HDConfig.model_validate(cfg)
+    return GC_AGENTS[cfg["agent"]][1].model_validate(cfg)  # type: ignore[return-value]
+
+
 def build_agent(cfg: BaseModel, obs_dim: int, act_dim: int) -> GCAgent:
     cls = GC_AGENTS[cfg.agent][0]  # type: ignore[attr-defined]
     return cls(obs_dim, act_dim, cfg)  # type: ignore[call-arg]

@@ -17,35 +17,59 @@ from service.api.deps import AuthDep, SessionDep
 from service.models import Artifact, Job, JobStatus
 from service.schemas import (
     AugmentJob,
+    EvaluateJob,
     GenerateJob,
     JobList,
     JobOut,
     JobRequest,
     LogsOut,
+    PipelineJob,
     StageProgress,
     SweepJob,
+    TrainJob,
     spec_hash,
 )
+
+AnySpec = GenerateJob | AugmentJob | TrainJob | EvaluateJob | PipelineJob | SweepJob
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 
-def resolve_spec(session: Session, spec: GenerateJob | AugmentJob | SweepJob) -> dict[str, Any]:
+def _dataset_artifact(session: Session, artifact_id: str, field: str) -> Artifact:
+    art = session.get(Artifact, artifact_id)
+    if art is None or art.kind != "dataset":
+        raise HTTPException(422, f"{field}: no dataset artefact '{artifact_id}'")
+    return art
+
+
+def resolve_spec(session: Session, spec: AnySpec) -> dict[str, Any]:
     """The fully resolved spec stored with the job (profiles applied), or a 422 naming the field."""
     try:
         if isinstance(spec, AugmentJob):
-            art = session.get(Artifact, spec.dataset_id)
-            if art is None or art.kind != "dataset":
-                raise HTTPException(422, f"spec.dataset_id: no dataset artefact '{spec.dataset_id}'")
-            return spec.resolved(art.name)
+            return spec.resolved(_dataset_artifact(session, spec.dataset_id, "spec.dataset_id").name)
+        if isinstance(spec, TrainJob):
+            arts = [_dataset_artifact(session, i, "spec.dataset_ids") for i in spec.dataset_ids]
+            if spec.controller_id is not None:
+                ctrl = session.get(Artifact, spec.controller_id)
+                if ctrl is None or ctrl.kind != "checkpoint" or (ctrl.meta or {}).get("agent") not in ("gciql", "crl"):
+                    raise HTTPException(422, f"spec.controller_id: no GCIQL/CRL checkpoint '{spec.controller_id}'")
+            return spec.resolved([a.name for a in arts])
+        if isinstance(spec, EvaluateJob):
+            ck = session.get(Artifact, spec.checkpoint_id)
+            if ck is None or ck.kind != "checkpoint" or "agent" not in (ck.meta or {}):
+                raise HTTPException(422, f"spec.checkpoint_id: no agent checkpoint artefact '{spec.checkpoint_id}'")
+            env = spec.env or (ck.meta or {}).get("env")
+            if env is None:
+                raise HTTPException(422, "spec.env: the checkpoint's training data names no env; give one")
+            return spec.resolved(env)
+        if isinstance(spec, PipelineJob) and spec.dataset_id is not None:
+            _dataset_artifact(session, spec.dataset_id, "spec.dataset_id")
         return spec.resolved()
     except (ValidationError, ValueError) as exc:
         raise HTTPException(422, f"spec: {exc}") from exc
 
 
-def submit_spec(
-    session: Session, spec: GenerateJob | AugmentJob | SweepJob, key: str | None, parent_id: str | None = None
-) -> tuple[Job, bool]:
+def submit_spec(session: Session, spec: AnySpec, key: str | None, parent_id: str | None = None) -> tuple[Job, bool]:
     resolved = resolve_spec(session, spec)
     chash = spec_hash(resolved)
     return repo.create_job(session, spec.kind, resolved, chash, key or f"{spec.kind}:{chash}", parent_id)
@@ -65,7 +89,7 @@ def to_out(session: Session, job: Job) -> JobOut:
         created_at=job.created_at,
         started_at=job.started_at,
         finished_at=job.finished_at,
-        children=[c.id for c in repo.children_of(session, job.id)] if job.kind == "sweep" else [],
+        children=[c.id for c in repo.children_of(session, job.id)] if job.kind in ("sweep", "pipeline") else [],
     )
 
 
@@ -133,7 +157,7 @@ def cancel_job(job_id: str, session: SessionDep, _: AuthDep) -> JobOut:
     repo.transition(session, job_id, [JobStatus.PENDING], JobStatus.CANCELLED, "cancelled before it started")
     for child in repo.children_of(session, job_id):
         child.cancel_requested = True
-        repo.transition(session, child.id, [JobStatus.PENDING], JobStatus.CANCELLED, "cancelled with its sweep")
+        repo.transition(session, child.id, [JobStatus.PENDING], JobStatus.CANCELLED, f"cancelled with its {job.kind}")
     session.flush()
     session.refresh(job)
     return to_out(session, job)
