@@ -75,7 +75,12 @@ def run_cell(
     if out.exists():
         return json.loads(out.read_text())
     if not (ck / "agent.pt").exists():
-        cfg = agent_config(agent, args.profile, data)
+        over = (
+            {"threads": args.threads}
+            if agent != "hd"
+            else {"threads": args.threads, "controller": {"threads": args.threads}}
+        )
+        cfg = agent_config(agent, args.profile, data, over)
         ctrl = load_trained(controller).agent if controller is not None else None
         log(f"train {ck} ({config_hash(cfg)[:10]})")
         trained = train(cfg, [load_npz(data)], seed, controller=ctrl)
@@ -133,6 +138,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task (OGBench: 50)")
     p.add_argument("--max-steps", type=int, default=1000, help="evaluation step budget")
     p.add_argument("--workers", type=int, default=2, help="evaluation worker processes")
+    p.add_argument("--threads", type=int, default=2, help="torch threads per training")
     p.add_argument("--out", type=Path, default=Path("runs/repro"))
     p.add_argument("--data-dir", type=Path, default=Path("runs/data"))
     p.add_argument("--table-only", action="store_true", help="only print the table of what is done")

@@ -68,11 +68,18 @@ def follow_job(client: httpx.Client, job_id: str, poll: float = 1.0) -> dict[str
                 if stage not in bars:
                     bars[stage] = progress.add_task(stage, total=p["total"])
                 progress.update(bars[stage], completed=p["succeeded"], total=p["total"])
-            if job["kind"] == "sweep" and job["children"]:
+            if job["kind"] in ("sweep", "pipeline") and job["children"]:
                 kids = [_check(client.get(f"/v1/jobs/{c}")) for c in job["children"]]
                 if "children" not in bars:
                     bars["children"] = progress.add_task("child jobs", total=len(kids))
-                progress.update(bars["children"], completed=sum(k["status"] in TERMINAL for k in kids))
+                progress.update(bars["children"], completed=sum(k["status"] in TERMINAL for k in kids), total=len(kids))
+                for kid in kids if job["kind"] == "pipeline" else []:
+                    label = " ".join(str(x) for x in (kid["kind"], kid["spec"].get("agent", ""), kid["id"][:6]) if x)
+                    for stage, p in kid["progress"].items():
+                        name = f"  {label} {stage}"
+                        if name not in bars:
+                            bars[name] = progress.add_task(name, total=p["total"])
+                        progress.update(bars[name], completed=p["succeeded"], total=p["total"])
             if job["status"] in TERMINAL:
                 break
             time.sleep(poll)

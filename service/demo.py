@@ -1,8 +1,10 @@
 """`make demo`: the service end to end through its real entry points.
 
-Starts `scots serve` (embedded SQLite + local Ray) in a temp data dir, submits the demo generate and augment
-jobs with `scots-client submit --follow`, prints the results tables (original vs SCoTS-augmented), and
-shuts the server down with SIGTERM, checking that it exits cleanly.
+Starts `scots serve` (embedded SQLite + local Ray) in a temp data dir, submits the demo `pipeline` job
+(examples/demo-pipeline.yaml: generate -> SCoTS augment -> train GCIQL and HD on original and on augmented
+data -> MuJoCo evaluation) with `scots-client submit --follow`, prints the results tables (dataset metrics of
+original vs augmented data, success per agent and data), and shuts the server down with SIGTERM, checking
+that it exits cleanly.
 """
 
 from __future__ import annotations
@@ -33,40 +35,36 @@ def client(*args: str, env: dict[str, str]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--data-dir", type=Path, default=None, help="default: a fresh temp dir")
+    parser.add_argument("--spec", type=Path, default=ROOT / "examples" / "demo-pipeline.yaml")
     args = parser.parse_args()
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="scots-demo-"))
     with local_server(data_dir, token="demo-token") as server:
         env, url = server.env, server.url
         print(f"server up on {url} (data: {data_dir})", flush=True)
-        gen = ROOT / "examples" / "demo-generate.yaml"
-        subprocess.run([str(BIN / "scots-client"), "submit", str(gen), "--follow"], env=env, check=True)
-        jobs = httpx.get(f"{url}/v1/jobs", params={"kind": "generate"}).json()["jobs"]
-        dataset_id = jobs[0]["result"]["dataset_id"]
+        run = subprocess.run([str(BIN / "scots-client"), "submit", str(args.spec), "--follow"], env=env)
+        jobs = httpx.get(f"{url}/v1/jobs", params={"kind": "pipeline"}).json()["jobs"]
+        pipeline = jobs[0]
+        if run.returncode != 0:
+            raise SystemExit(f"pipeline {pipeline['id']} {pipeline['status']}: {pipeline['message']}")
 
-        spec = (ROOT / "examples" / "demo-augment.yaml").read_text().replace("DATASET_ID", dataset_id)
-        aug = data_dir / "demo-augment.yaml"
-        aug.write_text(spec)
-        subprocess.run([str(BIN / "scots-client"), "submit", str(aug), "--follow"], env=env, check=True)
-
-        print("\nResults (GET /v1/results/table, one augment run; mean ± std over seeds, n):")
+        print("\nDataset metrics (GET /v1/results/table over the augment job; mean ± std over seeds, n):")
         for metric in METRICS:
             for prefix, label in (("original/", "original"), ("unrefined/", "stitched, unrefined"), ("", "SCoTS")):
                 table = client(
-                    "results",
-                    "table",
-                    "--metric",
-                    prefix + metric,
-                    "--group-by",
-                    "augment.seed",
-                    "--kind",
-                    "augment",
-                    "--format",
-                    "markdown",
-                    env=env,
-                )
+                    "results", "table", "--metric", prefix + metric, "--group-by", "augment.seed",
+                    "--kind", "augment", "--format", "markdown", env=env,
+                )  # fmt: skip
                 print(f"{label:20} {metric:32} {table.strip().splitlines()[-1]}")
-        plot = httpx.get(f"{url}/v1/artifacts", params={"kind": "plot"}).json()[-1]
-        print(f"\nplot artefact {plot['id']}: {data_dir / 'jobs' / plot['job_id'] / 'out' / plot['name']}")
+        print("\nSuccess on OGBench's evaluation tasks (GET /v1/results/table over the evaluate jobs):")
+        success = client(
+            "results", "table", "--metric", "eval/success", "--group-by", "agent,augmented",
+            "--kind", "evaluate", "--filter", f"pipeline={pipeline['id']}", "--format", "markdown", env=env,
+        )  # fmt: skip
+        print(success)
+        for kind in ("plot",):
+            arts = httpx.get(f"{url}/v1/artifacts", params={"kind": kind}).json()
+            for a in arts:
+                print(f"{kind} artefact {a['id']}: {data_dir / 'jobs' / a['job_id'] / 'out' / a['name']}")
         rc, log = server.stop()
     if not server.stopped_cleanly(rc, log):
         raise SystemExit(f"server did not shut down cleanly (exit code {rc}); see {server.log_path}")

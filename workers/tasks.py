@@ -177,16 +177,26 @@ def agent_train(
 
 
 # --- evaluate ------------------------------------------------------------------------------------------
-@lru_cache(maxsize=2)
+_EVAL_CACHE: dict[tuple[str, str, int], tuple[Any, Any]] = {}
+
+
 def _policy_and_env(checkpoint_dir: str, env: str, max_steps: int) -> tuple[Any, Any]:
-    """One env (and policy) per worker process, reused by every evaluation chunk it runs."""
+    """One env (and policy) per worker process, reused by every evaluation chunk it runs. Ray keeps worker
+    processes alive between tasks, so this is the actor pool's 'one env per actor' without pinning chunks
+    to actors; the env of an older checkpoint is closed when another one arrives (each env holds an fd)."""
     import torch
 
     from scots_core.agents import load_policy
     from scots_core.envs import make_env
 
-    torch.set_num_threads(1)
-    return load_policy(Path(checkpoint_dir)), make_env(env, max_episode_steps=max_steps, terminate_at_goal=True)
+    key = (checkpoint_dir, env, max_steps)
+    if key not in _EVAL_CACHE:
+        for old in list(_EVAL_CACHE):
+            _EVAL_CACHE.pop(old)[1].close()
+        torch.set_num_threads(1)
+        policy = load_policy(Path(checkpoint_dir))
+        _EVAL_CACHE[key] = (policy, make_env(env, max_episode_steps=max_steps, terminate_at_goal=True))
+    return _EVAL_CACHE[key]
 
 
 def evaluate_chunk(

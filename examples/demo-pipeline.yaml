@@ -1,0 +1,25 @@
+# make demo: the paper's experiment, shrunk to a few minutes on 2 cores.
+# 1000 episodes of pointmaze-medium-stitch -> SCoTS (cpu profile, shortened) -> GCIQL and HD trained on the
+# original data and on the augmented data -> 5 episodes on each of OGBench's 5 evaluation tasks.
+kind: pipeline
+dataset: pointmaze-medium-stitch-v0
+episodes: 1000
+seed: 0
+augment_profile: cpu
+augment_overrides:
+  embed: {steps: 1500}
+  invdyn: {steps: 1000}
+  stitcher: {steps: 1500}
+  stitch: {num_train: 200, num_val: 20, chunk_trajectories: 110}
+agents: [gciql, hd]
+train_profile: cpu
+train_overrides:
+  gciql: {steps: 4000}
+  hd:
+    high: {steps: 800}
+    low: {steps: 800}
+    controller: {steps: 4000}
+seeds: [0]
+eval_episodes: 5
+max_steps: 1000
+chunk_episodes: 13
