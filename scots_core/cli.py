@@ -237,7 +237,7 @@ def evaluate(
     plot: Annotated[Path | None, typer.Option(help="Rollout PNG (default DIR/eval-ENV.png)")] = None,
 ) -> None:
     """MuJoCo success rate on OGBench's evaluation tasks; prints JSON (per task and overall) + a PNG."""
-    from scots_core.evaluate import evaluate_checkpoint, parse_tasks, results_json
+    from scots_core.evaluate import evaluate_checkpoint, parse_tasks, results_json, rollout_paths
     from scots_core.plots import plot_rollouts
 
     try:
@@ -266,10 +266,7 @@ def evaluate(
     summary["episodes_detail"] = results_json(results)
     json_out = json_out or checkpoint / f"eval-{env}.json"
     json_out.write_text(json.dumps(summary, indent=2))
-    paths: dict[int, list[tuple[list[list[float]], bool]]] = {}
-    for r in results:
-        if r.path is not None:
-            paths.setdefault(r.task_id, []).append((r.path, r.success))
+    paths = rollout_paths(results)
     plot = plot or checkpoint / f"eval-{env}.png"
     plot_rollouts(paths, geometry, plot, title=f"{checkpoint.name} on {env}: success {summary['success']:.2f}")
     short = {k: v for k, v in summary.items() if k != "episodes_detail"}

@@ -190,5 +190,14 @@ def evaluate_checkpoint(
     return summary, results
 
 
+def rollout_paths(results: Sequence[EpisodeResult]) -> dict[int, list[tuple[list[list[float]], bool]]]:
+    """task id -> [(xy path, success)] of the episodes whose path was kept (for `plots.plot_rollouts`)."""
+    paths: dict[int, list[tuple[list[list[float]], bool]]] = {}
+    for r in results:
+        if r.path is not None:
+            paths.setdefault(r.task_id, []).append((r.path, r.success))
+    return paths
+
+
 def results_json(results: Sequence[EpisodeResult]) -> list[dict[str, Any]]:
     return [{k: v for k, v in asdict(r).items() if k != "path"} for r in results]

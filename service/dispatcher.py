@@ -3,7 +3,7 @@
 One loop (a thread in the API process) does, every `poll_seconds`:
   1. start PENDING jobs (plan their first stage; sweeps create their child jobs, pipelines their first);
   2. honour cancel requests (cancel the Ray tasks, CAS RUNNING -> CANCELLED);
-  3. lease and submit PENDING chunks of RUNNING jobs (fractional CPUs);
+  3. lease and submit PENDING chunks of RUNNING jobs (fractional CPUs), as many as the cluster has free CPUs;
   4. collect finished tasks: a result completes the chunk, an error (a raised exception or a dead worker)
      retries it until `max_attempts`, then fails the job; an expired lease counts as an error;
   5. advance jobs whose current stage is complete (plan the next stage, or finish the job); pipelines submit
@@ -39,16 +39,11 @@ class Dispatcher:
         self.factory = factory
         self.data_dir = settings.data_dir.resolve()
         self.inflight: dict[int, ray.ObjectRef] = {}  # chunk id -> task
+        self.inflight_cpus: dict[int, float] = {}  # chunk id -> CPUs it asked Ray for
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     # --- lifecycle -------------------------------------------------------------------------------
-    @staticmethod
-    def max_node_cpus() -> float:
-        """The most CPUs one node has: a task asking for more would never be scheduled."""
-        nodes = [n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n.get("Alive")]
-        return max(nodes, default=1.0) or 1.0
-
     def start(self) -> None:
         ensure_ray(self.settings.ray_address, self.settings.ray_num_cpus)
         with self.factory.begin() as s:
@@ -65,6 +60,7 @@ class Dispatcher:
         for ref in self.inflight.values():
             ray.cancel(ref, force=True)
         self.inflight.clear()
+        self.inflight_cpus.clear()
         log.info("dispatcher stopped")
 
     def _run(self) -> None:
@@ -83,6 +79,10 @@ class Dispatcher:
         self._collect()
         self._advance_jobs()
 
+    def _forget(self, chunk_id: int) -> ray.ObjectRef | None:
+        self.inflight_cpus.pop(chunk_id, None)
+        return self.inflight.pop(chunk_id, None)
+
     def _log(self, s: Session, job_id: str, msg: str, level: str = "INFO") -> None:
         repo.add_log(s, job_id, msg, level)
         log.log(logging.getLevelName(level), "job %s: %s", job_id, msg)
@@ -91,7 +91,7 @@ class Dispatcher:
         if repo.transition(s, job.id, [JobStatus.PENDING, JobStatus.RUNNING], JobStatus.FAILED, msg):
             self._log(s, job.id, msg, "ERROR")
             for chunk in repo.chunks_of(s, job.id):
-                ref = self.inflight.pop(chunk.id, None)
+                ref = self._forget(chunk.id)
                 if ref is not None:
                     ray.cancel(ref, force=True)
 
@@ -128,7 +128,7 @@ class Dispatcher:
             q = select(Job).where(Job.cancel_requested.is_(True), Job.status == JobStatus.RUNNING)
             for job in s.scalars(q):
                 for chunk in repo.chunks_of(s, job.id):
-                    ref = self.inflight.pop(chunk.id, None)
+                    ref = self._forget(chunk.id)
                     if ref is not None:
                         ray.cancel(ref, force=True)
                 for child in repo.children_of(s, job.id):
@@ -137,7 +137,19 @@ class Dispatcher:
                 if repo.transition(s, job.id, [JobStatus.RUNNING], JobStatus.CANCELLED, "cancelled by request"):
                     self._log(s, job.id, "cancelled while running")
 
+    def cluster_cpus(self) -> tuple[float, float]:
+        """(CPUs of all alive nodes, the most CPUs one node has): a task asking for more than the latter
+        would never be scheduled."""
+        nodes = [n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n.get("Alive")]
+        return float(sum(nodes)), (max(nodes, default=1.0) or 1.0)
+
+    def lease_for(self, payload: dict[str, Any]) -> float:
+        return self.settings.long_lease_seconds if payload.get("long") else self.settings.lease_seconds
+
     def _submit_pending_chunks(self) -> None:
+        """Admission control: a chunk is submitted only when the cluster has the CPUs it asks for free, so a
+        submitted task starts at once and its lease measures its run time, and a chunk waiting for CPUs stays
+        PENDING in the record (the progress shows it as such) instead of queueing inside Ray."""
         with self.factory.begin() as s:
             q = (
                 select(Chunk)
@@ -146,14 +158,22 @@ class Dispatcher:
                 .order_by(Chunk.id)
             )
             chunks = list(s.scalars(q))
-            largest = self.max_node_cpus() if chunks else 0.0  # one cluster query per pass, not per chunk
+            if not chunks:
+                return
+            total, largest = self.cluster_cpus()  # one cluster query per pass, not per chunk
+            free = total - sum(self.inflight_cpus.values())
             for chunk in chunks:
-                if repo.lease_chunk(s, chunk.id, self.settings.lease_seconds):
-                    payload = chunk.payload
-                    cpus = min(payload.get("cpus") or self.settings.task_cpus, largest)
+                payload = chunk.payload
+                cpus = min(payload.get("cpus") or self.settings.task_cpus, largest)
+                if cpus > free + 1e-9:
+                    continue  # a smaller chunk further down may still fit
+                if repo.lease_chunk(s, chunk.id, self.lease_for(payload)):
                     self.inflight[chunk.id] = submit(payload["task"], payload["kwargs"], cpus)
+                    self.inflight_cpus[chunk.id] = cpus
+                    free -= cpus
+                    s.refresh(chunk, ["attempts"])
                     self._log(
-                        s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] submitted (attempt {chunk.attempts + 1})"
+                        s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] submitted (attempt {chunk.attempts})"
                     )
 
     def _collect(self) -> None:
@@ -167,10 +187,10 @@ class Dispatcher:
             for chunk_id, ref in list(self.inflight.items()):
                 chunk = s.get(Chunk, chunk_id)
                 if chunk is None:
-                    self.inflight.pop(chunk_id)
+                    self._forget(chunk_id)
                     continue
                 if ref in ready_set:
-                    self.inflight.pop(chunk_id)
+                    self._forget(chunk_id)
                     try:
                         result = ray.get(ref, timeout=60)
                     except Exception as exc:
@@ -181,9 +201,9 @@ class Dispatcher:
                         took = f" in {secs:.1f} s" if isinstance(secs, float) else ""
                         self._log(s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] done{took}")
                 elif chunk.lease_expires_at is not None and _aware(chunk.lease_expires_at) < now:
-                    self.inflight.pop(chunk_id)
+                    self._forget(chunk_id)
                     ray.cancel(ref, force=True)
-                    self._chunk_error(s, chunk, f"lease of {self.settings.lease_seconds:.0f} s expired")
+                    self._chunk_error(s, chunk, f"lease of {self.lease_for(chunk.payload):.0f} s expired")
 
     def _chunk_error(self, s: Session, chunk: Chunk, error: str) -> None:
         status = repo.fail_chunk(s, chunk.id, error, self.settings.max_attempts)

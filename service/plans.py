@@ -29,9 +29,10 @@ def job_dir(data_dir: Path, job_id: str) -> Path:
     return (data_dir / "jobs" / job_id).resolve()
 
 
-def _chunk(task: str, cpus: float | None = None, **kwargs: Any) -> Payload:
-    """A chunk payload; `cpus` asks Ray for as many CPUs as the task runs threads (None: the default share)."""
-    return {"task": task, "kwargs": kwargs, "cpus": cpus}
+def _chunk(task: str, cpus: float | None = None, long: bool = False, **kwargs: Any) -> Payload:
+    """A chunk payload; `cpus` asks Ray for as many CPUs as the task runs threads (None: the default share);
+    `long` marks model training, leased for `long_lease_seconds` instead of `lease_seconds`."""
+    return {"task": task, "kwargs": kwargs, "cpus": cpus, "long": long}
 
 
 def flatten(prefix: str, value: Any, out: dict[str, Any]) -> dict[str, Any]:
@@ -127,6 +128,7 @@ def plan_augment(
             _chunk(
                 "augment_train",
                 cpus=spec.threads,
+                long=True,
                 dataset=str(dataset),
                 spec=job.spec["augment"],
                 ck_dir=ck,
@@ -262,6 +264,7 @@ def plan_train(session: Session, job: Job, data_dir: Path, stage: str | None) ->
         _chunk(
             "agent_train",
             cpus=cfg.get("threads", 2),
+            long=True,
             cfg=cfg,
             datasets=[str((data_dir / a.path).resolve()) for a in arts],
             seed=int(job.spec["seed"]),

@@ -19,6 +19,11 @@ class _Spec(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
+def _known_dataset(cls: type, v: str) -> str:
+    parse_dataset_name(v)  # raises UnknownNameError (a ValueError) naming the accepted forms
+    return v
+
+
 class GenerateJob(_Spec):
     """Generate an OGBench-protocol dataset (train + val npz)."""
 
@@ -29,11 +34,7 @@ class GenerateJob(_Spec):
     seed: int = Field(0, ge=0, description="Root seed")
     chunk_episodes: int = Field(250, gt=0, description="Episodes per chunk task")
 
-    @field_validator("dataset")
-    @classmethod
-    def _known(cls, v: str) -> str:
-        parse_dataset_name(v)
-        return v
+    _known = field_validator("dataset")(_known_dataset)
 
     def resolved(self) -> dict[str, Any]:
         cfg = default_generate_config(
@@ -154,11 +155,7 @@ class PipelineJob(_Spec):
     chunk_episodes: int = Field(25, gt=0, description="Evaluation episodes per chunk task")
     seed: int = Field(0, ge=0, description="Seed of generation and augmentation")
 
-    @field_validator("dataset")
-    @classmethod
-    def _known(cls, v: str) -> str:
-        parse_dataset_name(v)
-        return v
+    _known = field_validator("dataset")(_known_dataset)
 
     def resolved(self) -> dict[str, Any]:
         bad = set(self.train_overrides) - set(self.agents)

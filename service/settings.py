@@ -25,6 +25,9 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", description="Bind address of `scots serve`")
     port: int = Field(8000, description="Port of `scots serve`")
     lease_seconds: float = Field(600.0, gt=0, description="A running chunk not heard of for this long is retried")
+    long_lease_seconds: float = Field(
+        172800.0, gt=0, description="Lease of training chunks (a paper-profile training runs for hours)"
+    )
     max_attempts: int = Field(3, gt=0, description="Attempts per chunk before its job fails")
     poll_seconds: float = Field(0.5, gt=0, description="Dispatcher loop period")
     task_cpus: float = Field(0.5, gt=0, description="Ray CPUs requested per chunk task (fractional on purpose)")

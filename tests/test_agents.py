@@ -250,7 +250,7 @@ def test_qrl_loss_by_hand():
     with torch.no_grad():
         agent.raw_lam.fill_(0.4)
     b = _batch()
-    _loss, info = agent.loss(b)
+    loss, info = agent.loss(b)
     s, s2, g = (b[k] for k in ("observations", "next_observations", "value_goals"))
     zs, z2, zg = (_np(agent.encoder(x)) for x in (s, s2, g))
     w = 1 / (1 + math.exp(-float(agent.metric.raw_weight)))
@@ -266,6 +266,19 @@ def test_qrl_loss_by_hand():
     assert info["value/dist_loss"] == pytest.approx(dist, rel=1e-5)
     assert info["value/constraint"] == pytest.approx(c, rel=1e-4, abs=1e-7)
     assert info["value/lambda"] == pytest.approx(math.log1p(math.exp(0.4)), rel=1e-6)
+    a, ga = b["actions"], b["actor_goals"]
+    pred = zs + _np(agent.dynamics(torch.cat([agent.encoder(s), a], -1)))
+    dyn = np.mean([d(pred[i], z2[i]) + d(z2[i], pred[i]) for i in range(5)])
+    assert info["dynamics/loss"] == pytest.approx(dyn, rel=1e-4)
+    mu = _np(agent.actor(torch.cat([s, ga], -1)))
+    z_ga = _np(agent.encoder(ga))
+    mu_t = torch.tensor(np.clip(mu, -1, 1), dtype=torch.float32)
+    pred_pi = zs + _np(agent.dynamics(torch.cat([agent.encoder(s), mu_t], -1)))
+    q = -np.array([d(pred_pi[i], z_ga[i]) for i in range(5)])
+    actor = -q.mean() / np.abs(q).mean() - 0.2 * np.mean([_log_normal(_np(a)[i], mu[i]) for i in range(5)])
+    assert info["actor/loss"] == pytest.approx(actor, rel=1e-4)
+    total = dist + dyn + actor  # the λ terms cancel in value (stopgrad(λ)·c - λ·stopgrad(c) = 0)
+    assert float(loss.detach()) == pytest.approx(total, rel=1e-4)
 
 
 def test_qrl_lambda_rises_when_the_constraint_is_violated():

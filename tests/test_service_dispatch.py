@@ -179,3 +179,36 @@ def test_sweep_over_seeds_expands_and_finishes(served):
     # resubmitting the sweep returns the same job; its children are not duplicated
     again = served.post("/v1/jobs", json={"spec": sweep}, headers=AUTH).json()
     assert again["id"] == job["id"] and len(served.get("/v1/jobs", params={"sweep": job["id"]}).json()["jobs"]) == 4
+
+
+def test_chunks_wait_pending_until_the_cluster_has_their_cpus(tmp_path):
+    """Chunks asking 2 CPUs each on a 2-CPU Ray run one at a time; the others stay PENDING in the record
+    (their leases do not tick while they wait), and all finish on their first attempt."""
+    settings = settings_for(tmp_path)
+    spec = {**GEN, "seed": 6, "episodes": 8, "chunk_episodes": 2}
+    with TestClient(create_app(settings)) as c:
+        job = c.post("/v1/jobs", json={"spec": spec}, headers=AUTH).json()
+        disp = Dispatcher(settings, c.app.state.session_factory)
+        disp._start_pending_jobs()
+        with c.app.state.session_factory.begin() as s:
+            for ch in repo.chunks_of(s, job["id"]):
+                ch.payload = {**ch.payload, "cpus": 2.0}
+        seen = set()
+        try:
+            disp.start()
+            deadline = time.time() + 240
+            while time.time() < deadline:
+                with c.app.state.session_factory() as s:
+                    statuses = [ch.status for ch in repo.chunks_of(s, job["id"]) if ch.stage == "episodes"]
+                seen.add((statuses.count(ChunkStatus.RUNNING), statuses.count(ChunkStatus.PENDING)))
+                if all(st == ChunkStatus.SUCCEEDED for st in statuses):
+                    break
+                time.sleep(0.02)
+            done = wait_for(c, job["id"])
+        finally:
+            disp.stop()
+        assert done["status"] == "SUCCEEDED", done["message"]
+        assert max(running for running, _ in seen) == 1
+        assert any(running == 1 and pending >= 1 for running, pending in seen)
+        with c.app.state.session_factory() as s:
+            assert all(ch.attempts == 1 for ch in repo.chunks_of(s, job["id"]))

@@ -218,7 +218,7 @@ def evaluate_summarize(parts: list[list[dict[str, Any]]], env: str, title: str, 
     import json
 
     from scots_core.envs import maze_geometry
-    from scots_core.evaluate import EpisodeResult, summarize
+    from scots_core.evaluate import EpisodeResult, rollout_paths, summarize
     from scots_core.plots import plot_rollouts
 
     results = sorted((EpisodeResult(**e) for part in parts for e in part), key=lambda r: (r.task_id, r.index))
@@ -226,10 +226,7 @@ def evaluate_summarize(parts: list[list[dict[str, Any]]], env: str, title: str, 
     summary["env"] = env
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths: dict[int, list[tuple[list[list[float]], bool]]] = {}
-    for r in results:
-        if r.path is not None:
-            paths.setdefault(r.task_id, []).append((r.path, r.success))
+    paths = rollout_paths(results)
     png = plot_rollouts(
         paths, maze_geometry(env), out / ".eval.png.tmp.png", title=f"{title}: success {summary['success']:.2f}"
     )
