@@ -1,7 +1,7 @@
 """Benchmark evaluation throughput: episodes and env steps per second with 1 vs 2 parallel workers
 (one MuJoCo env per worker, reused), for a GCRL policy and the HD planner, on the same episodes side by side.
 
-    .venv/bin/python bench/bench_eval.py [--checkpoint DIR ...] [--episodes 4] [--max-steps 1000]
+    .venv/bin/python bench/bench_eval.py [--checkpoint DIR ...] [--episodes 10] [--max-steps 1000]
 
 Without --checkpoint it trains two small checkpoints (GCIQL and HD, `smoke` profile) on a freshly generated
 20-episode dataset; their policies fail most tasks, so episodes run the full step budget (the worst case).
@@ -40,7 +40,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--checkpoint", type=Path, nargs="*", default=None)
     p.add_argument("--env", default="pointmaze-medium-v0")
-    p.add_argument("--episodes", type=int, default=4, help="episodes per task (5 tasks)")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per task (5 tasks)")
     p.add_argument("--max-steps", type=int, default=1000)
     p.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "eval.json")
     args = p.parse_args()

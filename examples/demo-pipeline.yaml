@@ -8,19 +8,19 @@ episodes: 1000
 seed: 0
 augment_profile: cpu
 augment_overrides:
-  embed: {steps: 1500}
-  invdyn: {steps: 1000}
+  embed: {steps: 1000}
+  invdyn: {steps: 500}
   stitcher: {steps: 1500}
-  stitch: {num_train: 200, num_val: 20, chunk_trajectories: 110}
+  stitch: {num_train: 100, num_val: 10, chunk_trajectories: 55}
 agents: [gciql, hd]
 train_profile: cpu
 train_overrides:
-  gciql: {steps: 3000, threads: 1}
+  gciql: {steps: 2000, threads: 1}
   hd:
     threads: 1
-    high: {steps: 600}
-    low: {steps: 600}
-    controller: {steps: 3000, threads: 1}
+    high: {d_model: 64, depth: 2, steps: 500}
+    low: {d_model: 64, depth: 2, steps: 500}
+    controller: {steps: 2000, threads: 1}
 seeds: [0]
 eval_episodes: 4
 max_steps: 1000
