@@ -3,6 +3,9 @@
     generate (unless a dataset_id is given) -> augment -> train (agents x {original, augmented} x seeds)
     -> evaluate (one per train job, submitted as soon as its train job succeeds)
 
+HD's controller is by default the GCIQL trained on the original data with the same seed (SCoTS's setup),
+so HD's train jobs are submitted once that GCIQL train job has succeeded.
+
 The phase is read off the children every tick (nothing else is stored), and every child is submitted with a
 key derived from the pipeline's idempotency key, so a restarted server or a repeated tick never creates a
 child twice. A failed or cancelled child fails the pipeline and cancels the rest. When every evaluation has
@@ -18,7 +21,7 @@ from sqlalchemy.orm import Session
 
 from service import repo, results
 from service.models import Job, JobStatus
-from service.schemas import AugmentJob, ChildSpec, EvaluateJob, GenerateJob, PipelineJob, TrainJob
+from service.schemas import AgentName, AugmentJob, ChildSpec, EvaluateJob, GenerateJob, PipelineJob, TrainJob
 
 Submit = Callable[[Session, ChildSpec, str, str], tuple[Job, bool]]
 
@@ -80,16 +83,28 @@ def advance(session: Session, job: Job, submit: Submit) -> str | None:
     cells = [(a, d, s) for a in spec.agents for d in ("original", "augmented") for s in spec.seeds]
     submitted = []
     evaluations: list[Job | None] = []
-    for agent, data, seed in cells:
+
+    def train_body(agent: AgentName, data: str, seed: int, controller_id: str | None = None) -> TrainJob:
         ids = [dataset_id] if data == "original" else ([aug_id] if spec.aug_only else [dataset_id, aug_id])
-        body = TrainJob(
+        overrides = spec.train_overrides.get(agent, {})
+        return TrainJob(
             agent=agent,
             dataset_ids=ids,
             profile=spec.train_profile,
             seed=seed,
-            overrides=spec.train_overrides.get(agent, {}),
+            overrides=overrides,
+            controller_id=controller_id,
         )
-        train = child(f"train/{agent}/{data}/s{seed}", body)
+
+    for agent, data, seed in cells:
+        controller_id = None
+        if agent == "hd" and spec.hd_controller == "gciql-original":
+            ctrl = child(f"train/gciql/original/s{seed}", train_body("gciql", "original", seed))
+            if ctrl is None or ctrl.status != JobStatus.SUCCEEDED:
+                evaluations.append(None)  # HD waits for its controller
+                continue
+            controller_id = str(ctrl.result["checkpoint_id"])  # type: ignore[index]
+        train = child(f"train/{agent}/{data}/s{seed}", train_body(agent, data, seed, controller_id))
         if train is None:
             submitted.append(f"train {agent}/{data}/s{seed}")
             evaluations.append(None)

@@ -149,6 +149,11 @@ class PipelineJob(_Spec):
     )
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1, description="Agent seeds")
     aug_only: bool = Field(True, description="Augmented runs train on augmented data only (SCoTS's default)")
+    hd_controller: Literal["gciql-original", "own"] = Field(
+        "gciql-original",
+        description="HD's low-level controller: the GCIQL trained on the original data with the same seed (as "
+        "SCoTS does; trained even when gciql is not in agents), or one trained on HD's own data",
+    )
     eval_episodes: int = Field(10, gt=0, description="Evaluation episodes per task")
     eval_tasks: list[int] = Field(default_factory=lambda: [1, 2, 3, 4, 5], min_length=1, description="Task ids")
     max_steps: int = Field(1000, gt=0, description="Evaluation step budget")

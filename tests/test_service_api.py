@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import io
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from fastapi.testclient import TestClient
 from service_helpers import AUTH, settings_for
 
@@ -183,3 +185,17 @@ def test_logs_offset(client):
     rest = client.get(f"/v1/jobs/{job['id']}/logs", params={"offset": out["lines"][0]["id"]}).json()
     assert [ln["message"] for ln in rest["lines"]] == ["line 1", "line 2"]
     assert rest["next_offset"] == out["next_offset"]
+
+
+@pytest.mark.parametrize(
+    "path", sorted((Path(__file__).parent.parent / "examples").glob("*.yaml")), ids=lambda p: p.name
+)
+def test_every_example_spec_validates(path):
+    from service.schemas import JobRequest, PipelineJob, SweepJob
+
+    body = yaml.safe_load(path.read_text())
+    req = JobRequest.model_validate({"spec": body})
+    if isinstance(req.spec, PipelineJob):
+        req.spec.resolved()  # profiles and overrides of every child resolve
+    if isinstance(req.spec, SweepJob):
+        assert req.spec.children()
