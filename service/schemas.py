@@ -247,6 +247,18 @@ class JobOut(BaseModel):
     children: list[str] = Field(default_factory=list)
 
 
+class ChunkOut(BaseModel):
+    stage: str
+    index: int
+    status: str
+    attempts: int
+    error: str
+    started_at: datetime | None
+    finished_at: datetime | None
+    seconds: float | None = Field(None, description="The task's own run time, as it reported it")
+    node: str | None = Field(None, description="Ray node that ran the successful attempt")
+
+
 class JobList(BaseModel):
     jobs: list[JobOut]
     next_page_token: str | None

@@ -52,6 +52,10 @@ def test_smoke_pipeline_runs_every_phase_and_returns_the_table(served):
     assert set(arts) == {"eval", "plot"}
     detail = json.loads(served.get(f"/v1/artifacts/{arts['eval']['id']}/download").content)
     assert set(detail["tasks"]) == {"1", "3"} and len(detail["episodes_detail"]) == 2
+    chunks = served.get(f"/v1/jobs/{ev}/chunks").json()
+    assert [c["stage"] for c in chunks] == ["episodes", "summary"]
+    assert all(c["status"] == "SUCCEEDED" and c["attempts"] == 1 and c["node"] for c in chunks)
+    assert served.get("/v1/jobs/nope/chunks").status_code == 404
     # resubmitting the same pipeline returns it, without new children
     again = served.post("/v1/jobs", json={"spec": spec}, headers=AUTH)
     assert again.status_code == 200 and again.json()["id"] == job["id"]

@@ -17,6 +17,7 @@ from service.api.deps import AuthDep, SessionDep
 from service.models import Artifact, Job, JobStatus
 from service.schemas import (
     AugmentJob,
+    ChunkOut,
     EvaluateJob,
     GenerateJob,
     JobList,
@@ -144,6 +145,30 @@ def _job_or_404(session: Session, job_id: str) -> Job:
 @router.get("/{job_id}", response_model=JobOut)
 def get_job(job_id: str, session: SessionDep) -> JobOut:
     return to_out(session, _job_or_404(session, job_id))
+
+
+@router.get("/{job_id}/chunks", response_model=list[ChunkOut])
+def job_chunks(job_id: str, session: SessionDep) -> list[ChunkOut]:
+    """Every chunk of the job: stage, index, status, attempts, last error, timings and the node it ran on."""
+    _job_or_404(session, job_id)
+    out = []
+    for c in repo.chunks_of(session, job_id):
+        result = c.result or {}
+        secs = result.get("seconds")
+        out.append(
+            ChunkOut(
+                stage=c.stage,
+                index=c.chunk_index,
+                status=c.status,
+                attempts=c.attempts,
+                error=c.error,
+                started_at=c.started_at,
+                finished_at=c.finished_at,
+                seconds=float(secs) if isinstance(secs, int | float) else None,
+                node=result.get("node"),
+            )
+        )
+    return out
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut)
