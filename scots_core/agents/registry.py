@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -186,8 +187,6 @@ def train(
     controller: GCAgent | None = None,
 ) -> Trained:
     """Train on the concatenation of `datasets` (e.g. original + augmented: OGBench's aug_only = False)."""
-    import time
-
     data = concat(list(datasets)) if len(datasets) > 1 else datasets[0]
     dims = (data.obs_dim, data.act_dim)
     torch.manual_seed(seed)
