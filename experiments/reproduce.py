@@ -28,10 +28,8 @@ from scots_core.agents.registry import load_trained
 from scots_core.augment import augment
 from scots_core.config import augment_spec, config_hash
 from scots_core.datasets import load_npz
-from scots_core.envs import maze_geometry
-from scots_core.evaluate import evaluate_checkpoint, results_json, rollout_paths
+from scots_core.evaluate import evaluate_checkpoint, write_report
 from scots_core.generate import default_generate_config, generate_dataset
-from scots_core.plots import plot_rollouts
 
 # success rates (%) the paper and OGBench report for these cells (scots-method.md §10.1, §11e)
 PAPER: dict[tuple[str, str, str], str] = {
@@ -93,11 +91,7 @@ def run_cell(
     summary, results = evaluate_checkpoint(
         ck, env, args.episodes, seed=1000 + seed, max_steps=args.max_steps, workers=args.workers
     )
-    summary["episodes_detail"] = results_json(results)
-    out.write_text(json.dumps(summary, indent=2))
-    paths = rollout_paths(results)
-    title = f"{ck.parent.name}/{ck.name} on {env}: success {summary['success']:.2f}"
-    plot_rollouts(paths, maze_geometry(env), ck / f"eval-{env}.png", title=title)
+    write_report(summary, results, out, ck / f"eval-{env}.png", f"{ck.parent.name}/{ck.name} on {env}", env)
     log(f"  {ck.name}: success {summary['success']:.3f} ({summary['seconds']:.0f} s eval)")
     return summary
 

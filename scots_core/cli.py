@@ -237,16 +237,14 @@ def evaluate(
     plot: Annotated[Path | None, typer.Option(help="Rollout PNG (default DIR/eval-ENV.png)")] = None,
 ) -> None:
     """MuJoCo success rate on OGBench's evaluation tasks; prints JSON (per task and overall) + a PNG."""
-    from scots_core.evaluate import evaluate_checkpoint, parse_tasks, results_json, rollout_paths
-    from scots_core.plots import plot_rollouts
+    from scots_core.envs import maze_geometry
+    from scots_core.evaluate import evaluate_checkpoint, parse_tasks, write_report
 
     try:
         task_ids = parse_tasks(tasks)
-        maze_env = make_env(env)
+        maze_geometry(env)
     except (ValueError, UnknownNameError) as exc:
         _fail(str(exc))
-    geometry = maze_env.geometry
-    maze_env.close()
     if not (checkpoint / "agent.pt").is_file():
         _fail(f"{checkpoint} is not a checkpoint directory (no agent.pt)")
     if episodes < 1 or max_steps < 1 or workers < 1:
@@ -263,14 +261,10 @@ def evaluate(
             progress=lambda d, t: progress("evaluate", d, t),
         )
     summary["checkpoint"] = str(checkpoint)
-    summary["episodes_detail"] = results_json(results)
     json_out = json_out or checkpoint / f"eval-{env}.json"
-    json_out.write_text(json.dumps(summary, indent=2))
-    paths = rollout_paths(results)
     plot = plot or checkpoint / f"eval-{env}.png"
-    plot_rollouts(paths, geometry, plot, title=f"{checkpoint.name} on {env}: success {summary['success']:.2f}")
-    short = {k: v for k, v in summary.items() if k != "episodes_detail"}
-    print(json.dumps(short, indent=2))
+    write_report(summary, results, json_out, plot, f"{checkpoint.name} on {env}", env)
+    print(json.dumps(summary, indent=2))
     err_console.print(f"json: {json_out}\nplot: {plot}")
 
 

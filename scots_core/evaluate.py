@@ -201,3 +201,24 @@ def rollout_paths(results: Sequence[EpisodeResult]) -> dict[int, list[tuple[list
 
 def results_json(results: Sequence[EpisodeResult]) -> list[dict[str, Any]]:
     return [{k: v for k, v in asdict(r).items() if k != "path"} for r in results]
+
+
+def write_report(
+    summary: dict[str, Any], results: Sequence[EpisodeResult], json_path: Path, png_path: Path, title: str, env: str
+) -> None:
+    """The evaluation's files: JSON (summary + one row per episode) and the rollout PNG, each written to a
+    temp file and renamed into place."""
+    import json
+    import os
+
+    from scots_core.envs import maze_geometry
+    from scots_core.plots import plot_rollouts
+
+    tmp_png = png_path.with_name(f".{png_path.stem}.tmp.png")
+    plot_rollouts(
+        rollout_paths(results), maze_geometry(env), tmp_png, title=f"{title}: success {summary['success']:.2f}"
+    )
+    os.replace(tmp_png, png_path)
+    tmp_json = json_path.with_name(f".{json_path.name}.tmp")
+    tmp_json.write_text(json.dumps({**summary, "episodes_detail": results_json(results)}, indent=2))
+    os.replace(tmp_json, json_path)

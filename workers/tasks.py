@@ -215,26 +215,13 @@ def evaluate_chunk(
 
 def evaluate_summarize(parts: list[list[dict[str, Any]]], env: str, title: str, out_dir: str) -> dict[str, Any]:
     """Per-task and overall success from the chunks' episodes; eval.json + eval.png."""
-    import json
-
-    from scots_core.envs import maze_geometry
-    from scots_core.evaluate import EpisodeResult, rollout_paths, summarize
-    from scots_core.plots import plot_rollouts
+    from scots_core.evaluate import EpisodeResult, summarize, write_report
 
     results = sorted((EpisodeResult(**e) for part in parts for e in part), key=lambda r: (r.task_id, r.index))
-    summary = summarize(results)
-    summary["env"] = env
+    summary = {**summarize(results), "env": env}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = rollout_paths(results)
-    png = plot_rollouts(
-        paths, maze_geometry(env), out / ".eval.png.tmp.png", title=f"{title}: success {summary['success']:.2f}"
-    )
-    os.replace(png, out / "eval.png")
-    detail = {**summary, "episodes_detail": [{k: v for k, v in vars(r).items() if k != "path"} for r in results]}
-    tmp = out / ".eval.json.tmp"
-    tmp.write_text(json.dumps(detail, indent=2))
-    os.replace(tmp, out / "eval.json")
+    write_report(summary, results, out / "eval.json", out / "eval.png", title, env)
     return {"files": [_file_entry(out / "eval.json"), _file_entry(out / "eval.png")], "summary": summary}
 
 
