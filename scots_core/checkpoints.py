@@ -56,6 +56,7 @@ def stitcher_state(model: StitcherModel, obs_dim: int) -> dict[str, Any]:
         "norm": model.normalizer.to_dict(),
         "obs_dim": obs_dim,
         "bounds": None if model.bounds is None else [b.tolist() for b in model.bounds],
+        "frame_scale": None if model.frame_scale is None else model.frame_scale.tolist(),
     }
 
 
@@ -64,7 +65,8 @@ def stitcher_from_state(ck: dict[str, Any]) -> StitcherModel:
     dit = build_dit(ck["obs_dim"], cfg)
     dit.load_state_dict(ck["state"])
     bounds = None if ck.get("bounds") is None else tuple(np.asarray(b, np.float32) for b in ck["bounds"])
-    return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg, bounds)  # type: ignore[arg-type]
+    scale = None if ck.get("frame_scale") is None else np.asarray(ck["frame_scale"], np.float32)
+    return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg, bounds, scale)  # type: ignore[arg-type]
 
 
 def save_stitcher(path: Path, model: StitcherModel, obs_dim: int) -> None:

@@ -72,6 +72,12 @@ class StitcherConfig(_Frozen):
     clip_denoised: bool = Field(
         False, description="Clamp x̂0 to the training data's box while sampling (needed by briefly trained models)"
     )
+    frame: Literal["global", "start"] = Field(
+        "global",
+        description="Coordinates the diffusion runs in: 'global' = the dataset-normalised states (the paper); "
+        "'start' = displacement from the window's first state, scaled to unit spread, with both endpoints' "
+        "global states as a per-window condition (resolves 1-step detail a briefly trained model blurs)",
+    )
     log_every: int = Field(1000, gt=0, description="Steps between logged metric rows")
 
 
@@ -132,10 +138,10 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
             "batch_size": 64,
             "ema": 0.999,
             "clip_denoised": True,
-            # measured on the cpu-trained stitcher (replay error of windows bridging real endpoints):
-            # temperature 0.5 -> 0.109, 0.2 -> 0.045, 0.1 -> 0.039; 10 DDIM steps cost half of 20 for +10 %
-            "temperature": 0.2,
-            "sample_steps": 10,
+            # 4000 steps resolve the 1-step detail only in the start frame (experiments/stitcher_bridge.py, medium,
+            # windows bridging real endpoints, replay error mean / first step): global frame 0.020 / 0.23,
+            # start frame 0.009 / 0.05; there the paper's sampler (20 DDIM steps, temperature 0.5) is best
+            "frame": "start",
             "log_every": 250,
         },
         "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000, "knn_backend": "kdtree"},
@@ -152,6 +158,7 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
             "batch_size": 16,
             "ema": 0.9,
             "clip_denoised": True,
+            "frame": "start",  # the cpu profile's path
             "sample_steps": 4,
             "log_every": 10,
         },

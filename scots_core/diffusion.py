@@ -8,6 +8,12 @@ m in {0..H-2} per batch and repeats state m to the end ("arrive, then stay"). EM
 Sampling: deterministic DDIM on a uniform grid of `sample_steps` + 1 times from 1 to 1e-3, initial noise
 scaled by the temperature, the fixed entries reset to the prior after every step. The sampled endpoints
 are the conditioning states exactly.
+
+Frames (`StitcherConfig.frame`): 'global' diffuses the dataset-normalised states (the paper). 'start' diffuses
+r_k = (g_k - g_0) / scale, the displacement from the window's first state in units of the typical window
+displacement, and gives the DiT both endpoints' normalised states as a per-window condition (so it still knows
+where the walls are). A pointmaze step is ~0.02 dataset-std units; in the start frame it is ~0.1, so a model
+with the same relative precision places the states next to the fixed endpoints ~5x closer.
 """
 
 from __future__ import annotations
@@ -48,14 +54,36 @@ def apply_mask_strategy(x0: torch.Tensor, m: int) -> torch.Tensor:
     return out
 
 
-def diffusion_loss(model: DiT1D, x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
-    """ε-prediction MSE over the non-fixed entries; x0 [B, H, D], t [B], eps [B, H, D]."""
+@dataclass(frozen=True)
+class StartFrame:
+    """Window coordinates relative to the first state: r_k = (g_k - g_0) / scale, g = normalised states."""
+
+    scale: torch.Tensor  # [D], normalised units
+
+    def encode(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B, H, D] normalised windows -> (r [B, H, D], condition [B, 2D] = (g_0, g_H-1))."""
+        return (g - g[:, :1]) / self.scale, torch.cat([g[:, 0], g[:, -1]], dim=-1)
+
+    def decode(self, r: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
+        return first[:, None] + r * self.scale
+
+    @staticmethod
+    def fit(windows: torch.Tensor) -> StartFrame:
+        """Scale = root-mean-square first-to-last displacement per dimension of sample windows [B, H, D]."""
+        disp = windows[:, -1] - windows[:, 0]
+        return StartFrame(disp.pow(2).mean(0).sqrt().clamp_min(1e-6))
+
+
+def diffusion_loss(
+    model: DiT1D, x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor, cond: torch.Tensor | None = None
+) -> torch.Tensor:
+    """ε-prediction MSE over the non-fixed entries; x0 [B, H, D], t [B], eps [B, H, D], cond [B, C] or None."""
     alpha, sigma = alpha_sigma(t)
     xt = alpha[:, None, None] * x0 + sigma[:, None, None] * eps
     fix = endpoint_mask(x0.shape[1])
     xt[:, fix] = x0[:, fix]
     free = (~fix).to(x0.dtype)[None, :, None]
-    err = (model(xt, t) - eps) ** 2 * free
+    err = (model(xt, t, cond) - eps) ** 2 * free
     return err.sum() / (free.sum() * x0.shape[0] * x0.shape[2])
 
 
@@ -69,6 +97,7 @@ def ddim_inpaint(
     temperature: float,
     noise: torch.Tensor,
     clip: tuple[torch.Tensor, torch.Tensor] | None = None,
+    cond: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Sample windows [B, H, D] whose first/last states are `first`/`last` [B, D] (normalised).
 
@@ -82,7 +111,7 @@ def ddim_inpaint(
     for t_now, t_next in itertools.pairwise(grid):
         a_now, s_now = alpha_sigma(t_now)
         a_next, s_next = alpha_sigma(t_next)
-        eps = model(x, t_now.expand(b))
+        eps = model(x, t_now.expand(b), cond)
         x0_hat = (x - s_now * eps) / a_now
         if clip is not None:
             x0_hat = torch.maximum(torch.minimum(x0_hat, clip[1]), clip[0])
@@ -99,7 +128,8 @@ class StitcherModel:
     ema: DiT1D
     normalizer: Normalizer
     cfg: StitcherConfig
-    bounds: tuple[np.ndarray, np.ndarray] | None = None  # normalised per-dim (min, max) of the training data
+    bounds: tuple[np.ndarray, np.ndarray] | None = None  # per-dim (min, max) of the training data, model frame
+    frame_scale: np.ndarray | None = None  # the start frame's scale [D]; None = global frame
 
     def sample(self, first: np.ndarray, last: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Raw-unit windows [B, H, D] bridging raw `first` -> `last` [B, D]; endpoints exact."""
@@ -114,8 +144,15 @@ class StitcherModel:
         if self.cfg.clip_denoised and self.bounds is not None:
             clip = (torch.from_numpy(self.bounds[0]), torch.from_numpy(self.bounds[1]))
         h, steps, temp = self.cfg.horizon, self.cfg.sample_steps, self.cfg.temperature
-        x = ddim_inpaint(self.ema, f, g, h, steps, temp, torch.from_numpy(noise), clip).numpy()
-        out = self.normalizer.unnormalize(x)
+        if self.frame_scale is None:
+            x = ddim_inpaint(self.ema, f, g, h, steps, temp, torch.from_numpy(noise), clip)
+        else:
+            frame = StartFrame(torch.from_numpy(self.frame_scale))
+            cond = torch.cat([f, g], dim=-1)
+            start, end = torch.zeros_like(f), (g - f) / frame.scale
+            r = ddim_inpaint(self.ema, start, end, h, steps, temp, torch.from_numpy(noise), clip, cond)
+            x = frame.decode(r, f)
+        out = self.normalizer.unnormalize(x.numpy())
         out[:, 0], out[:, -1] = first, last  # exact in raw units (no normalise round trip)
         return out
 
@@ -127,7 +164,8 @@ class StitcherResult:
 
 
 def build_dit(obs_dim: int, cfg: StitcherConfig) -> DiT1D:
-    return DiT1D(obs_dim, cfg.horizon, cfg.d_model, cfg.depth, cfg.heads, cfg.mlp_ratio)
+    cond_dim = 2 * obs_dim if cfg.frame == "start" else 0
+    return DiT1D(obs_dim, cfg.horizon, cfg.d_model, cfg.depth, cfg.heads, cfg.mlp_ratio, cond_dim)
 
 
 def train_stitcher(
@@ -149,6 +187,10 @@ def train_stitcher(
         raise ValueError(f"no episode has {span} rows: lower {prefix}.horizon")
     obs = torch.from_numpy(normalizer.normalize(dataset.observations))
     offsets = torch.arange(cfg.horizon) * stride
+    frame = None
+    if cfg.frame == "start":  # fitted on up to 20k windows drawn from their own stream (training draws unchanged)
+        probe = np.random.default_rng(np.random.SeedSequence([seed, 0xF4A])).choice(starts, min(len(starts), 20_000))
+        frame = StartFrame.fit(obs[torch.from_numpy(probe)[:, None] + offsets])
     model = build_dit(dataset.obs_dim, cfg)
     ema = copy.deepcopy(model).requires_grad_(False).eval()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -160,9 +202,12 @@ def train_stitcher(
         x0 = obs[rows]
         if cfg.mask_strategy:
             x0 = apply_mask_strategy(x0, int(rng.integers(cfg.horizon - 1)))
+        cond = None
+        if frame is not None:
+            x0, cond = frame.encode(x0)
         t = torch.from_numpy(rng.uniform(T_MIN, 1.0, size=cfg.batch_size).astype(np.float32))
         eps = torch.from_numpy(rng.standard_normal(x0.shape).astype(np.float32))
-        loss = diffusion_loss(model, x0, t, eps)
+        loss = diffusion_loss(model, x0, t, eps, cond)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -172,8 +217,12 @@ def train_stitcher(
                 ep.lerp_(p, 1 - cfg.ema)
         if log.due(step):
             log.add(step, {f"{prefix}/loss": float(loss.detach()), f"{prefix}/lr": float(sched.get_last_lr()[0])})
-    bounds = (obs.min(0).values.numpy(), obs.max(0).values.numpy())
-    return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds), log.rows)
+    if frame is None:
+        bounds = (obs.min(0).values.numpy(), obs.max(0).values.numpy())
+        return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds), log.rows)
+    r, _ = frame.encode(obs[torch.from_numpy(probe)[:, None] + offsets])
+    bounds = (r.amin((0, 1)).numpy(), r.amax((0, 1)).numpy())
+    return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds, frame.scale.numpy()), log.rows)
 
 
 def sampling_flops(model: DiT1D, horizon: int, windows: int, steps: int) -> float:

@@ -139,9 +139,19 @@ class DiTBlock(nn.Module):
 class DiT1D(nn.Module):
     """DiT over a sequence of H states: [B, H, obs_dim] x noise level t [B] -> ε prediction [B, H, obs_dim]."""
 
-    def __init__(self, obs_dim: int, horizon: int, d_model: int, depth: int, heads: int, mlp_ratio: float = 4.0):
+    def __init__(
+        self,
+        obs_dim: int,
+        horizon: int,
+        d_model: int,
+        depth: int,
+        heads: int,
+        mlp_ratio: float = 4.0,
+        cond_dim: int = 0,
+    ):
         super().__init__()
-        self.proj = nn.Linear(obs_dim, d_model)
+        self.cond_dim = cond_dim  # > 0: a per-window vector [B, cond_dim] appended to every token's input
+        self.proj = nn.Linear(obs_dim + cond_dim, d_model)
         self.register_buffer("pos", sinusoidal_positions(horizon, d_model))
         self.t_embed = FourierTimeEmbedding(128)
         self.t_map = nn.Sequential(nn.Linear(128, d_model), nn.Mish(), nn.Linear(d_model, d_model), nn.Mish())
@@ -166,7 +176,11 @@ class DiT1D(nn.Module):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        if self.cond_dim:
+            if cond is None:
+                raise ValueError(f"this DiT needs a condition of {self.cond_dim} features per window")
+            x = torch.cat([x, cond[:, None, :].expand(-1, x.shape[1], -1)], dim=-1)
         h = self.proj(x) + self.pos[None]
         c = self.t_map(self.t_embed(t))
         for block in self.blocks:

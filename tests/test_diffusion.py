@@ -3,11 +3,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
+from scots_core.checkpoints import stitcher_from_state, stitcher_state
 from scots_core.config import StitcherConfig
 from scots_core.datasets import Normalizer
 from scots_core.diffusion import (
+    StartFrame,
     StitcherModel,
     alpha_sigma,
     apply_mask_strategy,
@@ -68,13 +71,34 @@ def test_inpainted_endpoints_are_exact():
     assert np.array_equal(w[:, 0], f) and np.array_equal(w[:, -1], g)
 
 
-def test_training_reduces_loss_and_refinement_keeps_endpoints(stitch_small):
+def test_start_frame_coordinates_and_scale():
+    g = torch.tensor([[[1.0, 2.0], [1.5, 2.0], [3.0, 1.0]], [[0.0, 0.0], [0.0, 1.0], [-1.0, 3.0]]])
+    frame = StartFrame.fit(g)
+    # RMS of the first-to-last displacement: dx (2, -1) -> sqrt(2.5), dy (-1, 3) -> sqrt(5)
+    np.testing.assert_allclose(frame.scale.numpy(), [math.sqrt(2.5), math.sqrt(5.0)], rtol=1e-6)
+    r, cond = frame.encode(g)
+    np.testing.assert_allclose(r[:, 0].numpy(), 0.0)
+    np.testing.assert_allclose(r[0, 2].numpy(), [2.0 / math.sqrt(2.5), -1.0 / math.sqrt(5.0)], rtol=1e-6)
+    np.testing.assert_allclose(cond.numpy(), [[1.0, 2.0, 3.0, 1.0], [0.0, 0.0, -1.0, 3.0]])
+    np.testing.assert_allclose(frame.decode(r, g[:, 0]).numpy(), g.numpy(), rtol=1e-6)
+
+
+def test_conditioned_dit_refuses_a_missing_condition():
+    model = build_dit(2, TINY.model_copy(update={"frame": "start"}))
+    assert model.proj.in_features == 2 + 4
+    with pytest.raises(ValueError, match="condition"):
+        model(torch.zeros(1, 6, 2), torch.ones(1))
+
+
+@pytest.mark.parametrize("frame", ["global", "start"])
+def test_training_reduces_loss_and_refinement_keeps_endpoints(stitch_small, frame):
     _, ds = stitch_small
     norm = Normalizer.fit(ds.observations)
     cfg = StitcherConfig(
         horizon=6, d_model=32, depth=1, heads=2, steps=150, batch_size=32, ema=0.9, sample_steps=4, log_every=25
-    )
+    ).model_copy(update={"frame": frame, "clip_denoised": frame == "start"})
     res = train_stitcher(ds, norm, cfg, seed=0)
+    assert (res.model.frame_scale is not None) == (frame == "start")
     losses = [i["stitcher/loss"] for _, i in res.history]
     assert np.mean(losses[-3:]) < losses[0]
     # refine 3 trajectories of 1 + 4*5 states made of dataset states
@@ -88,3 +112,8 @@ def test_training_reduces_loss_and_refinement_keeps_endpoints(stitch_small):
     # the same trajectories refined as part of a different chunk get the same noise, hence the same states
     again = refine_trajectories(res.model, trajs[1:], RefineConfig(batch_windows=4), seed=0, first=1)
     np.testing.assert_allclose(again, out[1:], rtol=1e-5)  # equal up to float32 GEMM rounding
+    # a checkpoint round trip keeps the frame and the clip box: the same noise gives the same windows
+    back = stitcher_from_state(stitcher_state(res.model, ds.obs_dim))
+    f, g = trajs[:, 0], trajs[:, 5]
+    noise = np.random.default_rng(3).standard_normal((3, 6, 2)).astype(np.float32)
+    np.testing.assert_allclose(back.sample_with_noise(f, g, noise), res.model.sample_with_noise(f, g, noise), rtol=1e-6)
