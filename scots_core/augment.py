@@ -320,13 +320,16 @@ def augment(
         stitched, refined = [], []
         timings["stitch"] = timings["refine"] = 0.0
         total = spec.stitch.num_train + spec.stitch.num_val
-        for first, count in chunk_ranges(spec):
+        parts = chunk_ranges(spec)  # all stitching first (seconds), then all refinement (minutes)
+        for first, count in parts:
             t0 = time.perf_counter()
             stitched.append(stitch_part(pool, index, models, spec, first, count))
             timings["stitch"] += time.perf_counter() - t0
             report("stitch", first + count, total)
+        report("refine", 0, total)
+        for (first, count), part in zip(parts, stitched, strict=True):
             t0 = time.perf_counter()
-            refined.append(refine_part(stitched[-1], models, spec, first))
+            refined.append(refine_part(part, models, spec, first))
             timings["refine"] += time.perf_counter() - t0
             report("refine", first + count, total)
         t0 = time.perf_counter()
