@@ -105,19 +105,21 @@ def table(out: Path, mazes: list[str], agents: list[str]) -> str:
     for maze in mazes:
         for agent in agents:
             row = []
-            seeds = []
+            counts = []
             for data in ("original", "scots"):
-                vals = []
-                for f in sorted((out / maze / data).glob(f"{agent}-s*/eval-*.json")):
-                    vals.append(100 * json.loads(f.read_text())["success"])
-                    seeds.append(f.parent.name)
-                cells[f"{maze}/{data}/{agent}"] = vals
+                per_seed = {
+                    f.parent.name.rsplit("-", 1)[1]: 100 * json.loads(f.read_text())["success"]
+                    for f in sorted((out / maze / data).glob(f"{agent}-s*/eval-*.json"))
+                }
+                cells[f"{maze}/{data}/{agent}"] = per_seed  # {"s0": success %, ...}
+                vals = list(per_seed.values())
+                counts.append(len(vals))
                 if vals:
-                    std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+                    std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0  # sample std over seeds
                     row.append(f"{np.mean(vals):.0f}±{std:.0f}")
                 else:
                     row.append("–")
-            n = len(set(seeds))
+            n = str(counts[0]) if counts[0] == counts[1] else f"{counts[0]}/{counts[1]}"
             paper = [PAPER.get((maze, d, agent), "–") for d in ("original", "scots")]
             lines.append(f"| pointmaze-{maze}-stitch | {agent} | {row[0]} | {row[1]} | {n} | {paper[0]} | {paper[1]} |")
     (out / "table.json").write_text(json.dumps(cells, indent=2))
