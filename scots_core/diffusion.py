@@ -190,7 +190,8 @@ def train_stitcher(
     frame = None
     if cfg.frame == "start":  # fitted on up to 20k windows drawn from their own stream (training draws unchanged)
         probe = np.random.default_rng(np.random.SeedSequence([seed, 0xF4A])).choice(starts, min(len(starts), 20_000))
-        frame = StartFrame.fit(obs[torch.from_numpy(probe)[:, None] + offsets])
+        probe_windows = obs[torch.from_numpy(probe)[:, None] + offsets]
+        frame = StartFrame.fit(probe_windows)
     model = build_dit(dataset.obs_dim, cfg)
     ema = copy.deepcopy(model).requires_grad_(False).eval()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -220,7 +221,7 @@ def train_stitcher(
     if frame is None:
         bounds = (obs.min(0).values.numpy(), obs.max(0).values.numpy())
         return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds), log.rows)
-    r, _ = frame.encode(obs[torch.from_numpy(probe)[:, None] + offsets])
+    r, _ = frame.encode(probe_windows)
     bounds = (r.amin((0, 1)).numpy(), r.amax((0, 1)).numpy())
     return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds, frame.scale.numpy()), log.rows)
 
