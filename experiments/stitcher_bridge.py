@@ -3,6 +3,11 @@
     python experiments/stitcher_bridge.py runs/data/pointmaze-medium-stitch-v0.npz \
         runs/aug-medium-cpu2/checkpoints runs/aug-medium-cpu3/checkpoints --out bench/results/stitcher_bridge.json
 
+    # variants trained here (cpu profile + stitcher overrides), on the windows refinement bridges
+    python experiments/stitcher_bridge.py runs/data/pointmaze-medium-stitch-v0.npz runs/aug/checkpoints \
+        --min-xy-displacement 2 --train mask:mask_strategy=true,min_xy_displacement=0 \
+        --train nomask_all:min_xy_displacement=0 --sampler 20:0.5 --sampler 20:0.2
+
 For each checkpoint folder (an augment run's `checkpoints/`: stitcher + inverse dynamics), draw `--windows`
 real H-state windows of the dataset, keep their first and last state, and let the stitcher regenerate the
 H-2 states between them (what refinement does to every window of a stitched trajectory). The actions are
@@ -12,12 +17,16 @@ labelled by the same folder's inverse dynamics and every transition is replayed 
   (in a refined trajectory the first one is the junction between two windows);
 - `step_first`, `step_interior`, `step_last`: xy step lengths (the data's own mean is printed beside them).
 `--sampler steps:temperature` (repeatable) re-samples the same windows with other DDIM settings.
+`--train NAME:field=value,...` (repeatable) first trains a stitcher with the `--profile` settings and these
+`stitcher.` overrides on DATASET into `--work/NAME` (reused when its config is unchanged), with the inverse
+dynamics of the first checkpoints folder, and adds it to the comparison.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -26,9 +35,10 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from scots_core.checkpoints import load_invdyn, load_stitcher
-from scots_core.datasets import load_npz
-from scots_core.diffusion import StitcherModel
+from scots_core.checkpoints import load_invdyn, load_stitcher, save_stitcher
+from scots_core.config import augment_spec, parse_overrides
+from scots_core.datasets import Dataset, Normalizer, load_npz
+from scots_core.diffusion import StitcherModel, train_stitcher
 from scots_core.envs import make_env
 from scots_core.invdyn import label_actions
 
@@ -58,12 +68,39 @@ def bridge_stats(model: StitcherModel, invdyn_dir: Path, real: np.ndarray, env_n
     }
 
 
+def train_variant(ds: Dataset, item: str, base: Path, args: argparse.Namespace) -> Path:
+    """`NAME:field=value,...` -> a stitcher trained with the profile + overrides, in args.work/NAME."""
+    name, _, fields = item.partition(":")
+    over = parse_overrides([f"stitcher.{kv}" for kv in fields.split(",") if kv])
+    cfg = augment_spec(args.profile, args.seed, over, dataset=args.dataset.name).stitcher
+    out = args.work / name
+    if (out / "stitcher.pt").exists() and load_stitcher(out / "stitcher.pt").cfg == cfg:
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"training stitcher variant {name}: {fields or 'profile defaults'}", flush=True)
+    model = train_stitcher(ds, Normalizer.fit(ds.observations), cfg, args.seed).model
+    save_stitcher(out / "stitcher.pt", model, ds.obs_dim)
+    shutil.copyfile(base / "invdyn.pt", out / "invdyn.pt")
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("dataset", type=Path)
     p.add_argument("checkpoints", type=Path, nargs="+", help="augment runs' checkpoints/ folders")
     p.add_argument("--windows", type=int, default=500)
+    p.add_argument(
+        "--min-xy-displacement",
+        type=float,
+        default=0.0,
+        help="draw only windows whose endpoints are >= this apart in xy (2.0 = the stitching pool's filter: "
+        "the kind of window refinement bridges)",
+    )
     p.add_argument("--sampler", action="append", default=[], help="steps:temperature, besides the saved one")
+    p.add_argument("--train", action="append", default=[], metavar="NAME:FIELD=VALUE,...")
+    p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"], help="base of --train variants")
+    p.add_argument("--seed", type=int, default=0, help="seed of --train variants")
+    p.add_argument("--work", type=Path, default=Path("runs/stitcher-variants"))
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
@@ -72,10 +109,14 @@ def main() -> None:
     name = args.dataset.stem
     rows: list[dict[str, Any]] = []
     real_step = None
-    for ck in args.checkpoints:
+    folders = list(args.checkpoints) + [train_variant(ds, item, args.checkpoints[0], args) for item in args.train]
+    for ck in folders:
         saved = load_stitcher(ck / "stitcher.pt")
         h = saved.cfg.horizon
-        starts = np.random.default_rng(0).choice(ds.window_starts(h), args.windows)
+        starts = ds.window_starts(h)
+        if args.min_xy_displacement > 0:
+            starts = starts[ds.window_displacement(starts, h) >= args.min_xy_displacement]
+        starts = np.random.default_rng(0).choice(starts, args.windows)
         real = ds.observations[starts[:, None] + np.arange(h)]
         real_step = float(np.linalg.norm(np.diff(real[..., :2], axis=1), axis=2).mean())
         settings = [(saved.cfg.sample_steps, saved.cfg.temperature)]
@@ -85,15 +126,19 @@ def main() -> None:
             model = StitcherModel(saved.ema, saved.normalizer, cfg, saved.bounds, saved.frame_scale)
             stats = bridge_stats(model, ck, real, name)
             rows.append(
-                {"checkpoints": str(ck), "frame": cfg.frame, "train_steps": cfg.steps, **stats}
+                {"checkpoints": str(ck), "frame": cfg.frame, "train_steps": cfg.steps}
+                | {"mask_strategy": cfg.mask_strategy, "train_min_xy_displacement": cfg.min_xy_displacement, **stats}
                 | {"sample_steps": steps, "temperature": temp}
             )
 
-    table = Table(title=f"stitcher bridging {args.windows} real windows of {name} (data step {real_step:.3f})")
+    moving = f", moving >= {args.min_xy_displacement:g}" if args.min_xy_displacement > 0 else ""
+    table = Table(title=f"stitcher bridging {args.windows} real windows of {name}{moving} (data step {real_step:.3f})")
     for col in (
         "checkpoints",
         "frame",
         "train",
+        "mask",
+        "≥xy",
         "DDIM",
         "temp",
         "replay mean",
@@ -109,6 +154,8 @@ def main() -> None:
             r["checkpoints"],
             r["frame"],
             str(r["train_steps"]),
+            "on" if r["mask_strategy"] else "off",
+            f"{r['train_min_xy_displacement']:g}",
             str(r["sample_steps"]),
             f"{r['temperature']:g}",
             *(f"{r[k]:.4f}" for k in ("replay_mean", "replay_first", "replay_last")),
@@ -117,7 +164,8 @@ def main() -> None:
     Console(width=170).print(table)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"dataset": name, "data_step": real_step, "rows": rows}, indent=1))
+        meta = {"dataset": name, "min_xy_displacement": args.min_xy_displacement, "data_step": real_step}
+        args.out.write_text(json.dumps(meta | {"rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -235,6 +235,11 @@ def finalize(
         }
         for key, ds in (("stitched (unrefined)", raw_stitch), ("augmented", aug_train)):
             metrics[key].update(junction_error(ds, env, segments_for(spec.stitch, h), h, mcfg.replay_samples))
+        # windows refinement left stitched (refine.resample_invalid found no draw inside the data's support)
+        n_win = (refined.shape[1] - 1) // (h - 1)
+        inner = np.arange(refined.shape[1]) % (h - 1) != 0
+        same = (refined[:, inner] == stitched[:, inner]).reshape(len(refined), n_win, h - 2, -1).all(axis=(2, 3))
+        metrics["augmented"]["data/unrefined_window_fraction"] = float(same.mean()) if spec.refine.enabled else 1.0
         plot_trajectories(
             {"original": original, "augmented (SCoTS)": aug_train}, env.geometry, out_dir / f"{name}-augmented.png"
         )

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from scots_core.config import EmbedConfig, InvDynConfig, StitcherConfig
-from scots_core.datasets import Normalizer
+from scots_core.datasets import Normalizer, XYSupport
 from scots_core.diffusion import StitcherModel, build_dit
 from scots_core.invdyn import InverseDynamics
 from scots_core.nets import MLP
@@ -57,6 +57,13 @@ def stitcher_state(model: StitcherModel, obs_dim: int) -> dict[str, Any]:
         "obs_dim": obs_dim,
         "bounds": None if model.bounds is None else [b.tolist() for b in model.bounds],
         "frame_scale": None if model.frame_scale is None else model.frame_scale.tolist(),
+        "support": None
+        if model.support is None
+        else {
+            "origin": model.support.origin.tolist(),
+            "resolution": model.support.resolution,
+            "occupied": torch.from_numpy(model.support.occupied.astype(np.uint8)),
+        },
     }
 
 
@@ -66,7 +73,13 @@ def stitcher_from_state(ck: dict[str, Any]) -> StitcherModel:
     dit.load_state_dict(ck["state"])
     bounds = None if ck.get("bounds") is None else tuple(np.asarray(b, np.float32) for b in ck["bounds"])
     scale = None if ck.get("frame_scale") is None else np.asarray(ck["frame_scale"], np.float32)
-    return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg, bounds, scale)  # type: ignore[arg-type]
+    sup = ck.get("support")
+    support = (
+        None
+        if sup is None
+        else XYSupport(np.asarray(sup["origin"], np.float64), float(sup["resolution"]), sup["occupied"].numpy() > 0)
+    )
+    return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg, bounds, scale, support)  # type: ignore[arg-type]
 
 
 def save_stitcher(path: Path, model: StitcherModel, obs_dim: int) -> None:

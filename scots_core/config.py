@@ -78,6 +78,19 @@ class StitcherConfig(_Frozen):
         "'start' = displacement from the window's first state, scaled to unit spread, with both endpoints' "
         "global states as a per-window condition (resolves 1-step detail a briefly trained model blurs)",
     )
+    min_xy_displacement: float = Field(
+        0.0,
+        ge=0,
+        description="Train only on windows whose first and last state are >= this apart in xy (maze units); "
+        "0 = every window (the paper). Set to stitch.min_xy_displacement to train on the kind of window "
+        "refinement is asked to bridge",
+    )
+    support_resolution: float = Field(
+        0.1,
+        ge=0,
+        description="Side (maze units) of the xy grid squares recording where the training states lie, saved "
+        "with the model for refine.resample_invalid; 0 = none",
+    )
     log_every: int = Field(1000, gt=0, description="Steps between logged metric rows")
 
 
@@ -111,6 +124,13 @@ class RefineConfig(_Frozen):
 
     enabled: bool = Field(True, description="False = the paper's no-refinement ablation (raw stitched states)")
     batch_windows: int = Field(200, gt=0, description="Windows per denoiser batch (CPU sweet spot ~100-200)")
+    resample_invalid: int = Field(
+        0,
+        ge=0,
+        description="Redraw a window (fresh noise) up to this many times while one of its states falls in an xy "
+        "square no training state visits (inside a wall, across a corner); a window still outside then keeps its "
+        "stitched states. 0 = off (the paper). Needs a stitcher trained with support_resolution > 0",
+    )
 
 
 class AugmentSpec(_Frozen):
@@ -138,14 +158,21 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
             "batch_size": 64,
             "ema": 0.999,
             "clip_denoised": True,
-            # 4000 steps resolve the 1-step detail only in the start frame (experiments/stitcher_bridge.py, medium,
-            # windows bridging real endpoints, replay error mean / first step): global frame 0.020 / 0.23,
-            # start frame 0.009 / 0.05; there the paper's sampler (20 DDIM steps, temperature 0.5) is best
+            # experiments/stitcher_bridge.py on medium, windows moving >= 2 (what refinement bridges), replay error
+            # mean / first step: 4000 steps resolve the 1-step detail only in the start frame; the mask strategy
+            # (every batch "arrives at a random m, then stays") makes a short-trained model front-load long
+            # windows (first step 0.34 vs the data's 0.19; error 0.017 / 0.105), without it 0.023 / 0.013, and at
+            # temperature 0.2 0.009 / 0.008 (README, "Refinement error")
             "frame": "start",
+            "mask_strategy": False,
+            "min_xy_displacement": 2.0,
+            "temperature": 0.2,
             "log_every": 250,
         },
         "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000, "knn_backend": "kdtree"},
-        "refine": {"batch_windows": 200},
+        # a briefly trained stitcher cuts wall corners: 5.7 % of refined states lie in a wall, holding 64 % of
+        # the replay error (README, "Refinement error")
+        "refine": {"batch_windows": 200, "resample_invalid": 2},
     },
     "smoke": {
         "embed": {"hidden": (64, 64), "latent_dim": 8, "steps": 60, "batch_size": 128, "log_every": 20},
@@ -159,11 +186,14 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
             "ema": 0.9,
             "clip_denoised": True,
             "frame": "start",  # the cpu profile's path
+            "mask_strategy": False,
+            "min_xy_displacement": 2.0,
+            "temperature": 0.2,
             "sample_steps": 4,
             "log_every": 10,
         },
         "stitch": {"num_train": 6, "num_val": 2, "segments": 4, "chunk_trajectories": 4, "max_pool": 20_000},
-        "refine": {"batch_windows": 16},
+        "refine": {"batch_windows": 16, "resample_invalid": 1},
     },
 }
 

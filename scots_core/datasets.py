@@ -203,6 +203,11 @@ class Dataset:
         offset = np.arange(total) - run_begin[ep]
         return (self.episode_starts[ep] + offset).astype(np.int64)
 
+    def window_displacement(self, starts: np.ndarray, horizon: int) -> np.ndarray:
+        """xy distance between the first and the last state of the `horizon`-row windows at `starts`, [W]."""
+        xy = self.observations[:, :2]
+        return np.linalg.norm(xy[starts + horizon - 1] - xy[starts], axis=1)
+
     def windows(self, horizon: int, key: str = "observations", starts: np.ndarray | None = None) -> np.ndarray:
         """Stack of windows [W, horizon, dim] of the given array (a copy)."""
         arr = self.arrays()[key]
@@ -220,6 +225,38 @@ def concat(datasets: Sequence[Dataset]) -> Dataset:
         if d.arrays().keys() != keys:
             raise DatasetError(None, "datasets to concatenate have different keys")
     return Dataset(**{k: np.concatenate([d.arrays()[k] for d in datasets]) for k in keys})
+
+
+@dataclass(frozen=True, eq=False)
+class XYSupport:
+    """Where a dataset's states lie in xy: a grid of `resolution`-unit squares, True where >= 1 state falls.
+
+    Real pointmaze/antmaze states never enter a wall, so a generated state in an empty square (inside a wall,
+    or across a corner no trajectory ever cut) is one the simulator cannot hold."""
+
+    origin: np.ndarray  # [2] xy of the grid's lower corner
+    resolution: float
+    occupied: np.ndarray  # [nx, ny] bool
+
+    @classmethod
+    def fit(cls, xy: np.ndarray, resolution: float) -> XYSupport:
+        if resolution <= 0:
+            raise ValueError(f"support resolution must be > 0, got {resolution}")
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        origin = xy.min(0) - resolution
+        shape = np.floor((xy.max(0) + resolution - origin) / resolution).astype(np.int64) + 1
+        occupied = np.zeros(tuple(shape), dtype=bool)
+        ij = np.floor((xy - origin) / resolution).astype(np.int64)
+        occupied[ij[:, 0], ij[:, 1]] = True
+        return cls(origin=origin, resolution=float(resolution), occupied=occupied)
+
+    def contains(self, xy: np.ndarray) -> np.ndarray:
+        """[..., 2] -> [...] bool: the point's square holds a dataset state (False off the grid)."""
+        ij = np.floor((np.asarray(xy, np.float64) - self.origin) / self.resolution).astype(np.int64)
+        shape = np.asarray(self.occupied.shape)
+        on_grid = ((ij >= 0) & (ij < shape)).all(-1)
+        ij = np.clip(ij, 0, shape - 1)
+        return on_grid & self.occupied[ij[..., 0], ij[..., 1]]
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from scots_core.config import StitcherConfig
-from scots_core.datasets import Dataset, Normalizer
+from scots_core.datasets import Dataset, Normalizer, XYSupport
 from scots_core.nets import DiT1D
 from scots_core.training import TrainLog
 
@@ -130,6 +130,7 @@ class StitcherModel:
     cfg: StitcherConfig
     bounds: tuple[np.ndarray, np.ndarray] | None = None  # per-dim (min, max) of the training data, model frame
     frame_scale: np.ndarray | None = None  # the start frame's scale [D]; None = global frame
+    support: XYSupport | None = None  # where the training states lie in xy (for refine.resample_invalid)
 
     def sample(self, first: np.ndarray, last: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Raw-unit windows [B, H, D] bridging raw `first` -> `last` [B, D]; endpoints exact."""
@@ -185,6 +186,13 @@ def train_stitcher(
     starts = dataset.window_starts(span)
     if len(starts) == 0:
         raise ValueError(f"no episode has {span} rows: lower {prefix}.horizon")
+    if cfg.min_xy_displacement > 0:
+        moved = dataset.window_displacement(starts, span) >= cfg.min_xy_displacement
+        if not moved.any():
+            raise ValueError(
+                f"no {span}-row window moves >= {cfg.min_xy_displacement} in xy: lower {prefix}.min_xy_displacement"
+            )
+        starts = starts[moved]
     obs = torch.from_numpy(normalizer.normalize(dataset.observations))
     offsets = torch.arange(cfg.horizon) * stride
     frame = None
@@ -218,12 +226,13 @@ def train_stitcher(
                 ep.lerp_(p, 1 - cfg.ema)
         if log.due(step):
             log.add(step, {f"{prefix}/loss": float(loss.detach()), f"{prefix}/lr": float(sched.get_last_lr()[0])})
+    support = XYSupport.fit(dataset.observations[:, :2], cfg.support_resolution) if cfg.support_resolution else None
     if frame is None:
         bounds = (obs.min(0).values.numpy(), obs.max(0).values.numpy())
-        return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds), log.rows)
+        return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds, support=support), log.rows)
     r, _ = frame.encode(probe_windows)
     bounds = (r.amin((0, 1)).numpy(), r.amax((0, 1)).numpy())
-    return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds, frame.scale.numpy()), log.rows)
+    return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds, frame.scale.numpy(), support), log.rows)
 
 
 def sampling_flops(model: DiT1D, horizon: int, windows: int, steps: int) -> float:

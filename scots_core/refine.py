@@ -5,6 +5,12 @@ Windows sit at positions 0, H-1, 2(H-1), ... of each stitched trajectory; window
 states between them. Only the kNN-chosen endpoints survive from the original data. Windows are independent
 given their endpoints, so they are batched across trajectories and positions. Trajectory i's sampling noise
 comes from SeedSequence([seed, i]) alone.
+
+With `resample_invalid` = R > 0, a window with a state outside the stitcher's xy support (a square of the grid
+no training state visits: inside a wall, across a corner) is redrawn with fresh noise, attempt a drawing from
+SeedSequence([seed, i, a]), up to R times; a window still outside keeps its stitched states (real data, so
+valid, with the stitch's junction jump). Each window's fate depends on its own draws only, so chunking does not
+change the output.
 """
 
 from __future__ import annotations
@@ -17,29 +23,67 @@ from scots_core.diffusion import StitcherModel
 from scots_core.invdyn import InverseDynamics, label_actions
 
 
-def refine_trajectories(
-    stitcher: StitcherModel, trajectories: np.ndarray, cfg: RefineConfig, seed: int, first: int
+def _noise(seed: int, traj: int, attempt: int, shape: tuple[int, int, int]) -> np.ndarray:
+    """Trajectory `traj`'s standard-normal draw for all its windows; attempt 0 is the first pass."""
+    key = [seed, 0x2EF1, traj] if attempt == 0 else [seed, 0x2EF1, traj, attempt]
+    return np.random.default_rng(np.random.SeedSequence(key)).standard_normal(shape).astype(np.float32)
+
+
+def _sample(
+    stitcher: StitcherModel, firsts: np.ndarray, lasts: np.ndarray, noise: np.ndarray, batch: int
 ) -> np.ndarray:
-    """[B, L, obs] stitched (trajectory ids first..first+B-1) -> refined [B, L, obs]."""
+    out = np.empty(noise.shape, dtype=np.float32)
+    for s in range(0, len(noise), batch):
+        e = min(s + batch, len(noise))
+        out[s:e] = stitcher.sample_with_noise(firsts[s:e], lasts[s:e], noise[s:e])
+    return out
+
+
+def refine_trajectories(
+    stitcher: StitcherModel,
+    trajectories: np.ndarray,
+    cfg: RefineConfig,
+    seed: int,
+    first: int,
+    stats: dict[str, int] | None = None,
+) -> np.ndarray:
+    """[B, L, obs] stitched (trajectory ids first..first+B-1) -> refined [B, L, obs].
+
+    `stats`, if given, receives the counts of windows, redrawn windows and windows left stitched."""
     b, length, d = trajectories.shape
     h = stitcher.cfg.horizon
     if (length - 1) % (h - 1):
         raise ValueError(f"trajectory length {length} is not 1 + n*(H-1) for H = {h}")
+    support = stitcher.support
+    if cfg.resample_invalid and support is None:
+        raise ValueError(
+            "refine.resample_invalid needs a stitcher saved with its xy support (stitcher.support_resolution > 0); "
+            "retrain the stitcher or set refine.resample_invalid=0"
+        )
     n_win = (length - 1) // (h - 1)
     bounds = np.arange(n_win + 1) * (h - 1)
     firsts = trajectories[:, bounds[:-1]].reshape(-1, d)  # [B*n_win, d], trajectory-major
     lasts = trajectories[:, bounds[1:]].reshape(-1, d)
-    # noise: one [n_win, H, d] draw per trajectory from its own generator, so chunking does not matter
-    noise = np.concatenate(
-        [
-            np.random.default_rng(np.random.SeedSequence([seed, 0x2EF1, first + i])).standard_normal((n_win, h, d))
-            for i in range(b)
-        ]
-    ).astype(np.float32)
-    out = np.empty((b * n_win, h, d), dtype=np.float32)
-    for s in range(0, b * n_win, cfg.batch_windows):
-        e = min(s + cfg.batch_windows, b * n_win)
-        out[s:e] = stitcher.sample_with_noise(firsts[s:e], lasts[s:e], noise[s:e])
+    noise = np.concatenate([_noise(seed, first + i, 0, (n_win, h, d)) for i in range(b)])
+    out = _sample(stitcher, firsts, lasts, noise, cfg.batch_windows)
+    redrawn = left = 0
+    if cfg.resample_invalid and support is not None:
+        bad = np.flatnonzero(~support.contains(out[:, 1:-1, :2]).all(axis=1))
+        redrawn = len(bad)
+        for attempt in range(1, cfg.resample_invalid + 1):
+            if len(bad) == 0:
+                break
+            trajs = np.unique(bad // n_win)
+            fresh = {int(t): _noise(seed, first + int(t), attempt, (n_win, h, d)) for t in trajs}
+            draw = np.stack([fresh[int(w // n_win)][w % n_win] for w in bad])
+            out[bad] = _sample(stitcher, firsts[bad], lasts[bad], draw, cfg.batch_windows)
+            bad = bad[~support.contains(out[bad, 1:-1, :2]).all(axis=1)]
+        for w in bad:  # still outside: keep the stitched states of that window
+            t, n = divmod(int(w), n_win)
+            out[w] = trajectories[t, bounds[n] : bounds[n + 1] + 1]
+        left = len(bad)
+    if stats is not None:
+        stats.update(windows=b * n_win, redrawn=redrawn, left_stitched=left)
     refined = trajectories.astype(np.float32, copy=True)
     windows = out.reshape(b, n_win, h, d)
     for n in range(n_win):

@@ -66,7 +66,7 @@ def build_pool(dataset: Dataset, embed_fn: EmbedFn, horizon: int, cfg: StitchCon
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x9001]))
     starts = starts[rng.permutation(len(starts))]
     obs = dataset.observations
-    disp = np.linalg.norm(obs[starts + horizon - 1, :2] - obs[starts, :2], axis=1)
+    disp = dataset.window_displacement(starts, horizon)
     kept = starts[disp >= cfg.min_xy_displacement][: cfg.max_pool]
     if len(kept) < cfg.k_neighbours:
         raise ValueError(

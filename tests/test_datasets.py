@@ -7,7 +7,7 @@ import numpy as np
 import ogbench
 import pytest
 
-from scots_core.datasets import Dataset, Normalizer, concat, load_npz, save_npz, val_path
+from scots_core.datasets import Dataset, Normalizer, XYSupport, concat, load_npz, save_npz, val_path
 from scots_core.errors import (
     CorruptFileError,
     DtypeError,
@@ -55,6 +55,26 @@ def test_episodes_and_windows_of_hand_built_dataset():
     # no window crosses an episode: every window's episode id is constant
     ids = ds.episode_ids[ds.window_starts(3)[:, None] + np.arange(3)]
     assert (ids == ids[:, :1]).all()
+
+
+def test_window_displacement_is_xy_distance_first_to_last():
+    arrays = tiny((4,))
+    arrays["observations"] = np.array([[0, 0], [3, 0], [3, 4], [3, 4]], np.float32)
+    ds = Dataset.from_arrays(arrays)
+    np.testing.assert_allclose(ds.window_displacement(ds.window_starts(3), 3), [5.0, 4.0])
+    np.testing.assert_allclose(ds.window_displacement(ds.window_starts(2), 2), [3.0, 4.0, 0.0])
+
+
+def test_xy_support_marks_the_visited_squares():
+    sup = XYSupport.fit(np.array([[0.0, 0.0], [0.25, 0.0], [1.0, 1.0]]), resolution=0.5)
+    # squares of side 0.5 from origin = min - res = (-0.5, -0.5): (0, 0) and (0.25, 0) share square (1, 1)
+    np.testing.assert_allclose(sup.origin, [-0.5, -0.5])
+    assert sup.occupied.shape == (5, 5) and sup.occupied.sum() == 2
+    inside = sup.contains(np.array([[0.1, 0.1], [0.49, 0.3], [1.2, 1.4], [0.6, 0.1], [-3.0, 0.0], [9.0, 9.0]]))
+    assert inside.tolist() == [True, True, True, False, False, False]
+    assert sup.contains(np.zeros((3, 4, 2))).shape == (3, 4)
+    with pytest.raises(ValueError, match="resolution"):
+        XYSupport.fit(np.zeros((2, 2)), 0.0)
 
 
 def test_views_match_ogbench_loader(tmp_path, stitch_small):

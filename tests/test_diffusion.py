@@ -1,14 +1,15 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
 from scots_core.checkpoints import stitcher_from_state, stitcher_state
-from scots_core.config import StitcherConfig
-from scots_core.datasets import Normalizer
+from scots_core.config import RefineConfig, StitcherConfig
+from scots_core.datasets import Normalizer, XYSupport
 from scots_core.diffusion import (
     StartFrame,
     StitcherModel,
@@ -90,6 +91,56 @@ def test_conditioned_dit_refuses_a_missing_condition():
         model(torch.zeros(1, 6, 2), torch.ones(1))
 
 
+def test_stitcher_can_train_on_moving_windows_only(stitch_small):
+    _, ds = stitch_small
+    norm = Normalizer.fit(ds.observations)
+    cfg = TINY.model_copy(update={"frame": "start", "steps": 2})
+    disp = ds.window_displacement(ds.window_starts(6), 6)
+    d = float(np.percentile(disp, 80))
+    # the start frame's scale is the RMS displacement of the training windows: with the filter every one of them
+    # moves >= d in xy, so the scale (in raw xy units) has norm >= d; without it, the scale is the data's RMS
+    moving = train_stitcher(ds, norm, cfg.model_copy(update={"min_xy_displacement": d}), seed=0).model
+    every = train_stitcher(ds, norm, cfg, seed=0).model
+    assert moving.frame_scale is not None and every.frame_scale is not None
+    raw = lambda scale: float(np.linalg.norm(scale[:2] * norm.std[:2]))  # noqa: E731
+    assert raw(moving.frame_scale) >= d
+    assert raw(every.frame_scale) == pytest.approx(float(np.sqrt(np.mean(disp**2))), rel=0.1)
+    with pytest.raises(ValueError, match="min_xy_displacement"):
+        train_stitcher(ds, norm, cfg.model_copy(update={"min_xy_displacement": float(disp.max()) + 1}), seed=0)
+
+
+def test_refinement_redraws_windows_outside_the_support(stitch_small):
+    _, ds = stitch_small
+    norm = Normalizer.fit(ds.observations)
+    cfg = TINY.model_copy(update={"frame": "start", "clip_denoised": True, "steps": 30})
+    model = train_stitcher(ds, norm, cfg, seed=0).model
+    trajs = np.stack([ds.episode(k)[:21] for k in range(3)])  # 4 windows of H = 6 each
+    rc = RefineConfig(batch_windows=5)
+    base = refine_trajectories(replace(model, support=None), trajs, rc, seed=0, first=0)
+    # a support holding every state of the first pass except window 1 of trajectory 0's interior
+    keep = np.ones(base.shape[:2], bool)
+    keep[0, 6:10] = False
+    sup = XYSupport.fit(base[keep][:, :2], 0.05)
+    assume = sup.contains(base[0, 6:10, :2])
+    if assume.all():
+        pytest.skip("the held-out states share squares with others")
+    stats: dict[str, int] = {}
+    rc2 = rc.model_copy(update={"resample_invalid": 3})
+    out = refine_trajectories(replace(model, support=sup), trajs, rc2, seed=0, first=0, stats=stats)
+    assert stats["windows"] == 12 and stats["redrawn"] == 1
+    np.testing.assert_array_equal(np.delete(out[0], np.s_[6:10], 0), np.delete(base[0], np.s_[6:10], 0))
+    np.testing.assert_array_equal(out[1:], base[1:])  # other windows: first-pass draws, untouched
+    if stats["left_stitched"]:
+        np.testing.assert_array_equal(out[0, 6:10], trajs[0, 6:10])
+    else:
+        assert sup.contains(out[0, 6:10, :2]).all() and not np.array_equal(out[0, 6:10], base[0, 6:10])
+    # with a support holding nothing, every window keeps its stitched states
+    empty = XYSupport(sup.origin, sup.resolution, np.zeros_like(sup.occupied))
+    np.testing.assert_array_equal(refine_trajectories(replace(model, support=empty), trajs, rc2, 0, 0), trajs)
+    with pytest.raises(ValueError, match="resample_invalid"):
+        refine_trajectories(replace(model, support=None), trajs, rc2, seed=0, first=0)
+
+
 @pytest.mark.parametrize("frame", ["global", "start"])
 def test_training_reduces_loss_and_refinement_keeps_endpoints(stitch_small, frame):
     _, ds = stitch_small
@@ -112,8 +163,11 @@ def test_training_reduces_loss_and_refinement_keeps_endpoints(stitch_small, fram
     # the same trajectories refined as part of a different chunk get the same noise, hence the same states
     again = refine_trajectories(res.model, trajs[1:], RefineConfig(batch_windows=4), seed=0, first=1)
     np.testing.assert_allclose(again, out[1:], rtol=1e-5)  # equal up to float32 GEMM rounding
-    # a checkpoint round trip keeps the frame and the clip box: the same noise gives the same windows
+    # a checkpoint round trip keeps the frame, the clip box and the xy support: the same noise, the same windows
     back = stitcher_from_state(stitcher_state(res.model, ds.obs_dim))
+    assert back.support is not None and res.model.support is not None
+    np.testing.assert_array_equal(back.support.occupied, res.model.support.occupied)
+    assert res.model.support.contains(ds.observations[:, :2]).all()
     f, g = trajs[:, 0], trajs[:, 5]
     noise = np.random.default_rng(3).standard_normal((3, 6, 2)).astype(np.float32)
     np.testing.assert_allclose(back.sample_with_noise(f, g, noise), res.model.sample_with_noise(f, g, noise), rtol=1e-6)
