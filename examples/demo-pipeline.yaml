@@ -10,7 +10,8 @@ augment_profile: cpu
 augment_overrides:
   embed: {steps: 1000}
   invdyn: {steps: 500}
-  stitcher: {steps: 1500, sample_steps: 10}
+  stitcher: {steps: 1000, sample_steps: 10}
+  refine: {resample_invalid: 1}
   stitch: {num_train: 100, num_val: 10, chunk_trajectories: 55}
 agents: [gciql, hd]
 train_profile: cpu
