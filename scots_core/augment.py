@@ -239,7 +239,7 @@ def finalize(
         n_win = (refined.shape[1] - 1) // (h - 1)
         inner = np.arange(refined.shape[1]) % (h - 1) != 0
         same = (refined[:, inner] == stitched[:, inner]).reshape(len(refined), n_win, h - 2, -1).all(axis=(2, 3))
-        metrics["augmented"]["data/unrefined_window_fraction"] = float(same.mean()) if spec.refine.enabled else 1.0
+        metrics["augmented"]["data/unrefined_window_fraction"] = float(same.mean())
         plot_trajectories(
             {"original": original, "augmented (SCoTS)": aug_train}, env.geometry, out_dir / f"{name}-augmented.png"
         )

@@ -121,9 +121,7 @@ def test_refinement_redraws_windows_outside_the_support(stitch_small):
     keep = np.ones(base.shape[:2], bool)
     keep[0, 6:10] = False
     sup = XYSupport.fit(base[keep][:, :2], 0.05)
-    assume = sup.contains(base[0, 6:10, :2])
-    if assume.all():
-        pytest.skip("the held-out states share squares with others")
+    assert not sup.contains(base[0, 6:10, :2]).all()  # the held-out window is outside the support
     stats: dict[str, int] = {}
     rc2 = rc.model_copy(update={"resample_invalid": 3})
     out = refine_trajectories(replace(model, support=sup), trajs, rc2, seed=0, first=0, stats=stats)

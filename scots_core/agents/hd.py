@@ -31,7 +31,8 @@ from scots_core.config import StitcherConfig
 from scots_core.datasets import Dataset, Normalizer
 from scots_core.diffusion import StitcherModel, train_stitcher
 
-_LEVEL = {"steps": 1_000_000, "batch_size": 64}
+# planners never refine, so they keep no xy support grid (StitcherConfig.support_resolution)
+_LEVEL = {"steps": 1_000_000, "batch_size": 64, "support_resolution": 0.0}
 
 
 class HDConfig(BaseModel):

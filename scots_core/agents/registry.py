@@ -48,6 +48,7 @@ _AGENT_PROFILE_EXTRA: dict[str, dict[str, dict[str, Any]]] = {
     "crl": {"smoke": {"latent_dim": 16}, "cpu": {"latent_dim": 256}},
     "qrl": {"smoke": {"latent_dim": 16, "components": 4}, "cpu": {"latent_dim": 256}},
 }
+_HD_LEVEL: dict[str, Any] = {"steps": 1_000_000, "support_resolution": 0.0}  # no refinement: no xy support grid
 _HD_LEVEL_PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu": {
@@ -114,8 +115,8 @@ def agent_config(
     if agent == "hd":
         level = _HD_LEVEL_PROFILES[profile]
         values: dict[str, Any] = {
-            "high": {"horizon": 41 if kind and kind.maze == "giant" else 21, "steps": 1_000_000, **level},
-            "low": {"horizon": 26, "steps": 1_000_000, **level},
+            "high": {"horizon": 41 if kind and kind.maze == "giant" else 21, **_HD_LEVEL, **level},
+            "low": {"horizon": 26, **_HD_LEVEL, **level},
             "controller": _merge(_GC_PROFILES[profile], _dataset_defaults("gciql", kind)),
         }
         return HDConfig.model_validate(_merge(values, overrides or {}))
