@@ -26,8 +26,8 @@ from scots_core.diffusion import build_dit, ddim_inpaint, train_stitcher
 from scots_core.embedding import train_embedding
 
 
-def matmul_peak(threads: int, n: int = 2048, reps: int = 10) -> float:
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def matmul_peak(threads: int, n: int = 2048, reps: int = 10, dtype: torch.dtype = torch.float32) -> float:
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     a @ b
     t0 = time.perf_counter()
     for _ in range(reps):
@@ -70,6 +70,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     peak = matmul_peak(args.threads)
+    peak_bf16 = matmul_peak(args.threads, dtype=torch.bfloat16)
     rows = []
     sizes = {"paper": augment_spec("paper").stitcher, "cpu": augment_spec("cpu").stitcher}
     for name, cfg in sizes.items():
@@ -78,27 +79,31 @@ def main() -> None:
         for batch in (50, 100, 200, 400, 1000):
             x = torch.randn(batch, cfg.horizon, 2)
             t = torch.full((batch,), 0.5)
+            c = torch.randn(batch, model.cond_dim) if model.cond_dim else None  # start frame: (first, last)
             with torch.no_grad():
-                dt = timed(lambda m=model, x=x, t=t: m(x, t), reps=3)
+                dt = timed(lambda m=model, x=x, t=t, c=c: m(x, t, c), reps=3)
             rows.append(row(f"refine pass ({name} DiT)", batch, dt, f * batch, peak))
-        # a full sampling call: sample_steps passes and nothing else
+        # a full sampling call: sample_steps passes and nothing else, float32 and bf16 (refine.bf16), side by side;
+        # the bf16 row's fraction is of the bf16 matmul peak
         batch = 200
         first = torch.randn(batch, 2)
         noise = torch.randn(batch, cfg.horizon, 2)
+        cond = torch.randn(batch, model.cond_dim) if model.cond_dim else None
+        for bf16, pk in ((False, peak), (True, peak_bf16)):
 
-        def call(m=model, c=cfg, f=first, n=noise):
-            return ddim_inpaint(m, f, f, c.horizon, c.sample_steps, 0.5, n)
+            def call(m=model, c=cfg, f=first, n=noise, cd=cond, h=bf16):
+                return ddim_inpaint(m, f, f, c.horizon, c.sample_steps, 0.5, n, cond=cd, bf16=h)
 
-        dt = timed(call, reps=1)
-        rows.append(
-            row(
-                f"refine DDIM call ({name} DiT, {cfg.sample_steps} passes)",
-                batch,
-                dt,
-                f * batch * cfg.sample_steps,
-                peak,
+            dt = timed(call, reps=2)
+            rows.append(
+                row(
+                    f"refine DDIM call ({name} DiT, {cfg.sample_steps} passes{', bf16' if bf16 else ''})",
+                    batch,
+                    dt,
+                    f * batch * cfg.sample_steps,
+                    pk,
+                )
             )
-        )
     data = walk_dataset()
     norm = Normalizer.fit(data.observations)
     for name, cfg in sizes.items():
@@ -120,7 +125,9 @@ def main() -> None:
         # 2 members; online forward on 2B rows (s, g) with backward (x3), target forward on 3B rows
         fl = 2 * mlp * c.batch_size * (2 * 3 + 3)
         rows.append(row(f"φ train step ({name})", c.batch_size, dt, fl, peak))
-    table = Table(title=f"compute vs dense matmul peak {peak / 1e9:.0f} GFLOP/s ({args.threads} threads)")
+    title = f"compute vs dense matmul peak {peak / 1e9:.0f} GFLOP/s (bf16 {peak_bf16 / 1e9:.0f})"
+    title += f", {args.threads} threads"
+    table = Table(title=title)
     for col in ("stage", "batch", "ms", "GFLOP/s", "% of peak"):
         table.add_column(col, justify="right")
     for r in rows:
@@ -134,6 +141,7 @@ def main() -> None:
     Console().print(table)
     result = {
         "matmul_peak_gflops": peak / 1e9,
+        "matmul_peak_bf16_gflops": peak_bf16 / 1e9,
         "threads": args.threads,
         "rows": rows,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

@@ -131,6 +131,13 @@ class RefineConfig(_Frozen):
         "square no training state visits (inside a wall, across a corner); a window still outside then keeps its "
         "stitched states. 0 = off (the paper). Needs a stitcher trained with support_resolution > 0",
     )
+    bf16: bool = Field(
+        False,
+        description="Run the denoiser's matmuls in bfloat16 (torch autocast) while sampling; the DDIM update and "
+        "the fixed endpoints stay float32. 1.6x faster on CPUs with AMX (cpu-size DiT, 200 windows); on "
+        "pointmaze-medium the bridge replay error is unchanged (0.0094 both). Meant for the start frame with "
+        "clip_denoised: unclamped, the bf16 rounding of ε is amplified ~150x in x̂0 near t = 1. False = float32",
+    )
 
 
 class AugmentSpec(_Frozen):
@@ -172,7 +179,7 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000, "knn_backend": "kdtree"},
         # a briefly trained stitcher cuts wall corners: 5.7 % of refined states lie in a wall, holding 64 % of
         # the replay error (README, "Refinement error")
-        "refine": {"batch_windows": 200, "resample_invalid": 2},
+        "refine": {"batch_windows": 200, "resample_invalid": 2, "bf16": True},
     },
     "smoke": {
         "embed": {"hidden": (64, 64), "latent_dim": 8, "steps": 60, "batch_size": 128, "log_every": 20},

@@ -98,12 +98,15 @@ def ddim_inpaint(
     noise: torch.Tensor,
     clip: tuple[torch.Tensor, torch.Tensor] | None = None,
     cond: torch.Tensor | None = None,
+    bf16: bool = False,
 ) -> torch.Tensor:
     """Sample windows [B, H, D] whose first/last states are `first`/`last` [B, D] (normalised).
 
     `noise` [B, H, D] is the standard-normal initial draw (the caller owns the randomness). With `clip`
     = (lo, hi) [D], x̂0 is clamped to the data's box and ε re-derived from it: near t = 1, α ≈ 0.0066, so an
-    ε error is amplified ~150x in x̂0; a briefly trained (CPU-budget) model needs this, the paper's does not."""
+    ε error is amplified ~150x in x̂0; a briefly trained (CPU-budget) model needs this, the paper's does not.
+    `bf16` runs the denoiser under bfloat16 autocast (its matmuls in bf16); ε comes back as float32 and the DDIM
+    update, the clamp and the inpainted endpoints stay float32."""
     grid = torch.linspace(1.0, T_MIN, steps + 1)
     x = noise * temperature
     x[:, 0], x[:, -1] = first, last
@@ -111,7 +114,9 @@ def ddim_inpaint(
     for t_now, t_next in itertools.pairwise(grid):
         a_now, s_now = alpha_sigma(t_now)
         a_next, s_next = alpha_sigma(t_next)
-        eps = model(x, t_now.expand(b), cond)
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=bf16):
+            eps = model(x, t_now.expand(b), cond)
+        eps = eps.float()
         x0_hat = (x - s_now * eps) / a_now
         if clip is not None:
             x0_hat = torch.maximum(torch.minimum(x0_hat, clip[1]), clip[0])
@@ -137,8 +142,10 @@ class StitcherModel:
         noise = rng.standard_normal((len(first), self.cfg.horizon, first.shape[1])).astype(np.float32)
         return self.sample_with_noise(first, last, noise)
 
-    def sample_with_noise(self, first: np.ndarray, last: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        """As `sample`, with the standard-normal initial draw [B, H, D] given."""
+    def sample_with_noise(
+        self, first: np.ndarray, last: np.ndarray, noise: np.ndarray, bf16: bool = False
+    ) -> np.ndarray:
+        """As `sample`, with the standard-normal initial draw [B, H, D] given; `bf16` as in `ddim_inpaint`."""
         f = torch.from_numpy(self.normalizer.normalize(first))
         g = torch.from_numpy(self.normalizer.normalize(last))
         clip = None
@@ -146,12 +153,12 @@ class StitcherModel:
             clip = (torch.from_numpy(self.bounds[0]), torch.from_numpy(self.bounds[1]))
         h, steps, temp = self.cfg.horizon, self.cfg.sample_steps, self.cfg.temperature
         if self.frame_scale is None:
-            x = ddim_inpaint(self.ema, f, g, h, steps, temp, torch.from_numpy(noise), clip)
+            x = ddim_inpaint(self.ema, f, g, h, steps, temp, torch.from_numpy(noise), clip, bf16=bf16)
         else:
             frame = StartFrame(torch.from_numpy(self.frame_scale))
             cond = torch.cat([f, g], dim=-1)
             start, end = torch.zeros_like(f), (g - f) / frame.scale
-            r = ddim_inpaint(self.ema, start, end, h, steps, temp, torch.from_numpy(noise), clip, cond)
+            r = ddim_inpaint(self.ema, start, end, h, steps, temp, torch.from_numpy(noise), clip, cond, bf16)
             x = frame.decode(r, f)
         out = self.normalizer.unnormalize(x.numpy())
         out[:, 0], out[:, -1] = first, last  # exact in raw units (no normalise round trip)

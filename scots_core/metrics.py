@@ -89,7 +89,8 @@ def coverage(dataset: Dataset, geo: MazeGeometry, cells: np.ndarray) -> dict[str
 
 
 def horizons(dataset: Dataset, geo: MazeGeometry, cells: np.ndarray) -> dict[str, float]:
-    """BFS cell distances from each trajectory's first cell: to its last cell, and the maximum reached."""
+    """BFS cell distances from each trajectory's first cell: to its last cell, and the maximum reached; and the
+    number of cell-to-cell moves along each trajectory."""
     starts, ends = dataset.episode_starts, dataset.episode_ends
     c0 = cells[starts]
     ep = dataset.episode_ids
@@ -102,7 +103,13 @@ def horizons(dataset: Dataset, geo: MazeGeometry, cells: np.ndarray) -> dict[str
     end_ok = (c0 >= 0) & (cells[ends] >= 0)
     start_end = np.where(end_ok, geo.distances[np.maximum(c0, 0), np.maximum(cells[ends], 0)], -1)
     se, mr = start_end[start_end >= 0], max_reach[max_reach >= 0]
+    # cell-to-cell moves along each trajectory (rows whose cell differs from the previous row's, both on the
+    # map, within one episode): how far it travels, which start->end cannot show once it has wandered the maze
+    step = np.flatnonzero((ep[1:] == ep[:-1]) & (cells[1:] >= 0) & (cells[:-1] >= 0) & (cells[1:] != cells[:-1]))
+    travelled = np.bincount(ep[step + 1], minlength=dataset.num_episodes)
     return {
+        "data/cells_travelled_median": float(np.median(travelled)) if len(travelled) else float("nan"),
+        "data/cells_travelled_p90": float(np.percentile(travelled, 90)) if len(travelled) else float("nan"),
         "data/horizon_start_end_median": float(np.median(se)) if len(se) else float("nan"),
         "data/horizon_start_end_p90": float(np.percentile(se, 90)) if len(se) else float("nan"),
         "data/horizon_max_reach_median": float(np.median(mr)) if len(mr) else float("nan"),

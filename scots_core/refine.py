@@ -30,12 +30,13 @@ def _noise(seed: int, traj: int, attempt: int, shape: tuple[int, int, int]) -> n
 
 
 def _sample(
-    stitcher: StitcherModel, firsts: np.ndarray, lasts: np.ndarray, noise: np.ndarray, batch: int
+    stitcher: StitcherModel, firsts: np.ndarray, lasts: np.ndarray, noise: np.ndarray, cfg: RefineConfig
 ) -> np.ndarray:
     out = np.empty(noise.shape, dtype=np.float32)
+    batch = cfg.batch_windows
     for s in range(0, len(noise), batch):
         e = min(s + batch, len(noise))
-        out[s:e] = stitcher.sample_with_noise(firsts[s:e], lasts[s:e], noise[s:e])
+        out[s:e] = stitcher.sample_with_noise(firsts[s:e], lasts[s:e], noise[s:e], cfg.bf16)
     return out
 
 
@@ -65,7 +66,7 @@ def refine_trajectories(
     firsts = trajectories[:, bounds[:-1]].reshape(-1, d)  # [B*n_win, d], trajectory-major
     lasts = trajectories[:, bounds[1:]].reshape(-1, d)
     noise = np.concatenate([_noise(seed, first + i, 0, (n_win, h, d)) for i in range(b)])
-    out = _sample(stitcher, firsts, lasts, noise, cfg.batch_windows)
+    out = _sample(stitcher, firsts, lasts, noise, cfg)
     redrawn = left = 0
     if cfg.resample_invalid and support is not None:
         bad = np.flatnonzero(~support.contains(out[:, 1:-1, :2]).all(axis=1))
@@ -76,7 +77,7 @@ def refine_trajectories(
             trajs = np.unique(bad // n_win)
             fresh = {int(t): _noise(seed, first + int(t), attempt, (n_win, h, d)) for t in trajs}
             draw = np.stack([fresh[int(w // n_win)][w % n_win] for w in bad])
-            out[bad] = _sample(stitcher, firsts[bad], lasts[bad], draw, cfg.batch_windows)
+            out[bad] = _sample(stitcher, firsts[bad], lasts[bad], draw, cfg)
             bad = bad[~support.contains(out[bad, 1:-1, :2]).all(axis=1)]
         for w in bad:  # still outside: keep the stitched states of that window
             t, n = divmod(int(w), n_win)

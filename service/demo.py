@@ -22,6 +22,7 @@ METRICS = [
     "data/coverage_per_traj_mean",
     "data/horizon_start_end_median",
     "data/horizon_max_reach_median",
+    "data/cells_travelled_median",
     "data/tasks_reachable",
     "data/replay_error_mean",
 ]

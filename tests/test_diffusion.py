@@ -161,6 +161,17 @@ def test_training_reduces_loss_and_refinement_keeps_endpoints(stitch_small, fram
     # the same trajectories refined as part of a different chunk get the same noise, hence the same states
     again = refine_trajectories(res.model, trajs[1:], RefineConfig(batch_windows=4), seed=0, first=1)
     np.testing.assert_allclose(again, out[1:], rtol=1e-5)  # equal up to float32 GEMM rounding
+    # bfloat16 matmuls: endpoints still exact. In the start frame with the x̂0 clamp (the cpu profile) the interior
+    # stays within bf16 rounding of the float32 windows; unclamped, near t = 1 the ε rounding is amplified ~150x
+    # in x̂0 and the draws diverge (measured 0.16 std here), so only the start frame is held to the bound
+    half = refine_trajectories(res.model, trajs, RefineConfig(batch_windows=5, bf16=True), seed=0, first=0)
+    np.testing.assert_array_equal(half[:, bounds], trajs[:, bounds])
+    dev = np.abs(half - out) / ds.observations.std(axis=0)
+    assert dev.max() > 0  # bf16 really ran
+    if frame == "start":
+        assert dev.max() < 0.01, dev.max()  # measured 0.0025
+        again = refine_trajectories(res.model, trajs[1:], RefineConfig(batch_windows=4, bf16=True), seed=0, first=1)
+        np.testing.assert_allclose(again, half[1:], rtol=1e-3, atol=1e-3)
     # a checkpoint round trip keeps the frame, the clip box and the xy support: the same noise, the same windows
     back = stitcher_from_state(stitcher_state(res.model, ds.obs_dim))
     assert back.support is not None and res.model.support is not None

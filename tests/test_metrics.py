@@ -40,6 +40,7 @@ def test_coverage_horizon_and_reachability_on_hand_built_paths(medium_env):
     assert m["data/coverage_per_traj_mean"] == len(set(path)) / 26
     assert m["data/horizon_start_end_median"] == d
     assert m["data/horizon_max_reach_median"] == d
+    assert m["data/cells_travelled_median"] == d  # a shortest path moves one cell per BFS step
     # forward path reaches task 3; the reversed one visits both cells in the wrong order
     assert m["data/task3_reachable"] == 1.0 and m["data/task3_trajectories"] == 1
     reversed_only = dataset_metrics(path_dataset(geo, [path[::-1]]), medium_env, replay=False)
@@ -57,6 +58,12 @@ def test_max_reach_exceeds_start_end_for_a_round_trip(medium_env):
     m = dataset_metrics(ds, medium_env, replay=False)
     assert m["data/horizon_start_end_median"] == 0
     assert m["data/horizon_max_reach_median"] == 3
+    assert m["data/cells_travelled_median"] == 6  # 3 cells out, 3 back: start -> end shows none of it
+    # trajectories of 0 and 6 moves: median 3, p90 0 + 0.9 * 6; the second starting in another cell than where
+    # the first ends adds no move (counts never cross an episode boundary)
+    two = dataset_metrics(path_dataset(geo, [[(5, 3)], there + there[::-1][1:]]), medium_env, replay=False)
+    assert two["data/cells_travelled_median"] == 3
+    np.testing.assert_allclose(two["data/cells_travelled_p90"], 5.4)
 
 
 def test_replay_error_is_zero_on_generated_data_and_measures_corruption(stitch_small, medium_env):
