@@ -19,7 +19,10 @@ labelled by the same folder's inverse dynamics and every transition is replayed 
 - `replay_first` / `replay_last`: the transition out of the fixed first state / into the fixed last state
   (in a refined trajectory the first one is the junction between two windows);
 - `step_first`, `step_interior`, `step_last`: xy step lengths (the data's own mean is printed beside them).
-`--sampler steps:temperature` (repeatable) re-samples the same windows with other DDIM settings.
+`--sampler steps:temperature[:bf16]` (repeatable) re-samples the same windows with other DDIM settings
+(`:bf16`: the denoiser's matmuls in bfloat16, as `refine.bf16` does). The bf16 check of the README:
+    python experiments/stitcher_bridge.py runs/data/pointmaze-medium-stitch-v0.npz runs/aug/checkpoints \
+        --min-xy-displacement 2 --sampler 20:0.2:bf16
 `--train NAME:field=value,...` (repeatable) first trains a stitcher with the `--profile` settings and these
 `stitcher.` overrides on DATASET into `--work/NAME` (reused when its config is unchanged), with the inverse
 dynamics of the first checkpoints folder, and adds it to the comparison.
@@ -46,9 +49,11 @@ from scots_core.envs import make_env
 from scots_core.invdyn import label_actions
 
 
-def bridge_stats(model: StitcherModel, invdyn_dir: Path, real: np.ndarray, env_name: str) -> dict[str, float]:
+def bridge_stats(
+    model: StitcherModel, invdyn_dir: Path, real: np.ndarray, env_name: str, bf16: bool = False
+) -> dict[str, float]:
     inv, inv_norm = load_invdyn(invdyn_dir / "invdyn.pt")
-    windows = model.sample(real[:, 0], real[:, -1], np.random.default_rng(1))
+    windows = model.sample(real[:, 0], real[:, -1], np.random.default_rng(1), bf16)
     steps = np.linalg.norm(np.diff(windows[..., :2], axis=1), axis=2)
     actions = label_actions(inv, inv_norm, windows)
     env = make_env(env_name)
@@ -69,6 +74,14 @@ def bridge_stats(model: StitcherModel, invdyn_dir: Path, real: np.ndarray, env_n
         "step_interior": float(steps[:, 1:-1].mean()),
         "step_last": float(steps[:, -1].mean()),
     }
+
+
+def parse_sampler(text: str) -> tuple[int, float, bool]:
+    """`steps:temperature[:bf16]` -> (steps, temperature, bf16)."""
+    parts = text.split(":")
+    if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] != "bf16"):
+        raise SystemExit(f"--sampler: expected steps:temperature[:bf16], got {text!r}")
+    return int(parts[0]), float(parts[1]), len(parts) == 3
 
 
 def train_variant(ds: Dataset, item: str, base: Path, args: argparse.Namespace) -> Path:
@@ -99,7 +112,7 @@ def main() -> None:
         help="draw only windows whose endpoints are >= this apart in xy (2.0 = the stitching pool's filter: "
         "the kind of window refinement bridges)",
     )
-    p.add_argument("--sampler", action="append", default=[], help="steps:temperature, besides the saved one")
+    p.add_argument("--sampler", action="append", default=[], help="steps:temperature[:bf16], besides the saved one")
     p.add_argument("--train", action="append", default=[], metavar="NAME:FIELD=VALUE,...")
     p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"], help="base of --train variants")
     p.add_argument("--seed", type=int, default=0, help="seed of --train variants")
@@ -122,16 +135,16 @@ def main() -> None:
         starts = np.random.default_rng(0).choice(starts, args.windows)
         real = ds.observations[starts[:, None] + np.arange(h)]
         real_step = float(np.linalg.norm(np.diff(real[..., :2], axis=1), axis=2).mean())
-        settings = [(saved.cfg.sample_steps, saved.cfg.temperature)]
-        settings += [(int(a.split(":")[0]), float(a.split(":")[1])) for a in args.sampler]
-        for steps, temp in dict.fromkeys(settings):
+        settings = [(saved.cfg.sample_steps, saved.cfg.temperature, False)]
+        settings += [parse_sampler(a) for a in args.sampler]
+        for steps, temp, bf16 in dict.fromkeys(settings):
             cfg = saved.cfg.model_copy(update={"sample_steps": steps, "temperature": temp})
             model = StitcherModel(saved.ema, saved.normalizer, cfg, saved.bounds, saved.frame_scale)
-            stats = bridge_stats(model, ck, real, name)
+            stats = bridge_stats(model, ck, real, name, bf16)
             rows.append(
                 {"checkpoints": str(ck), "frame": cfg.frame, "train_steps": cfg.steps}
                 | {"mask_strategy": cfg.mask_strategy, "train_min_xy_displacement": cfg.min_xy_displacement, **stats}
-                | {"sample_steps": steps, "temperature": temp}
+                | {"sample_steps": steps, "temperature": temp, "bf16": bf16}
             )
 
     moving = f", moving >= {args.min_xy_displacement:g}" if args.min_xy_displacement > 0 else ""
@@ -144,6 +157,7 @@ def main() -> None:
         "≥xy",
         "DDIM",
         "temp",
+        "bf16",
         "replay mean",
         "first",
         "last",
@@ -161,6 +175,7 @@ def main() -> None:
             f"{r['train_min_xy_displacement']:g}",
             str(r["sample_steps"]),
             f"{r['temperature']:g}",
+            "on" if r["bf16"] else "off",
             *(f"{r[k]:.4f}" for k in ("replay_mean", "replay_first", "replay_last")),
             *(f"{r[k]:.3f}" for k in ("step_first", "step_interior", "step_last")),
         )

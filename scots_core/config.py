@@ -134,7 +134,8 @@ class RefineConfig(_Frozen):
     bf16: bool = Field(
         False,
         description="Run the denoiser's matmuls in bfloat16 (torch autocast) while sampling; the DDIM update and "
-        "the fixed endpoints stay float32. 1.6x faster on CPUs with AMX (cpu-size DiT, 200 windows); on "
+        "the fixed endpoints stay float32. On this AMX CPU a 20-step call on 200 windows is 1.4x faster (cpu-size "
+        "DiT; the whole refine stage 521 -> 294 s); on "
         "pointmaze-medium the bridge replay error is unchanged (0.0094 both). Meant for the start frame with "
         "clip_denoised: unclamped, the bf16 rounding of ε is amplified ~150x in x̂0 near t = 1. False = float32",
     )

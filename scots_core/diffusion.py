@@ -137,10 +137,10 @@ class StitcherModel:
     frame_scale: np.ndarray | None = None  # the start frame's scale [D]; None = global frame
     support: XYSupport | None = None  # where the training states lie in xy (for refine.resample_invalid)
 
-    def sample(self, first: np.ndarray, last: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def sample(self, first: np.ndarray, last: np.ndarray, rng: np.random.Generator, bf16: bool = False) -> np.ndarray:
         """Raw-unit windows [B, H, D] bridging raw `first` -> `last` [B, D]; endpoints exact."""
         noise = rng.standard_normal((len(first), self.cfg.horizon, first.shape[1])).astype(np.float32)
-        return self.sample_with_noise(first, last, noise)
+        return self.sample_with_noise(first, last, noise, bf16)
 
     def sample_with_noise(
         self, first: np.ndarray, last: np.ndarray, noise: np.ndarray, bf16: bool = False
