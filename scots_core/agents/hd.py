@@ -19,7 +19,7 @@ whenever ||xy - plan[p]|| <= `goal_tol`.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -32,7 +32,7 @@ from scots_core.datasets import Dataset, Normalizer
 from scots_core.diffusion import StitcherModel, train_stitcher
 
 # planners never refine, so they keep no xy support grid (StitcherConfig.support_resolution)
-_LEVEL = {"steps": 1_000_000, "batch_size": 64, "support_resolution": 0.0}
+LEVEL_DEFAULTS: dict[str, Any] = {"steps": 1_000_000, "batch_size": 64, "support_resolution": 0.0}
 
 
 class HDConfig(BaseModel):
@@ -40,11 +40,11 @@ class HDConfig(BaseModel):
 
     agent: Literal["hd"] = Field("hd", description="Agent name")
     high: StitcherConfig = Field(
-        default_factory=lambda: StitcherConfig(horizon=21, **_LEVEL),
+        default_factory=lambda: StitcherConfig(horizon=21, **LEVEL_DEFAULTS),
         description="High-level diffuser over subgoals (horizon 21; 41 for giant)",
     )
     low: StitcherConfig = Field(
-        default_factory=lambda: StitcherConfig(horizon=26, **_LEVEL), description="Low-level diffuser, dense xy"
+        default_factory=lambda: StitcherConfig(horizon=26, **LEVEL_DEFAULTS), description="Low-level diffuser, dense xy"
     )
     subgoal_stride: int = Field(25, gt=0, description="Dense steps between consecutive high-level subgoals")
     replan_every: int = Field(50, gt=0, description="Env steps between plans")

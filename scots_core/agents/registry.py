@@ -19,7 +19,7 @@ from scots_core.agents.common import GCAgent, GoalSampler, train_agent
 from scots_core.agents.crl import CRL, CRLConfig
 from scots_core.agents.gcbc import GCBC, GCBCConfig
 from scots_core.agents.gciql import GCIQL, GCIQLConfig
-from scots_core.agents.hd import HDConfig, HDPlanner, train_hd_diffusers
+from scots_core.agents.hd import LEVEL_DEFAULTS, HDConfig, HDPlanner, train_hd_diffusers
 from scots_core.agents.hiql import HIQL, HIQLConfig
 from scots_core.agents.qrl import QRL, QRLConfig
 from scots_core.checkpoints import stitcher_from_state, stitcher_state
@@ -48,7 +48,6 @@ _AGENT_PROFILE_EXTRA: dict[str, dict[str, dict[str, Any]]] = {
     "crl": {"smoke": {"latent_dim": 16}, "cpu": {"latent_dim": 256}},
     "qrl": {"smoke": {"latent_dim": 16, "components": 4}, "cpu": {"latent_dim": 256}},
 }
-_HD_LEVEL: dict[str, Any] = {"steps": 1_000_000, "support_resolution": 0.0}  # no refinement: no xy support grid
 _HD_LEVEL_PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu": {
@@ -115,8 +114,8 @@ def agent_config(
     if agent == "hd":
         level = _HD_LEVEL_PROFILES[profile]
         values: dict[str, Any] = {
-            "high": {"horizon": 41 if kind and kind.maze == "giant" else 21, **_HD_LEVEL, **level},
-            "low": {"horizon": 26, **_HD_LEVEL, **level},
+            "high": {"horizon": 41 if kind and kind.maze == "giant" else 21, **LEVEL_DEFAULTS, **level},
+            "low": {"horizon": 26, **LEVEL_DEFAULTS, **level},
             "controller": _merge(_GC_PROFILES[profile], _dataset_defaults("gciql", kind)),
         }
         return HDConfig.model_validate(_merge(values, overrides or {}))
