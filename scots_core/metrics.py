@@ -167,3 +167,45 @@ def dataset_metrics(
     if replay:
         out.update(replay_error(dataset, env, cfg.replay_samples, cfg.seed))
     return out
+
+
+def path_metrics(paths: np.ndarray, geo: MazeGeometry, lookahead: int = 50) -> dict[str, float]:
+    """Physical plausibility of xy paths [B, L, 2] on the maze grid (planner plans, or data windows of the same
+    length as a reference). Keys (`plan/...`):
+    - wall_point_fraction: points inside a wall or off the map;
+    - jump_fraction: consecutive pairs whose cells are not the same or BFS neighbours (a move through a wall;
+      a pair with a point in a wall counts too);
+    - valid_fraction: paths with no wall point and no jump;
+    - step_{mean,p95,max}: xy distance between consecutive points;
+    - detour_median: cell-to-cell moves along a path / BFS distance between its first and last cell (1 = a
+      shortest path; over paths whose ends are at least one cell apart and on the map);
+    - progress_mean: BFS cells to the path's last cell at point 0 minus at point `lookahead` (how far the part
+      of a plan that is executed before the next replan heads for the goal)."""
+    paths = np.asarray(paths, dtype=np.float64)
+    b, length = paths.shape[:2]
+    cells = geo.xy_to_cell(paths)  # [B, L]
+    on_map = cells >= 0
+    a, c = cells[:, :-1], cells[:, 1:]
+    both = (a >= 0) & (c >= 0)
+    dist = np.where(both, geo.distances[np.maximum(a, 0), np.maximum(c, 0)], -1)
+    jump = ~both | (dist > 1)
+    step = np.linalg.norm(np.diff(paths, axis=1), axis=-1).ravel()
+    out = {
+        "plan/paths": float(b),
+        "plan/wall_point_fraction": float(1.0 - on_map.mean()),
+        "plan/jump_fraction": float(jump.mean()),
+        "plan/valid_fraction": float(np.mean(on_map.all(axis=1) & ~jump.any(axis=1))),
+    }
+    out.update(_stats("plan/step", step))
+    first, last = cells[:, 0], cells[:, -1]
+    ends_ok = (first >= 0) & (last >= 0)
+    span = np.where(ends_ok, geo.distances[np.maximum(first, 0), np.maximum(last, 0)], 0)
+    moves = np.sum(both & (a != c), axis=1)
+    keep = ends_ok & (span > 0)
+    out["plan/detour_median"] = float(np.median(moves[keep] / span[keep])) if keep.any() else float("nan")
+    k = min(lookahead, length - 1)
+    mid = cells[:, k]
+    prog_ok = ends_ok & (mid >= 0)
+    gain = span - np.where(prog_ok, geo.distances[np.maximum(mid, 0), np.maximum(last, 0)], 0)
+    out["plan/progress_mean"] = float(gain[prog_ok].mean()) if prog_ok.any() else float("nan")
+    return out

@@ -39,6 +39,13 @@ def test_plan_has_dense_length_and_exact_endpoints(hd_models):
     np.testing.assert_allclose(plan[-1], goal, atol=1e-6)
     again = planner.plan(start, goal, np.random.default_rng(0))
     np.testing.assert_array_equal(plan, again)  # the episode's rng decides the plan
+    one = planner.plan_batch(start[None], goal[None], np.random.default_rng(0))
+    np.testing.assert_array_equal(one[0], plan)  # a batch of one draws what `plan` draws
+    starts, goals = np.array([start, goal, [5.0, 5.0]]), np.array([goal, start, [9.0, 1.0]])
+    many = planner.plan_batch(starts, goals, np.random.default_rng(1))
+    assert many.shape == (3, 8 * 25 + 1, 2)
+    np.testing.assert_allclose(many[:, 0], starts, atol=1e-6)
+    np.testing.assert_allclose(many[:, -1], goals, atol=1e-6)
 
 
 class _Recorder(GCAgent):

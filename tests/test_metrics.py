@@ -3,7 +3,8 @@ from __future__ import annotations
 import numpy as np
 
 from scots_core.datasets import Dataset
-from scots_core.metrics import MetricsConfig, dataset_metrics, replay_error
+from scots_core.mazes import MazeGeometry
+from scots_core.metrics import MetricsConfig, dataset_metrics, path_metrics, replay_error
 
 
 def path_dataset(geo, cell_paths, reps=3) -> Dataset:
@@ -92,3 +93,37 @@ def test_stitch_data_has_short_horizons(stitch_small, medium_env):
     assert m["data/horizon_start_end_median"] == 4
     assert m["data/horizon_max_reach_p90"] <= 5
     assert m["data/length_mean"] == 201
+
+
+# 5x5 toy maze: a U from (1,3) over (1,1) and (3,1) to (3,3); (2,2) and (2,3) are walls.
+TOY = np.array([[1, 1, 1, 1, 1], [1, 0, 0, 0, 1], [1, 0, 1, 1, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]])
+
+
+def dense(geo, cells, per_cell=4):
+    """Straight segments between consecutive cell centres, `per_cell` points per segment, plus the last centre."""
+    c = geo.ij_to_xy(np.array(cells))
+    t = np.arange(per_cell)[:, None] / per_cell
+    return np.concatenate([c[k] + t * (c[k + 1] - c[k]) for k in range(len(c) - 1)] + [c[-1:]])
+
+
+def test_path_metrics_on_a_shortest_path_a_wall_crossing_and_a_teleport():
+    geo = MazeGeometry("toy", TOY, x0=-4.0, y0=-4.0, dx=4.0, dy=4.0)  # cell centre (i, j) = (4j - 4, 4i - 4)
+    u = [(1, 3), (1, 2), (1, 1), (2, 1), (3, 1), (3, 2), (3, 3)]  # BFS distance 6
+    good = path_metrics(dense(geo, u)[None], geo, lookahead=4)
+    assert good["plan/valid_fraction"] == 1.0 and good["plan/jump_fraction"] == 0.0
+    assert good["plan/wall_point_fraction"] == 0.0
+    assert good["plan/detour_median"] == 1.0  # 6 moves over 6 BFS cells
+    assert good["plan/progress_mean"] == 1.0  # point 4 is the next cell: 6 -> 5 cells to go
+    np.testing.assert_allclose([good["plan/step_mean"], good["plan/step_max"]], [1.0, 1.0])  # 4 / 4 per step
+    # straight down from (1,3) to (3,3) through the wall (2,3): y = 0, 2, 4, 6, 8 -> rows 1, 2, 2, 3, 3
+    through = path_metrics(dense(geo, [(1, 3), (3, 3)], per_cell=4)[None], geo)
+    np.testing.assert_allclose(through["plan/wall_point_fraction"], 2 / 5)
+    np.testing.assert_allclose(through["plan/jump_fraction"], 3 / 4)  # every pair touching the wall
+    assert through["plan/valid_fraction"] == 0.0
+    teleport = path_metrics(geo.ij_to_xy(np.array([(1, 3), (3, 3)]))[None], geo)
+    assert teleport["plan/wall_point_fraction"] == 0.0 and teleport["plan/jump_fraction"] == 1.0  # 6 BFS apart
+    both = path_metrics(np.stack([dense(geo, u), dense(geo, u[::-1])]), geo)
+    assert both["plan/paths"] == 2 and both["plan/valid_fraction"] == 1.0
+    # a detour: (1,2) -> (1,1) -> (1,2) -> (1,3): 3 moves for 1 BFS cell
+    detour = path_metrics(dense(geo, [(1, 2), (1, 1), (1, 2), (1, 3)])[None], geo)
+    assert detour["plan/detour_median"] == 3.0

@@ -99,9 +99,16 @@ class HDPlanner:
 
     def plan(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Dense xy plan [(H_h - 1)·stride + 1, 2] from xy to goal_xy."""
-        sub = self.high.sample(xy[None].astype(np.float32), goal_xy[None].astype(np.float32), rng)[0]  # [H_h, 2]
-        seg = self.low.sample(sub[:-1], sub[1:], rng)  # [H_h - 1, 26, 2]
-        return np.concatenate([seg[:, :-1].reshape(-1, 2), sub[-1:]])
+        return self.plan_batch(xy[None], goal_xy[None], rng)[0]
+
+    def plan_batch(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """B dense plans [B, (H_h - 1)·stride + 1, 2] from xy [B, 2] to goal_xy [B, 2], sampled in two batched
+        calls (B = 1 draws exactly what `plan` draws)."""
+        sub = self.high.sample(xy.astype(np.float32), goal_xy.astype(np.float32), rng)  # [B, H_h, 2]
+        b, h = sub.shape[:2]
+        seg = self.low.sample(sub[:, :-1].reshape(-1, 2), sub[:, 1:].reshape(-1, 2), rng)  # [B·(H_h - 1), 26, 2]
+        seg = seg.reshape(b, h - 1, -1, 2)
+        return np.concatenate([seg[:, :, :-1].reshape(b, -1, 2), sub[:, -1:]], axis=1)
 
     def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
         self.goal, self.rng, self.t = np.asarray(goal, np.float64), rng, 0
