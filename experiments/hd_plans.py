@@ -6,11 +6,17 @@
 For each HD checkpoint, sample `--plans` dense plans per task from the task's start cell centre to its goal
 cell centre (what the planner does at step 0 of an episode) and measure them with
 `scots_core.metrics.path_metrics`: points in walls, moves between cells that are not neighbours (through a
-wall), plans free of both, step lengths, detour (cell moves over the BFS distance) and the BFS progress of
-the first `--lookahead` points (the part executed before the first replan). As a reference, windows of the
-same length drawn from the checkpoint's own training data get the same wall and step measures (a planner
-cannot be expected to be more physical than its data). The checkpoint's evaluation success, when its
-`eval-<env>.json` exists, is printed beside them.
+wall), plans free of both, subgoals in walls, step lengths, detour (cell moves over the BFS distance) and
+the BFS progress of the first `--lookahead` points (the part executed before the first replan). As a
+reference, windows of the same length drawn from the checkpoint's own training data get the same wall and
+step measures (a planner cannot be expected to be more physical than its data). The checkpoint's
+evaluation success, when its `eval-<env>.json` exists, is printed beside them.
+
+The README's table (`bench/results/hd_plans_{medium,large}.json`):
+    python experiments/hd_plans.py runs/repro/medium/{original,scots}/hd-s{0,1,2} --env pointmaze-medium-v0 \
+        --out bench/results/hd_plans_medium.json
+    python experiments/hd_plans.py runs/repro/large/{original,scots}/hd-s{0,1,2} runs/repro-v2/large/scots/hd-s0 \
+        runs/hd-exp/v2-start-s0 --env pointmaze-large-v0 --out bench/results/hd_plans_large.json
 """
 
 from __future__ import annotations
@@ -75,6 +81,8 @@ def judge(ck: Path, env: str, plans_per_task: int, lookahead: int, seed: int) ->
         "plan_length": int(plans.shape[1]),
         "high_horizon": trained.cfg.high.horizon,
         "plans": path_metrics(plans, geo, lookahead),
+        # every `subgoal_stride`-th dense point is a high-level subgoal (segments are joined at them)
+        "subgoal_wall_fraction": path_metrics(plans[:, :: trained.cfg.subgoal_stride], geo)["plan/wall_point_fraction"],
         "per_task": per_task,
         "data": path_metrics(windows, geo, lookahead),
         "datasets": config["datasets"],
@@ -107,6 +115,7 @@ def main(argv: list[str] | None = None) -> None:
         "valid",
         "jump",
         "in wall",
+        "subgoals in wall",
         "step mean/max",
         "detour",
         "progress",
@@ -123,6 +132,7 @@ def main(argv: list[str] | None = None) -> None:
             f"{m['plan/valid_fraction']:.2f}",
             f"{m['plan/jump_fraction']:.4f}",
             f"{m['plan/wall_point_fraction']:.4f}",
+            f"{r['subgoal_wall_fraction']:.4f}",
             f"{m['plan/step_mean']:.2f}/{m['plan/step_max']:.2f}",
             f"{m['plan/detour_median']:.2f}",
             f"{m['plan/progress_mean']:.2f}",

@@ -9,6 +9,8 @@ All metrics are computed on trajectories (episodes) of an OGBench-format dataset
 - task reachability: for each evaluation task, whether one trajectory visits the start cell and later the
   goal cell (and how many do);
 - lengths and xy displacement per step.
+`path_metrics` judges xy paths of equal length on the grid (walls, jumps through walls, detour): the HD
+planner's plans, with data windows of the same length as the reference (`experiments/hd_plans.py`).
 Keys are slash-namespaced (`data/...`) so they can be stored as metric rows unchanged.
 """
 
