@@ -22,6 +22,7 @@ The README's table (`bench/results/hd_plans_{medium,large}.json`):
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -33,29 +34,25 @@ from rich.table import Table
 
 from scots_core.agents.hd import HDConfig, HDPlanner
 from scots_core.agents.registry import load_trained
-from scots_core.datasets import load_npz
+from scots_core.datasets import Dataset, concat, load_npz
 from scots_core.envs import maze_geometry
 from scots_core.metrics import path_metrics
 
 
+@functools.cache
+def _training_data(paths: tuple[str, ...]) -> Dataset:
+    """A checkpoint's training datasets, concatenated (loaded once for the checkpoints that share them)."""
+    return concat([load_npz(p) for p in paths])
+
+
 def data_windows(paths: list[str], length: int, n: int, seed: int) -> np.ndarray:
     """n random xy windows of `length` rows, each inside one episode of the concatenated datasets."""
-    xy = []
-    starts = []
-    offset = 0
-    for p in paths:
-        ds = load_npz(p)
-        xy.append(ds.observations[:, :2])
-        ok = ds.episode_lengths >= length
-        for s, n_rows in zip(ds.episode_starts[ok], ds.episode_lengths[ok], strict=True):
-            starts.append(offset + s + np.arange(n_rows - length + 1))
-        offset += ds.num_rows
-    if not starts:
+    ds = _training_data(tuple(paths))
+    starts = ds.window_starts(length)
+    if not len(starts):
         raise ValueError(f"no episode holds {length} rows")
-    pool = np.concatenate(starts)
-    pick = np.random.default_rng(seed).choice(pool, size=n, replace=len(pool) < n)
-    rows = np.concatenate(xy)
-    return rows[pick[:, None] + np.arange(length)]
+    pick = np.random.default_rng(seed).choice(starts, size=n, replace=len(starts) < n)
+    return ds.windows(length, starts=pick)[..., :2]
 
 
 def judge(ck: Path, env: str, plans_per_task: int, lookahead: int, seed: int) -> dict[str, Any]:
