@@ -16,7 +16,7 @@ from rich.table import Table
 
 from scots_core.datasets import load_npz
 from scots_core.envs import make_env, parse_env_id
-from scots_core.errors import DatasetError, UnknownNameError
+from scots_core.errors import DatasetError, ExpertError, UnknownNameError
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.metrics import MetricsConfig, dataset_metrics
 from scots_core.plots import plot_trajectories
@@ -70,16 +70,24 @@ def generate(
     seed: Annotated[int, typer.Option(help="Root seed")] = 0,
     episode_length: Annotated[int | None, typer.Option(help="Rows per episode (default: OGBench's)")] = None,
     chunk: Annotated[int, typer.Option(help="Episodes per generation chunk")] = 1000,
+    workers: Annotated[int, typer.Option(help="Worker processes (same bytes for any number)")] = 1,
+    expert: Annotated[
+        Path | None, typer.Option(help="antmaze: expert npz (default: the shipped one, scots_core/assets)")
+    ] = None,
 ) -> None:
     """Generate DIR/<name>.npz and DIR/<name>-val.npz with OGBench's data-collection protocol."""
     try:
-        cfg = default_generate_config(dataset, episodes=episodes, seed=seed, episode_length=episode_length)
-    except UnknownNameError as exc:
+        cfg = default_generate_config(
+            dataset, episodes=episodes, seed=seed, episode_length=episode_length, expert=expert and str(expert)
+        )
+    except (UnknownNameError, ExpertError) as exc:
         _fail(str(exc))
     except ValueError as exc:
         _fail(f"invalid option: {exc}")
+    if chunk < 1 or workers < 1:
+        _fail("--chunk and --workers must be >= 1")
     with stage_bars() as progress:
-        train, val = generate_dataset(cfg, out, chunk_episodes=chunk, progress=progress)
+        train, val = generate_dataset(cfg, out, chunk_episodes=chunk, progress=progress, workers=workers)
     console.print(f"wrote {train} and {val}")
     console.print_json(cfg.model_dump_json())
 
@@ -226,8 +234,11 @@ def train(
 
 @app.command()
 def evaluate(
-    checkpoint: Annotated[Path, typer.Argument(help="Checkpoint directory written by `scots train`")],
-    env: Annotated[str, typer.Option("--env", help="Env id, e.g. pointmaze-medium-v0")],
+    checkpoint: Annotated[
+        Path,
+        typer.Argument(help="Checkpoint directory written by `scots train`, or `oracle` (BFS oracle; + expert on ant)"),
+    ],
+    env: Annotated[str, typer.Option("--env", help="Env id, e.g. pointmaze-medium-v0 or antmaze-large-v0")],
     episodes: Annotated[int, typer.Option(help="Episodes per task")] = 50,
     tasks: Annotated[str, typer.Option(help="Task ids: 1-5, 2, 1,3")] = "1-5",
     seed: Annotated[int, typer.Option(help="Seed of env resets and planner noise")] = 0,
@@ -238,14 +249,15 @@ def evaluate(
 ) -> None:
     """MuJoCo success rate on OGBench's evaluation tasks; prints JSON (per task and overall) + a PNG."""
     from scots_core.envs import maze_geometry
-    from scots_core.evaluate import evaluate_checkpoint, parse_tasks, write_report
+    from scots_core.evaluate import ORACLE, evaluate_checkpoint, parse_tasks, write_report
 
     try:
         task_ids = parse_tasks(tasks)
         maze_geometry(env)
     except (ValueError, UnknownNameError) as exc:
         _fail(str(exc))
-    if not (checkpoint / "agent.pt").is_file():
+    oracle = str(checkpoint) == ORACLE
+    if not oracle and not (checkpoint / "agent.pt").is_file():
         _fail(f"{checkpoint} is not a checkpoint directory (no agent.pt)")
     if episodes < 1 or max_steps < 1 or workers < 1:
         _fail("--episodes, --max-steps and --workers must be >= 1")
@@ -261,8 +273,9 @@ def evaluate(
             progress=lambda d, t: progress("evaluate", d, t),
         )
     summary["checkpoint"] = str(checkpoint)
-    json_out = json_out or checkpoint / f"eval-{env}.json"
-    plot = plot or checkpoint / f"eval-{env}.png"
+    base = Path(".") if oracle else checkpoint
+    json_out = json_out or base / f"eval-{env}.json"
+    plot = plot or base / f"eval-{env}.png"
     write_report(summary, results, json_out, plot, f"{checkpoint.name} on {env}", env)
     print(json.dumps(summary, indent=2))
     err_console.print(f"json: {json_out}\nplot: {plot}")

@@ -1,8 +1,10 @@
 """Maze environment backends behind one small interface.
 
 Two backends drive the same generator, metrics and evaluation code:
-- `ogbench`: OGBench's own MuJoCo mazes (`pointmaze-{medium,large,giant,teleport}-v0`). The observation is
-  qpos = xy; a step is qpos += 0.2 * action, qvel := 0, then 5 physics substeps.
+- `ogbench`: OGBench's own MuJoCo mazes. `pointmaze-{medium,large,giant,teleport}-v0`: the observation is
+  qpos = xy; a step is qpos += 0.2 * action, qvel := 0, then 5 physics substeps. `antmaze-{medium,large,giant}-v0`:
+  the observation is the ant's full state, qpos (15: xy, torso height, torso quaternion, 8 joints) + qvel (14),
+  the action 8 joint torques in [-1, 1], 0.1 s per step.
 - `gymnasium-robotics`: Farama's `PointMaze_{Medium,Large}-v3`. The observation is (x, y, vx, vy): the point
   carries velocity and the action is a force, so a trajectory is not a sequence of independent moves.
 
@@ -25,9 +27,13 @@ from scots_core.mazes import MazeGeometry, MazeTask
 
 Backend = Literal["ogbench", "gymnasium-robotics"]
 DatasetType = Literal["navigate", "stitch", "explore"]
+Robot = Literal["point", "ant"]
 
 _OGBENCH_DATASET = re.compile(r"^pointmaze-(medium|large|giant|teleport)-(navigate|stitch|explore)-v0$")
 _OGBENCH_ENV = re.compile(r"^pointmaze-(medium|large|giant|teleport)-v0$")
+# OGBench publishes antmaze-{medium,large,giant}-{navigate,stitch} and antmaze-{medium,large}-explore.
+_ANT_DATASET = re.compile(r"^antmaze-(medium|large|giant)-(navigate|stitch|explore)-v0$")
+_ANT_ENV = re.compile(r"^antmaze-(medium|large|giant)-v0$")
 _GR_DATASET = re.compile(r"^PointMaze_(Medium|Large)-v3-(navigate|stitch|explore)$")
 _GR_ENV = re.compile(r"^PointMaze_(Medium|Large)-v3$")
 
@@ -41,6 +47,12 @@ class DatasetName:
     env_id: str
     maze: str  # medium | large | giant | teleport
     dataset_type: DatasetType
+    robot: Robot = "point"
+
+    @property
+    def family(self) -> str:
+        """`pointmaze` or `antmaze`: the key of the per-dataset hyperparameter table."""
+        return f"{self.robot}maze"
 
 
 def parse_dataset_name(name: str) -> DatasetName:
@@ -48,18 +60,27 @@ def parse_dataset_name(name: str) -> DatasetName:
     if m := _OGBENCH_DATASET.match(name):
         maze, kind = m.group(1), m.group(2)
         return DatasetName(name, "ogbench", f"pointmaze-{maze}-v0", maze, kind)  # type: ignore[arg-type]
+    if m := _ANT_DATASET.match(name):
+        maze, kind = m.group(1), m.group(2)
+        if kind == "explore" and maze == "giant":
+            raise UnknownNameError(
+                f"unknown dataset name '{name}': OGBench publishes no antmaze-giant-explore "
+                "(antmaze explore sets: antmaze-{medium,large}-explore-v0)"
+            )
+        return DatasetName(name, "ogbench", f"antmaze-{maze}-v0", maze, kind, "ant")  # type: ignore[arg-type]
     if m := _GR_DATASET.match(name):
         maze, kind = m.group(1), m.group(2)
         return DatasetName(name, "gymnasium-robotics", f"PointMaze_{maze}-v3", maze.lower(), kind)  # type: ignore[arg-type]
     raise UnknownNameError(
         f"unknown dataset name '{name}': expected pointmaze-{{medium,large,giant,teleport}}-"
-        f"{{navigate,stitch,explore}}-v0 or PointMaze_{{Medium,Large}}-v3-{{navigate,stitch,explore}}"
+        f"{{navigate,stitch,explore}}-v0, antmaze-{{medium,large,giant}}-{{navigate,stitch}}-v0, "
+        f"antmaze-{{medium,large}}-explore-v0 or PointMaze_{{Medium,Large}}-v3-{{navigate,stitch,explore}}"
     )
 
 
 def parse_env_id(name: str) -> tuple[Backend, str]:
     """An env id, or a dataset name reduced to its env id."""
-    if _OGBENCH_ENV.match(name):
+    if _OGBENCH_ENV.match(name) or _ANT_ENV.match(name):
         return "ogbench", name
     if _GR_ENV.match(name):
         return "gymnasium-robotics", name
@@ -68,7 +89,7 @@ def parse_env_id(name: str) -> tuple[Backend, str]:
     except UnknownNameError:
         raise UnknownNameError(
             f"unknown environment '{name}': expected pointmaze-{{medium,large,giant,teleport}}-v0, "
-            "PointMaze_{Medium,Large}-v3, or a dataset name of either"
+            "antmaze-{medium,large,giant}-v0, PointMaze_{Medium,Large}-v3, or a dataset name of one"
         ) from None
     return parsed.backend, parsed.env_id
 
@@ -101,6 +122,10 @@ class MazeEnv:
     def set_goal_cell(self, goal_ij: tuple[int, int]) -> None:
         raise NotImplementedError
 
+    def goal_xy(self) -> np.ndarray:
+        """The xy of the current goal (the success check's centre)."""
+        raise NotImplementedError
+
     def replay(self, qpos: np.ndarray, qvel: np.ndarray, action: np.ndarray) -> np.ndarray:
         """Put the simulator in (qpos, qvel), apply `action`, return the resulting observation."""
         raise NotImplementedError
@@ -119,7 +144,9 @@ class MazeEnv:
     _env: Any
 
 
-class OgbenchPointMaze(MazeEnv):
+class OgbenchMaze(MazeEnv):
+    """OGBench's pointmaze and antmaze (one maze class in OGBench, with a point or an ant inside)."""
+
     backend: Backend = "ogbench"
 
     def __init__(self, env_id: str, max_episode_steps: int | None = None, terminate_at_goal: bool = False):
@@ -143,6 +170,9 @@ class OgbenchPointMaze(MazeEnv):
             tasks=tuple(MazeTask(k + 1, tuple(t["init_ij"]), tuple(t["goal_ij"])) for k, t in enumerate(u.task_infos)),
         )
         self.obs_dim = int(self._env.observation_space.shape[0])
+        self.act_dim = int(self._env.action_space.shape[0])
+        self.robot: Robot = "ant" if env_id.startswith("antmaze") else "point"
+        self.nq = int(u.model.nq)
         self.goal_tol = float(u._goal_tol)
 
     def _seed(self, seed: int) -> None:
@@ -173,12 +203,17 @@ class OgbenchPointMaze(MazeEnv):
     def set_goal_cell(self, goal_ij: tuple[int, int]) -> None:
         self._u.set_goal(goal_ij=tuple(int(v) for v in goal_ij))
 
+    def goal_xy(self) -> np.ndarray:
+        return np.asarray(self._u.cur_goal_xy, np.float64).copy()
+
     def replay(self, qpos: np.ndarray, qvel: np.ndarray, action: np.ndarray) -> np.ndarray:
         self._u.set_state(np.asarray(qpos, np.float64), np.asarray(qvel, np.float64))
         obs = self._u.step(np.asarray(action, np.float64))[0]
         return np.asarray(obs, dtype=np.float64)
 
     def state_from_observation(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.robot == "ant":  # the observation is the full state: qpos then qvel
+            return np.asarray(obs[..., : self.nq], np.float64), np.asarray(obs[..., self.nq :], np.float64)
         return np.asarray(obs[..., :2], np.float64), np.zeros_like(obs[..., :2], dtype=np.float64)
 
 
@@ -224,6 +259,9 @@ class GymRoboticsPointMaze(MazeEnv):
         goal = np.zeros(self.obs_dim)
         goal[:2] = self._u.goal
         return obs, goal
+
+    def goal_xy(self) -> np.ndarray:
+        return np.asarray(self._u.goal, np.float64).copy()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool, bool]:
         obs, _, terminated, truncated, info = self._env.step(action)
@@ -273,7 +311,7 @@ _OGBENCH_TASKS: dict[str, tuple[MazeTask, ...]] = {
 def make_env(name: str, max_episode_steps: int | None = None, terminate_at_goal: bool = False) -> MazeEnv:
     """Build an env from an env id or a dataset name (see `parse_env_id`)."""
     backend, env_id = parse_env_id(name)
-    cls = OgbenchPointMaze if backend == "ogbench" else GymRoboticsPointMaze
+    cls = OgbenchMaze if backend == "ogbench" else GymRoboticsPointMaze
     return cls(env_id, max_episode_steps=max_episode_steps, terminate_at_goal=terminate_at_goal)
 
 

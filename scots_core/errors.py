@@ -52,3 +52,7 @@ class EpisodeBoundaryError(DatasetError):
 
 class UnknownNameError(ValueError):
     """A dataset or environment name that no backend knows."""
+
+
+class ExpertError(ValueError):
+    """An expert weights file that is missing, not an npz of weights, or of shapes the robot cannot use."""

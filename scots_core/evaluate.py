@@ -20,6 +20,7 @@ import numpy as np
 
 from scots_core.agents import Policy, load_policy
 from scots_core.envs import MazeEnv, make_env
+from scots_core.expert import AntExpert, load_expert
 
 
 @dataclass(frozen=True)
@@ -38,17 +39,25 @@ class EpisodeResult:
 
 
 class OraclePolicy:
-    """The noise-free data-collection expert: unit steps towards OGBench's BFS subgoal, straight to the goal
-    inside its cell. An upper reference for any learned policy, and a check of the evaluation loop."""
+    """The data-collection expert: towards OGBench's BFS subgoal, straight to the goal inside its cell.
 
-    def __init__(self, env: MazeEnv):
+    Point: the unit vector itself. Ant: the walking expert commanded with that unit vector (the observation is
+    the ant's qpos + qvel), plus Gaussian action noise of std `noise` drawn from the episode's generator.
+    An upper reference for any learned policy, and a check of the evaluation loop."""
+
+    def __init__(self, env: MazeEnv, expert: AntExpert | None = None, noise: float = 0.0):
         self.geo = env.geometry
         self.goal = np.zeros(2)
         self.goal_cell = -1
+        self.expert = expert
+        self.noise = noise
+        self.rng = np.random.default_rng(0)
+        self.nq = getattr(env, "nq", 2)
 
     def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
         self.goal = np.asarray(goal[:2], np.float64)
         self.goal_cell = self.geo.cell_of(self.goal[0], self.goal[1])
+        self.rng = rng
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         xy = obs[:2]
@@ -59,7 +68,14 @@ class OraclePolicy:
             else self.geo.cell_centres[self.geo.oracle_next_cell[self.goal_cell, cur]]
         )
         delta = target - xy
-        return delta / (np.linalg.norm(delta) + 1e-6)
+        direction = delta / (np.linalg.norm(delta) + 1e-6)
+        if self.expert is None:
+            action = direction
+        else:
+            action = self.expert.act(np.concatenate([obs[2 : self.nq], obs[self.nq :], direction]))
+        if self.noise > 0:
+            action = action + self.rng.normal(0.0, self.noise, size=action.shape)
+        return np.clip(action, -1.0, 1.0)
 
 
 def episode_plan(tasks: Sequence[int], episodes: int) -> list[Episode]:
@@ -129,14 +145,20 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
 
 
 _WORKER: dict[str, Any] = {}
+ORACLE = "oracle"  # the checkpoint name that evaluates `OraclePolicy` (with the shipped expert on antmaze)
 
 
 def _worker_init(checkpoint: str, env_name: str, max_steps: int, threads: int) -> None:
     import torch
 
     torch.set_num_threads(threads)
-    _WORKER["policy"] = load_policy(Path(checkpoint))
-    _WORKER["env"] = make_env(env_name, max_episode_steps=max_steps, terminate_at_goal=True)
+    env = make_env(env_name, max_episode_steps=max_steps, terminate_at_goal=True)
+    _WORKER["env"] = env
+    if checkpoint == ORACLE:
+        expert = load_expert() if getattr(env, "robot", "point") == "ant" else None
+        _WORKER["policy"] = OraclePolicy(env, expert=expert)
+    else:
+        _WORKER["policy"] = load_policy(Path(checkpoint))
 
 
 def _worker_run(args: tuple[list[Episode], int, int, int]) -> list[EpisodeResult]:

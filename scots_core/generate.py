@@ -1,12 +1,15 @@
-"""Local dataset generation with OGBench's pointmaze protocol.
+"""Local dataset generation with OGBench's pointmaze and antmaze protocol.
 
-Per episode (OGBench's generate_locomaze protocol, pointmaze expert = hand-coded oracle):
+Per episode (OGBench's generate_locomaze protocol):
 - start: a uniformly random free cell;
 - goal: `stitch` a cell exactly `stitch_goal_distance` (4) BFS steps away (the start itself if none);
   `navigate` a random vertex (non-corridor) cell, re-drawn every time it is reached; `explore` no goal,
   a random unit direction re-drawn every `explore_redraw_every` (10) steps;
-- action = clip(d + N(0, sigma^2 I), -1, 1), d the unit vector to the oracle subgoal (the centre of the
-  neighbouring cell closest to the goal by BFS); sigma = 0.5;
+- d is the unit vector to the oracle subgoal (the centre of the neighbouring cell closest to the goal by BFS),
+  or the explore direction;
+- point: action = clip(d + N(0, sigma^2 I), -1, 1), sigma = 0.5;
+- ant: action = clip(expert(qpos[2:], qvel, d) + N(0, sigma^2 I), -1, 1), the deterministic SAC walker of
+  `scots_core.expert`, sigma = 0.2 (explore: 1.0);
 - the env runs with terminate_at_goal=False and the episode length as its time limit; every step records
   (observation, action, qpos, qvel) before the step; the last row is terminal.
 
@@ -27,6 +30,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from scots_core.datasets import Dataset, concat, save_npz, val_path
 from scots_core.envs import MazeEnv, make_env, parse_dataset_name
+from scots_core.errors import ExpertError
+from scots_core.expert import AntExpert, load_expert
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +52,9 @@ _PUBLISHED: dict[tuple[str, str], tuple[int, int]] = {
     ("explore", "teleport"): (10000, 501),
     ("explore", "giant"): (10000, 501),
 }
+# OGBench's action noise per robot and dataset type (method document §11b, §15)
+_NOISE = {("point", "navigate"): 0.5, ("point", "stitch"): 0.5, ("point", "explore"): 0.5}
+_NOISE.update({("ant", "navigate"): 0.2, ("ant", "stitch"): 0.2, ("ant", "explore"): 1.0})
 
 
 class GenerateConfig(BaseModel):
@@ -70,6 +78,12 @@ class GenerateConfig(BaseModel):
         "carries velocity, OGBench's does not (0 there)",
     )
     seed: int = Field(0, ge=0, description="Root seed; episode k of a split depends only on (seed, split, k)")
+    expert: str | None = Field(
+        None, description="ant: path of the expert npz that walks the ant (None: the one shipped in scots_core/assets)"
+    )
+    expert_sha256: str | None = Field(
+        None, description="ant: sha256 of the expert file; generation refuses an expert with another digest"
+    )
 
     @property
     def val_episodes(self) -> int:
@@ -81,10 +95,31 @@ def default_generate_config(dataset: str, **overrides: object) -> GenerateConfig
     parsed = parse_dataset_name(dataset)
     episodes, length = _PUBLISHED[(parsed.dataset_type, parsed.maze)]
     base: dict[str, object] = {"dataset": dataset, "episodes": episodes, "episode_length": length}
+    base["action_noise"] = _NOISE[(parsed.robot, parsed.dataset_type)]
     if parsed.backend == "gymnasium-robotics":
         base["velocity_damping"] = 0.3
     base.update({k: v for k, v in overrides.items() if v is not None})
+    if parsed.robot == "ant" and base.get("expert_sha256") is None:
+        base["expert_sha256"] = expert_digest(base.get("expert"))  # type: ignore[arg-type]
     return GenerateConfig(**base)  # type: ignore[arg-type]
+
+
+def expert_digest(path: str | Path | None) -> str:
+    """sha256 of an expert file, after checking that it loads as an ant expert."""
+    import hashlib
+
+    from scots_core.expert import DEFAULT_EXPERT_PATH
+
+    p = Path(path) if path is not None else DEFAULT_EXPERT_PATH
+    load_expert(p)
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def _expert_for(cfg: GenerateConfig) -> AntExpert:
+    expert = load_expert(cfg.expert)
+    if cfg.expert_sha256 is not None and expert_digest(cfg.expert) != cfg.expert_sha256:
+        raise ExpertError(f"expert file {cfg.expert or '(shipped)'} does not match expert_sha256 {cfg.expert_sha256}")
+    return expert
 
 
 def episode_rng(seed: int, split: str, index: int) -> np.random.Generator:
@@ -101,7 +136,9 @@ def _global_np_random_preserved() -> Iterator[None]:
         np.random.set_state(state)
 
 
-def _run_episode(env: MazeEnv, cfg: GenerateConfig, kind: str, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def _run_episode(
+    env: MazeEnv, cfg: GenerateConfig, kind: str, rng: np.random.Generator, expert: AntExpert | None
+) -> dict[str, np.ndarray]:
     geo = env.geometry
     cells = geo.free_cells
     init_ij = tuple(cells[rng.integers(len(cells))])
@@ -133,9 +170,14 @@ def _run_episode(env: MazeEnv, cfg: GenerateConfig, kind: str, rng: np.random.Ge
             sub_xy = centres[next_cell[goal_cell, cur]] if cur >= 0 else xy
             delta = sub_xy - xy
             direction = delta / (np.linalg.norm(delta) + 1e-6)
-        command = direction - cfg.velocity_damping * obs[2:4] if cfg.velocity_damping else direction
-        action = np.clip(command + rng.normal(0.0, cfg.action_noise, size=2), -1.0, 1.0)
         qpos, qvel = env.sim_state()
+        if expert is not None:
+            command = expert.act(np.concatenate([qpos[2:], qvel, direction]))
+        elif cfg.velocity_damping:
+            command = direction - cfg.velocity_damping * obs[2:4]
+        else:
+            command = direction
+        action = np.clip(command + rng.normal(0.0, cfg.action_noise, size=env.act_dim), -1.0, 1.0)
         if out["qpos"] is None:
             out["qpos"] = np.empty((n, len(qpos)), np.float32)
             out["qvel"] = np.empty((n, len(qvel)), np.float32)
@@ -166,12 +208,13 @@ def generate_episodes(
         raise ValueError(f"split must be one of {sorted(SPLITS)}, got '{split}'")
     parsed = parse_dataset_name(cfg.dataset)
     own_env = env is None
+    expert = _expert_for(cfg) if parsed.robot == "ant" else None
     env = env or make_env(parsed.env_id, max_episode_steps=cfg.episode_length)
     rows = []
     try:
         with _global_np_random_preserved():
             for k in range(first, first + count):
-                rows.append(_run_episode(env, cfg, parsed.dataset_type, episode_rng(cfg.seed, split, k)))
+                rows.append(_run_episode(env, cfg, parsed.dataset_type, episode_rng(cfg.seed, split, k), expert))
                 if progress is not None:
                     progress(k - first + 1)
     finally:
@@ -183,32 +226,68 @@ def generate_episodes(
     return Dataset(terminals=terminals, **arrays)
 
 
+_POOL: dict[str, MazeEnv] = {}
+
+
+def _pool_chunk(args: tuple[str, str, int, int]) -> tuple[str, int, Dataset]:
+    """One chunk in a worker process, on that process's one env (built on first use, then reused)."""
+    cfg_json, split, first, count = args
+    cfg = GenerateConfig.model_validate_json(cfg_json)
+    env_id = parse_dataset_name(cfg.dataset).env_id
+    if env_id not in _POOL:
+        _POOL[env_id] = make_env(env_id, max_episode_steps=cfg.episode_length)
+    return split, first, generate_episodes(cfg, split, first, count, env=_POOL[env_id])
+
+
 def generate_dataset(
     cfg: GenerateConfig,
     out_dir: str | Path,
     chunk_episodes: int = 1000,
     progress: Callable[[str, int, int], None] | None = None,
+    workers: int = 1,
 ) -> tuple[Path, Path]:
-    """Write `out_dir/<name>.npz` and `out_dir/<name>-val.npz`; returns both paths."""
+    """Write `out_dir/<name>.npz` and `out_dir/<name>-val.npz`; returns both paths.
+
+    `workers` > 1 generates the chunks in that many processes; the files are the same bytes either way."""
     parsed = parse_dataset_name(cfg.dataset)
-    env = make_env(parsed.env_id, max_episode_steps=cfg.episode_length)
-    paths = []
-    try:
-        for split, total in (("train", cfg.episodes), ("val", cfg.val_episodes)):
-            chunks = []
-            for first in range(0, total, chunk_episodes):
-                count = min(chunk_episodes, total - first)
+    splits = (("train", cfg.episodes), ("val", cfg.val_episodes))
+    plan = [
+        (split, first, min(chunk_episodes, total - first))
+        for split, total in splits
+        for first in range(0, total, chunk_episodes)
+    ]
+    parts: dict[tuple[str, int], Dataset] = {}
+    done = {"train": 0, "val": 0}
+    totals = dict(splits)
+    if workers > 1:
+        import multiprocessing as mp
 
-                def report(done: int, _first: int = first, _split: str = split, _total: int = total) -> None:
+        # spawn: MuJoCo and torch do not survive fork; the numpy expert keeps each worker single-threaded
+        with mp.get_context("spawn").Pool(workers) as pool:
+            jobs = [(cfg.model_dump_json(), split, first, count) for split, first, count in plan]
+            for split, first, part in pool.imap_unordered(_pool_chunk, jobs):
+                parts[(split, first)] = part
+                done[split] += part.num_episodes
+                if progress is not None:
+                    progress(split, done[split], totals[split])
+    else:
+        env = make_env(parsed.env_id, max_episode_steps=cfg.episode_length)
+        try:
+            for split, first, count in plan:
+
+                def report(n: int, _first: int = first, _split: str = split) -> None:
                     if progress is not None:
-                        progress(_split, _first + done, _total)
+                        progress(_split, _first + n, totals[_split])
 
-                chunks.append(generate_episodes(cfg, split, first, count, env=env, progress=report))
-            path = Path(out_dir) / f"{cfg.dataset}.npz"
-            if split == "val":
-                path = val_path(path)
-            paths.append(save_npz(path, concat(chunks)))
-            log.info("wrote %s (%d episodes)", path, total)
-    finally:
-        env.close()
+                parts[(split, first)] = generate_episodes(cfg, split, first, count, env=env, progress=report)
+        finally:
+            env.close()
+    paths = []
+    for split, total in splits:
+        path = Path(out_dir) / f"{cfg.dataset}.npz"
+        if split == "val":
+            path = val_path(path)
+        chunks = [parts[(s, f)] for s, f, _ in plan if s == split]
+        paths.append(save_npz(path, concat(chunks)))
+        log.info("wrote %s (%d episodes)", path, total)
     return paths[0], paths[1]

@@ -155,6 +155,24 @@ def shape_stats(dataset: Dataset) -> dict[str, float]:
     return out
 
 
+ANT_OBS_DIM = 29  # qpos 15 (xy, torso z, torso quaternion w x y z, 8 joints) + qvel 14
+
+
+def ant_posture(dataset: Dataset) -> dict[str, float]:
+    """Antmaze only: torso height (m) and how often the ant lies on its back.
+
+    The torso's up axis has world z-component 1 - 2 (qx² + qy²) for the unit quaternion (w, x, y, z);
+    below 0 the ant is upside down, a state its walking expert cannot leave."""
+    obs = dataset.observations
+    z = obs[:, 2]
+    qx, qy = obs[:, 4], obs[:, 5]
+    up_z = 1.0 - 2.0 * (qx**2 + qy**2)
+    out = _stats("data/torso_height", z)
+    out["data/torso_height_min"] = float(z.min())
+    out["data/flipped_fraction"] = float(np.mean(up_z < 0.0))
+    return out
+
+
 def dataset_metrics(
     dataset: Dataset, env: MazeEnv, cfg: MetricsConfig | None = None, replay: bool = True
 ) -> dict[str, float]:
@@ -166,6 +184,8 @@ def dataset_metrics(
     out.update(coverage(dataset, geo, cells))
     out.update(horizons(dataset, geo, cells))
     out.update(task_reachability(dataset, geo, cells))
+    if getattr(env, "robot", "point") == "ant" and dataset.obs_dim == ANT_OBS_DIM:
+        out.update(ant_posture(dataset))
     if replay:
         out.update(replay_error(dataset, env, cfg.replay_samples, cfg.seed))
     return out

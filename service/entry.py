@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from scots_core import cli_expert  # noqa: F401  (registers `scots expert`)
 from scots_core.cli import app
 
 

@@ -23,8 +23,10 @@ def test_published_defaults():
     assert default_generate_config("pointmaze-giant-navigate-v0").episode_length == 2001
     assert default_generate_config("pointmaze-large-navigate-v0").episode_length == 1001
     assert default_generate_config("pointmaze-medium-explore-v0").episode_length == 501
-    with pytest.raises(ValueError, match="unknown dataset name 'antmaze-medium-stitch-v0'"):
-        default_generate_config("antmaze-medium-stitch-v0")
+    with pytest.raises(ValueError, match="OGBench publishes no antmaze-giant-explore"):
+        default_generate_config("antmaze-giant-explore-v0")
+    with pytest.raises(ValueError, match="unknown dataset name 'antmaze-huge-stitch-v0'"):
+        default_generate_config("antmaze-huge-stitch-v0")
 
 
 def test_stitch_protocol(stitch_small):

@@ -85,6 +85,22 @@ def test_generate_then_augment_jobs_match_the_local_run(served, tmp_path):
     assert any("finalize[0] done" in ln["message"] for ln in logs)
 
 
+def test_antmaze_generate_job_matches_the_local_run(served, tmp_path):
+    spec = {"kind": "generate", "dataset": "antmaze-medium-stitch-v0", "episodes": 3, "episode_length": 40}
+    job = served.post("/v1/jobs", json={"spec": {**spec, "chunk_episodes": 2}}, headers=AUTH).json()
+    done = wait_for(served, job["id"])
+    assert done["status"] == "SUCCEEDED", done["message"]
+    assert done["spec"]["generate"]["expert_sha256"]  # the shipped expert, recorded in the job's spec
+    local, _ = generate_dataset(
+        default_generate_config(spec["dataset"], episodes=3, episode_length=40), tmp_path / "l", chunk_episodes=3
+    )
+    assert sha(artifact_path(served, done["result"]["dataset_id"])) == sha(local)
+    bad = served.post("/v1/jobs", json={"spec": {**spec, "dataset": "antmaze-giant-explore-v0"}}, headers=AUTH)
+    assert bad.status_code == 422 and "antmaze-giant-explore" in bad.text
+    sneaky = served.post("/v1/jobs", json={"spec": {**spec, "expert": "/etc/passwd"}}, headers=AUTH)
+    assert sneaky.status_code == 422 and "expert" in sneaky.text  # no client path reaches the file system
+
+
 def _kill_a_running_task(timeout=60.0) -> int:
     t0 = time.time()
     while time.time() - t0 < timeout:

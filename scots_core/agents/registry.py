@@ -27,6 +27,7 @@ from scots_core.config import Profile, _merge
 from scots_core.datasets import Dataset, concat
 from scots_core.envs import DatasetName, parse_dataset_name
 from scots_core.errors import UnknownNameError
+from scots_core.hyperparams import agent_defaults, hd_high_horizon
 
 AnyAgentConfig = GCBCConfig | GCIQLConfig | HIQLConfig | CRLConfig | QRLConfig | HDConfig
 GC_AGENTS: dict[str, tuple[type[GCAgent], type[BaseModel]]] = {
@@ -71,8 +72,6 @@ _HD_LEVEL_PROFILES: dict[str, dict[str, Any]] = {
         "log_every": 10,
     },
 }
-# OGBench's pointmaze values of the actor weight α (§11f); HIQL's are its AWR temperature
-_POINTMAZE_ALPHA = {"gciql": 0.003, "crl": 0.03, "qrl": 0.0003, "hiql": 3.0}
 
 
 def dataset_kind(path: str | os.PathLike[str]) -> DatasetName | None:
@@ -82,21 +81,6 @@ def dataset_kind(path: str | os.PathLike[str]) -> DatasetName | None:
         return parse_dataset_name(stem)
     except UnknownNameError:
         return None
-
-
-def _dataset_defaults(agent: str, kind: DatasetName | None) -> dict[str, Any]:
-    if kind is None:
-        return {}
-    out: dict[str, Any] = {}
-    if kind.maze == "giant":
-        out["discount"] = 0.995
-    if kind.dataset_type == "stitch":
-        out.update(actor_p_traj=0.5, actor_p_random=0.5)
-    elif kind.dataset_type == "explore":
-        out.update(actor_p_traj=0.0, actor_p_random=1.0)
-    if agent in _POINTMAZE_ALPHA:
-        out["alpha"] = _POINTMAZE_ALPHA[agent] if kind.dataset_type != "explore" or agent != "hiql" else 10.0
-    return out
 
 
 def agent_config(
@@ -114,13 +98,13 @@ def agent_config(
     if agent == "hd":
         level = _HD_LEVEL_PROFILES[profile]
         values: dict[str, Any] = {
-            "high": {"horizon": 41 if kind and kind.maze == "giant" else 21, **LEVEL_DEFAULTS, **level},
+            "high": {"horizon": hd_high_horizon(kind), **LEVEL_DEFAULTS, **level},
             "low": {"horizon": 26, **LEVEL_DEFAULTS, **level},
-            "controller": _merge(_GC_PROFILES[profile], _dataset_defaults("gciql", kind)),
+            "controller": _merge(_GC_PROFILES[profile], agent_defaults("gciql", kind)),
         }
         return HDConfig.model_validate(_merge(values, overrides or {}))
     values = {"agent": agent, **_GC_PROFILES[profile], **_AGENT_PROFILE_EXTRA.get(agent, {}).get(profile, {})}
-    values = _merge(_merge(values, _dataset_defaults(agent, kind)), overrides or {})
+    values = _merge(_merge(values, agent_defaults(agent, kind)), overrides or {})
     return GC_AGENTS[agent][1].model_validate(values)  # type: ignore[return-value]
 
 
