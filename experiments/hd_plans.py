@@ -12,7 +12,7 @@ reference, windows of the same length drawn from the checkpoint's own training d
 step measures (a planner cannot be expected to be more physical than its data). The checkpoint's
 evaluation success, when its `eval-<env>.json` exists, is printed beside them.
 
-The README's table (`bench/results/hd_plans_{medium,large}.json`):
+The table of docs/results/hd-plans.md (`bench/results/hd_plans_{medium,large}.json`):
     python experiments/hd_plans.py runs/repro/medium/{original,scots}/hd-s{0,1,2} --env pointmaze-medium-v0 \
         --out bench/results/hd_plans_medium.json
     python experiments/hd_plans.py runs/repro/large/{original,scots}/hd-s{0,1,2} runs/repro-v2/large/scots/hd-s0 \

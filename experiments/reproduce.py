@@ -31,7 +31,7 @@ from scots_core.datasets import load_npz
 from scots_core.evaluate import evaluate_checkpoint, write_report
 from scots_core.generate import default_generate_config, generate_dataset
 
-# success rates (%) the paper and OGBench report for these cells (scots-method.md §10.1, §11e)
+# success rates (%) the paper and OGBench report for these cells (the SCoTS paper's main table and OGBench's paper)
 PAPER: dict[tuple[str, str, str], str] = {
     ("medium", "original", "hd"): "24±3",
     ("medium", "scots", "hd"): "100±0",

@@ -20,7 +20,8 @@ labelled by the same folder's inverse dynamics and every transition is replayed 
   (in a refined trajectory the first one is the junction between two windows);
 - `step_first`, `step_interior`, `step_last`: xy step lengths (the data's own mean is printed beside them).
 `--sampler steps:temperature[:bf16]` (repeatable) re-samples the same windows with other DDIM settings
-(`:bf16`: the denoiser's matmuls in bfloat16, as `refine.bf16` does). The bf16 check of the README:
+(`:bf16`: the denoiser's matmuls in bfloat16, as `refine.bf16` does).
+The bf16 check of docs/results/refinement-error.md:
     python experiments/stitcher_bridge.py runs/data/pointmaze-medium-stitch-v0.npz runs/aug/checkpoints \
         --min-xy-displacement 2 --sampler 20:0.2:bf16
 `--train NAME:field=value,...` (repeatable) first trains a stitcher with the `--profile` settings and these

@@ -40,6 +40,7 @@ from scots_core.checkpoints import (
 )
 from scots_core.config import AugmentSpec, canonical_json, config_hash
 from scots_core.datasets import Dataset, Normalizer, load_npz, save_npz, val_path
+from scots_core.device import DeviceLike, module_device, resolve_device
 from scots_core.diffusion import StitcherModel, train_stitcher
 from scots_core.embedding import embed, train_embedding
 from scots_core.envs import MazeEnv, make_env, parse_env_id
@@ -110,11 +111,14 @@ def train_models(
     checkpoints: dict[str, Path] | None = None,
     on_metrics: Callable[[str, int, dict[str, float]], None] | None = None,
     only: Collection[str] | None = None,
+    device: DeviceLike = None,
 ) -> dict[str, float]:
     """Train (or copy the given) φ, inverse dynamics and stitcher into `ck_dir`; returns seconds per stage.
 
     The three are independent given the dataset (each seeds itself), so `only` trains a subset: the service
-    runs them as three parallel chunks and gets the same checkpoints as this sequential call."""
+    runs them as three parallel chunks and gets the same checkpoints as this sequential call. Training runs on
+    `device` (`scots_core.device`); the checkpoints hold CPU tensors whatever the device."""
+    dev = resolve_device(device)
     wanted = set(only) if only is not None else set(CHECKPOINT_FILES)
     torch.set_num_threads(spec.threads)
     checkpoints = checkpoints or {}
@@ -129,24 +133,24 @@ def train_models(
 
     def phi() -> None:
         if "phi" in checkpoints:
-            encoder, _ = load_embedding(checkpoints["phi"])
+            encoder, _ = load_embedding(checkpoints["phi"], dev)
         else:
-            encoder = train_embedding(original, spec.embed, spec.seed, hook("embed")).encoder
+            encoder = train_embedding(original, spec.embed, spec.seed, hook("embed"), dev).encoder
         save_embedding(ck_dir / CHECKPOINT_FILES["phi"], encoder, spec.embed, original.obs_dim)
 
     def invdyn() -> None:
         if "invdyn" in checkpoints:
-            model, norm = load_invdyn(checkpoints["invdyn"])
+            model, norm = load_invdyn(checkpoints["invdyn"], dev)
         else:
-            model = train_inverse_dynamics(original, normalizer, spec.invdyn, spec.seed, hook("invdyn")).model
+            model = train_inverse_dynamics(original, normalizer, spec.invdyn, spec.seed, hook("invdyn"), dev).model
             norm = normalizer
         save_invdyn(ck_dir / CHECKPOINT_FILES["invdyn"], model, spec.invdyn, norm, (original.obs_dim, original.act_dim))
 
     def stitcher() -> None:
         if "stitcher" in checkpoints:
-            model = load_stitcher(checkpoints["stitcher"])
+            model = load_stitcher(checkpoints["stitcher"], dev)
         else:
-            model = train_stitcher(original, normalizer, spec.stitcher, spec.seed, hook("stitcher")).model
+            model = train_stitcher(original, normalizer, spec.stitcher, spec.seed, hook("stitcher"), device=dev).model
         save_stitcher(ck_dir / CHECKPOINT_FILES["stitcher"], model, original.obs_dim)
 
     for part, run in (("phi", phi), ("invdyn", invdyn), ("stitcher", stitcher)):
@@ -157,16 +161,22 @@ def train_models(
     return timings
 
 
-def load_models(ck_dir: Path) -> Models:
-    encoder, _ = load_embedding(ck_dir / CHECKPOINT_FILES["phi"])
-    invdyn, inv_norm = load_invdyn(ck_dir / CHECKPOINT_FILES["invdyn"])
-    return Models(encoder, invdyn, inv_norm, load_stitcher(ck_dir / CHECKPOINT_FILES["stitcher"]))
+def load_models(ck_dir: Path, device: DeviceLike = None) -> Models:
+    """The three checkpoints of `ck_dir`, loaded onto `device`."""
+    dev = resolve_device(device)
+    encoder, _ = load_embedding(ck_dir / CHECKPOINT_FILES["phi"], dev)
+    invdyn, inv_norm = load_invdyn(ck_dir / CHECKPOINT_FILES["invdyn"], dev)
+    return Models(encoder, invdyn, inv_norm, load_stitcher(ck_dir / CHECKPOINT_FILES["stitcher"], dev))
 
 
 # --- stages 2 and 3: stitching and refinement parts -----------------------------------------------------
 def make_pool(original: Dataset, models: Models, spec: AugmentSpec) -> tuple[WindowPool, KnnIndex]:
+    """The window pool (embedded on φ's device) and its KNN index (on the GPU too where faiss can)."""
     pool = build_pool(original, lambda x: embed(models.encoder, x), models.stitcher.cfg.horizon, spec.stitch, spec.seed)
-    return pool, make_index(spec.stitch.knn_backend, pool.phi_first, spec.stitch.rerank_margin, spec.threads)
+    index = make_index(
+        spec.stitch.knn_backend, pool.phi_first, spec.stitch.rerank_margin, spec.threads, module_device(models.encoder)
+    )
+    return pool, index
 
 
 def stitch_part(
@@ -300,8 +310,13 @@ def augment(
     checkpoints: dict[str, Path] | None = None,
     progress: ProgressFn | None = None,
     metrics_cfg: MetricsConfig | None = None,
+    device: DeviceLike = None,
 ) -> AugmentResult:
-    """The whole pipeline in this process; `checkpoints` may hold `phi`, `invdyn`, `stitcher` paths to reuse."""
+    """The whole pipeline in this process; `checkpoints` may hold `phi`, `invdyn`, `stitcher` paths to reuse.
+
+    `device` (`scots_core.device`) is where training and sampling run; it is not part of the spec, so it does
+    not change the config hash, and on the CPU the outputs are the bytes of a run without it."""
+    dev = resolve_device(device)
     torch.set_num_threads(spec.threads)
     name = dataset_path.name.removesuffix(".npz")
     env_id = parse_env_id(env_name or name)[1]  # fail before any work on an unknown env
@@ -317,8 +332,8 @@ def augment(
         report(stage, step, totals[stage])
 
     try:
-        timings = train_models(original, spec, stage_dir / "checkpoints", checkpoints, on_metrics)
-        models = load_models(stage_dir / "checkpoints")
+        timings = train_models(original, spec, stage_dir / "checkpoints", checkpoints, on_metrics, device=dev)
+        models = load_models(stage_dir / "checkpoints", dev)
         t0 = time.perf_counter()
         pool, index = make_pool(original, models, spec)
         timings["pool"] = time.perf_counter() - t0

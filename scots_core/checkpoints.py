@@ -1,4 +1,7 @@
-"""Checkpoint files of the three learned stages (torch state dicts + their resolved configs)."""
+"""Checkpoint files of the three learned stages (torch state dicts + their resolved configs).
+
+Saved from CPU tensors and loaded with `map_location` onto the requested device (`scots_core.device`), so a file
+written on a GPU loads on a CPU-only machine and the other way round."""
 
 from __future__ import annotations
 
@@ -10,19 +13,21 @@ import torch
 
 from scots_core.config import EmbedConfig, InvDynConfig, StitcherConfig
 from scots_core.datasets import Normalizer, XYSupport
+from scots_core.device import DeviceLike, cpu_state, load_file, resolve_device
 from scots_core.diffusion import StitcherModel, build_dit
 from scots_core.invdyn import InverseDynamics
 from scots_core.nets import MLP
 
 
 def save_embedding(path: Path, encoder: MLP, cfg: EmbedConfig, obs_dim: int) -> None:
-    torch.save({"state": encoder.state_dict(), "cfg": cfg.model_dump(mode="json"), "obs_dim": obs_dim}, path)
+    torch.save({"state": cpu_state(encoder), "cfg": cfg.model_dump(mode="json"), "obs_dim": obs_dim}, path)
 
 
-def load_embedding(path: Path) -> tuple[MLP, EmbedConfig]:
-    ck = torch.load(path, weights_only=True)
+def load_embedding(path: Path, device: DeviceLike = None) -> tuple[MLP, EmbedConfig]:
+    dev = resolve_device(device)
+    ck = load_file(path, dev)
     cfg = EmbedConfig.model_validate(ck["cfg"])
-    mlp = MLP(ck["obs_dim"], tuple(cfg.hidden), cfg.latent_dim)
+    mlp = MLP(ck["obs_dim"], tuple(cfg.hidden), cfg.latent_dim).to(dev)
     mlp.load_state_dict(ck["state"])
     return mlp.eval(), cfg
 
@@ -30,7 +35,7 @@ def load_embedding(path: Path) -> tuple[MLP, EmbedConfig]:
 def save_invdyn(path: Path, model: InverseDynamics, cfg: InvDynConfig, norm: Normalizer, dims: tuple[int, int]) -> None:
     torch.save(
         {
-            "state": model.state_dict(),
+            "state": cpu_state(model),
             "cfg": cfg.model_dump(mode="json"),
             "norm": norm.to_dict(),
             "dims": dims,
@@ -40,18 +45,19 @@ def save_invdyn(path: Path, model: InverseDynamics, cfg: InvDynConfig, norm: Nor
     )
 
 
-def load_invdyn(path: Path) -> tuple[InverseDynamics, Normalizer]:
-    ck = torch.load(path, weights_only=True)
+def load_invdyn(path: Path, device: DeviceLike = None) -> tuple[InverseDynamics, Normalizer]:
+    dev = resolve_device(device)
+    ck = load_file(path, dev)
     cfg = InvDynConfig.model_validate(ck["cfg"])
-    model = InverseDynamics(ck["dims"][0], ck["dims"][1], cfg.hidden, cfg.dropout, ck["delta_scale"])
+    model = InverseDynamics(ck["dims"][0], ck["dims"][1], cfg.hidden, cfg.dropout, ck["delta_scale"]).to(dev)
     model.load_state_dict(ck["state"], strict=False)
     return model.eval(), Normalizer.from_dict(ck["norm"])
 
 
 def stitcher_state(model: StitcherModel, obs_dim: int) -> dict[str, Any]:
-    """A diffusion model as plain tensors + JSON (what `torch.load(weights_only=True)` accepts)."""
+    """A diffusion model as plain CPU tensors + JSON (what `torch.load(weights_only=True)` accepts)."""
     return {
-        "state": model.ema.state_dict(),
+        "state": cpu_state(model.ema),
         "cfg": model.cfg.model_dump(mode="json"),
         "norm": model.normalizer.to_dict(),
         "obs_dim": obs_dim,
@@ -67,9 +73,10 @@ def stitcher_state(model: StitcherModel, obs_dim: int) -> dict[str, Any]:
     }
 
 
-def stitcher_from_state(ck: dict[str, Any]) -> StitcherModel:
+def stitcher_from_state(ck: dict[str, Any], device: DeviceLike = None) -> StitcherModel:
+    """The model of `stitcher_state` with its denoiser on `device` (the tensors of `ck` may be on any device)."""
     cfg = StitcherConfig.model_validate(ck["cfg"])
-    dit = build_dit(ck["obs_dim"], cfg)
+    dit = build_dit(ck["obs_dim"], cfg).to(resolve_device(device))
     dit.load_state_dict(ck["state"])
     bounds = None if ck.get("bounds") is None else tuple(np.asarray(b, np.float32) for b in ck["bounds"])
     scale = None if ck.get("frame_scale") is None else np.asarray(ck["frame_scale"], np.float32)
@@ -77,7 +84,9 @@ def stitcher_from_state(ck: dict[str, Any]) -> StitcherModel:
     support = (
         None
         if sup is None
-        else XYSupport(np.asarray(sup["origin"], np.float64), float(sup["resolution"]), sup["occupied"].numpy() > 0)
+        else XYSupport(
+            np.asarray(sup["origin"], np.float64), float(sup["resolution"]), sup["occupied"].cpu().numpy() > 0
+        )
     )
     return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg, bounds, scale, support)  # type: ignore[arg-type]
 
@@ -86,5 +95,6 @@ def save_stitcher(path: Path, model: StitcherModel, obs_dim: int) -> None:
     torch.save(stitcher_state(model, obs_dim), path)
 
 
-def load_stitcher(path: Path) -> StitcherModel:
-    return stitcher_from_state(torch.load(path, weights_only=True))
+def load_stitcher(path: Path, device: DeviceLike = None) -> StitcherModel:
+    dev = resolve_device(device)
+    return stitcher_from_state(load_file(path, dev), dev)

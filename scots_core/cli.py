@@ -7,7 +7,7 @@ import logging
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import TYPE_CHECKING, Annotated, NoReturn
 
 import typer
 from rich.console import Console
@@ -21,6 +21,9 @@ from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.metrics import MetricsConfig, dataset_metrics
 from scots_core.plots import plot_trajectories
 
+if TYPE_CHECKING:
+    import torch
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="SCoTS: state-covering trajectory stitching")
 console = Console()
 err_console = Console(stderr=True)
@@ -29,6 +32,26 @@ err_console = Console(stderr=True)
 def _fail(message: str) -> NoReturn:
     err_console.print(f"[bold red]error:[/] {message}")
     raise typer.Exit(code=2)
+
+
+DeviceOption = Annotated[
+    str | None,
+    typer.Option(
+        "--device",
+        help="Torch device of training and sampling: auto | cpu | cuda (default: $SCOTS_DEVICE, else auto = "
+        "cuda when available)",
+    ),
+]
+
+
+def _resolve_device(name: str | None) -> torch.device:
+    """`--device` as a torch device, or a clean CLI error (torch is imported only by the commands that use it)."""
+    from scots_core.device import resolve_device
+
+    try:
+        return resolve_device(name)
+    except ValueError as exc:
+        _fail(str(exc))
 
 
 @contextmanager
@@ -136,6 +159,7 @@ def augment(
     invdyn: Annotated[Path | None, typer.Option(help="Reuse this inverse-dynamics checkpoint")] = None,
     stitcher: Annotated[Path | None, typer.Option(help="Reuse this stitcher checkpoint")] = None,
     replay_samples: Annotated[int, typer.Option(help="Transitions replayed per dataset for metrics")] = 20000,
+    device: DeviceOption = None,
 ) -> None:
     """SCoTS: train φ / inverse dynamics / stitcher, stitch, refine, label; write <name>-augmented.npz."""
     from scots_core.augment import augment as run_augment
@@ -150,7 +174,8 @@ def augment(
     for key, path in checkpoints.items():
         if not path.is_file():
             _fail(f"--{key}: no such checkpoint: {path}")
-    console.print(f"profile {profile}, config hash {config_hash(spec)[:12]}")
+    dev = _resolve_device(device)
+    console.print(f"profile {profile}, config hash {config_hash(spec)[:12]}, device {dev}")
     with stage_bars() as progress:
         try:
             result = run_augment(
@@ -161,6 +186,7 @@ def augment(
                 checkpoints=checkpoints,
                 progress=progress,
                 metrics_cfg=MetricsConfig(replay_samples=replay_samples),
+                device=dev,
             )
         except DatasetError as exc:
             _fail(str(exc))
@@ -180,6 +206,7 @@ def train(
     controller: Annotated[
         Path | None, typer.Option(help="hd only: a trained GCIQL/CRL checkpoint dir as low-level controller")
     ] = None,
+    device: DeviceOption = None,
 ) -> None:
     """Train an agent (or the HD planner) on one or more datasets; writes DIR/agent.pt + config.json."""
     from scots_core.agents import agent_config, save_checkpoint
@@ -193,6 +220,7 @@ def train(
         _fail(str(exc))
     if controller is not None and agent != "hd":
         _fail("--controller is only for the hd agent")
+    dev = _resolve_device(device)
     for p in dataset:
         if not p.is_file():
             _fail(f"--dataset: no such file: {p}")
@@ -205,12 +233,12 @@ def train(
     ctrl = None
     if controller is not None:
         try:
-            ctrl = load_trained(controller).agent
+            ctrl = load_trained(controller, dev).agent
         except FileNotFoundError as exc:
             _fail(f"--controller: {exc}")
         if ctrl is None:
             _fail("--controller must be a GCRL agent checkpoint, not hd")
-    console.print(f"{agent}: profile {profile}, config hash {config_hash(cfg)[:12]}")
+    console.print(f"{agent}: profile {profile}, config hash {config_hash(cfg)[:12]}, device {dev}")
     with stage_bars() as progress:
         total = cfg.steps if hasattr(cfg, "steps") else 0
 
@@ -218,13 +246,14 @@ def train(
             if total:
                 progress(agent, step, total)
 
-        trained = train_agent(cfg, datasets, seed, on_log, controller=ctrl)
+        trained = train_agent(cfg, datasets, seed, on_log, controller=ctrl, device=dev)
     meta = {
         "datasets": [str(p) for p in dataset],
         "seed": seed,
         "profile": profile,
         "config_hash": config_hash(trained.cfg),
         "train_seconds": trained.seconds,
+        "device": str(dev),
     }
     save_checkpoint(out, trained, meta)
     last = trained.history[-1][1] if trained.history else {}
@@ -246,6 +275,7 @@ def evaluate(
     workers: Annotated[int, typer.Option(help="Parallel worker processes, one env each")] = 1,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write JSON here (default DIR/eval-ENV.json)")] = None,
     plot: Annotated[Path | None, typer.Option(help="Rollout PNG (default DIR/eval-ENV.png)")] = None,
+    device: DeviceOption = None,
 ) -> None:
     """MuJoCo success rate on OGBench's evaluation tasks; prints JSON (per task and overall) + a PNG."""
     from scots_core.envs import maze_geometry
@@ -261,6 +291,7 @@ def evaluate(
         _fail(f"{checkpoint} is not a checkpoint directory (no agent.pt)")
     if episodes < 1 or max_steps < 1 or workers < 1:
         _fail("--episodes, --max-steps and --workers must be >= 1")
+    dev = _resolve_device(device)
     with stage_bars() as progress:
         summary, results = evaluate_checkpoint(
             checkpoint,
@@ -271,6 +302,7 @@ def evaluate(
             max_steps,
             workers,
             progress=lambda d, t: progress("evaluate", d, t),
+            device=dev,
         )
     summary["checkpoint"] = str(checkpoint)
     base = Path(".") if oracle else checkpoint

@@ -1,7 +1,7 @@
 """Stage configs of the SCoTS augmentation, composed into one `AugmentSpec`, and the named profiles.
 
 Every model is frozen, forbids unknown fields and documents each field (units in the description). A
-profile is only a set of defaults: `paper` is the method document's values exactly, `cpu` is reduced so the
+profile is only a set of defaults: `paper` is the authors' release's values exactly, `cpu` is reduced so the
 whole pipeline on pointmaze-medium-stitch fits a 2-core machine in minutes, `smoke` runs in seconds for tests.
 `config_hash` (sha256 of the canonical JSON) identifies a resolved spec for idempotency and grouping.
 """
@@ -134,9 +134,8 @@ class RefineConfig(_Frozen):
     bf16: bool = Field(
         False,
         description="Run the denoiser's matmuls in bfloat16 (torch autocast) while sampling; the DDIM update and "
-        "the fixed endpoints stay float32. On this AMX CPU a 20-step call on 200 windows is 1.4x faster (cpu-size "
-        "DiT; the whole refine stage 521 -> 294 s); on "
-        "pointmaze-medium the bridge replay error is unchanged (0.0094 both). Meant for the start frame with "
+        "the fixed endpoints stay float32. Faster on CPUs with bf16 matrix units and on GPUs, with the same "
+        "bridge replay error (docs/benchmarks.md, docs/results/refinement-error.md). Meant for the start frame with "
         "clip_denoised: unclamped, the bf16 rounding of ε is amplified ~150x in x̂0 near t = 1. False = float32",
     )
 
@@ -170,7 +169,7 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
             # mean / first step: 4000 steps resolve the 1-step detail only in the start frame; the mask strategy
             # (every batch "arrives at a random m, then stays") makes a short-trained model front-load long
             # windows (first step 0.34 vs the data's 0.19; error 0.017 / 0.105), without it 0.023 / 0.013, and at
-            # temperature 0.2 0.009 / 0.008 (README, "Refinement error")
+            # temperature 0.2 0.009 / 0.008 (docs/results/refinement-error.md)
             "frame": "start",
             "mask_strategy": False,
             "min_xy_displacement": 2.0,
@@ -179,7 +178,7 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         },
         "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000, "knn_backend": "kdtree"},
         # a briefly trained stitcher cuts wall corners: 5.7 % of refined states lie in a wall, holding 64 % of
-        # the replay error (README, "Refinement error")
+        # the replay error (docs/results/refinement-error.md)
         "refine": {"batch_windows": 200, "resample_invalid": 2, "bf16": True},
     },
     "smoke": {
@@ -234,12 +233,14 @@ def augment_spec(
     overrides: dict[str, Any] | None = None,
     dataset: str | None = None,
 ) -> AugmentSpec:
-    """Resolve a profile + overrides (and the dataset's own defaults: γ and N for giant mazes)."""
+    """Resolve the dataset's own defaults (γ, N; `scots_core.hyperparams`), then the profile, then overrides."""
     if profile not in _PROFILES:
         raise ValueError(f"unknown profile '{profile}' (expected one of {sorted(_PROFILES)})")
+    from scots_core.hyperparams import augment_defaults, dataset_kind
+
     values: dict[str, Any] = {"profile": profile, "seed": seed}
-    if dataset is not None and "giant" in dataset:
-        values = _merge(values, {"embed": {"discount": 0.995}, "stitch": {"episode_steps": 2001}})
+    if dataset is not None:
+        values = _merge(values, augment_defaults(dataset_kind(dataset)))
     values = _merge(values, _PROFILES[profile])
     values = _merge(values, overrides or {})
     return AugmentSpec.model_validate(values)

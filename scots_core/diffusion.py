@@ -28,6 +28,7 @@ import torch
 
 from scots_core.config import StitcherConfig
 from scots_core.datasets import Dataset, Normalizer, XYSupport
+from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
 from scots_core.nets import DiT1D
 from scots_core.training import TrainLog
 
@@ -40,9 +41,9 @@ def alpha_sigma(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return alpha, torch.sqrt(1 - alpha**2)
 
 
-def endpoint_mask(horizon: int) -> torch.Tensor:
+def endpoint_mask(horizon: int, device: torch.device | None = None) -> torch.Tensor:
     """[H] bool, True at the fixed (first and last) positions."""
-    fix = torch.zeros(horizon, dtype=torch.bool)
+    fix = torch.zeros(horizon, dtype=torch.bool, device=device)
     fix[0] = fix[-1] = True
     return fix
 
@@ -80,7 +81,7 @@ def diffusion_loss(
     """ε-prediction MSE over the non-fixed entries; x0 [B, H, D], t [B], eps [B, H, D], cond [B, C] or None."""
     alpha, sigma = alpha_sigma(t)
     xt = alpha[:, None, None] * x0 + sigma[:, None, None] * eps
-    fix = endpoint_mask(x0.shape[1])
+    fix = endpoint_mask(x0.shape[1], x0.device)
     xt[:, fix] = x0[:, fix]
     free = (~fix).to(x0.dtype)[None, :, None]
     err = (model(xt, t, cond) - eps) ** 2 * free
@@ -107,7 +108,7 @@ def ddim_inpaint(
     ε error is amplified ~150x in x̂0; a briefly trained (CPU-budget) model needs this, the paper's does not.
     `bf16` runs the denoiser under bfloat16 autocast (its matmuls in bf16); ε comes back as float32 and the DDIM
     update, the clamp and the inpainted endpoints stay float32."""
-    grid = torch.linspace(1.0, T_MIN, steps + 1)
+    grid = torch.linspace(1.0, T_MIN, steps + 1, device=noise.device)
     x = noise * temperature
     x[:, 0], x[:, -1] = first, last
     b = x.shape[0]
@@ -145,22 +146,25 @@ class StitcherModel:
     def sample_with_noise(
         self, first: np.ndarray, last: np.ndarray, noise: np.ndarray, bf16: bool = False
     ) -> np.ndarray:
-        """As `sample`, with the standard-normal initial draw [B, H, D] given; `bf16` as in `ddim_inpaint`."""
-        f = torch.from_numpy(self.normalizer.normalize(first))
-        g = torch.from_numpy(self.normalizer.normalize(last))
+        """As `sample`, with the standard-normal initial draw [B, H, D] given; `bf16` as in `ddim_inpaint`.
+        The denoiser runs on the device its weights are on; inputs and outputs are numpy on the CPU."""
+        dev = module_device(self.ema)
+        f = to_tensor(self.normalizer.normalize(first), dev)
+        g = to_tensor(self.normalizer.normalize(last), dev)
         clip = None
         if self.cfg.clip_denoised and self.bounds is not None:
-            clip = (torch.from_numpy(self.bounds[0]), torch.from_numpy(self.bounds[1]))
+            clip = (to_tensor(self.bounds[0], dev), to_tensor(self.bounds[1], dev))
         h, steps, temp = self.cfg.horizon, self.cfg.sample_steps, self.cfg.temperature
+        eps = to_tensor(noise, dev)
         if self.frame_scale is None:
-            x = ddim_inpaint(self.ema, f, g, h, steps, temp, torch.from_numpy(noise), clip, bf16=bf16)
+            x = ddim_inpaint(self.ema, f, g, h, steps, temp, eps, clip, bf16=bf16)
         else:
-            frame = StartFrame(torch.from_numpy(self.frame_scale))
+            frame = StartFrame(to_tensor(self.frame_scale, dev))
             cond = torch.cat([f, g], dim=-1)
             start, end = torch.zeros_like(f), (g - f) / frame.scale
-            r = ddim_inpaint(self.ema, start, end, h, steps, temp, torch.from_numpy(noise), clip, cond, bf16)
+            r = ddim_inpaint(self.ema, start, end, h, steps, temp, eps, clip, cond, bf16)
             x = frame.decode(r, f)
-        out = self.normalizer.unnormalize(x.numpy())
+        out = self.normalizer.unnormalize(to_numpy(x))
         out[:, 0], out[:, -1] = first, last  # exact in raw units (no normalise round trip)
         return out
 
@@ -184,9 +188,14 @@ def train_stitcher(
     on_log: Callable[[int, dict[str, float]], None] | None = None,
     stride: int = 1,
     prefix: str = "stitcher",
+    device: DeviceLike = None,
 ) -> StitcherResult:
     """Train on windows of H states `stride` rows apart ((H-1)·stride + 1 rows of one episode each); the
-    stitcher uses stride 1, the Hierarchical Diffuser's high level uses stride 25 (subgoals)."""
+    stitcher uses stride 1, the Hierarchical Diffuser's high level uses stride 25 (subgoals).
+
+    Windows, times and noise are drawn on the CPU and moved to `device`; the frame scale and the bounds are
+    computed on the CPU copy of the data, so they are the same on every device."""
+    dev = resolve_device(device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xD1F]))
     span = (cfg.horizon - 1) * stride + 1
@@ -207,22 +216,24 @@ def train_stitcher(
         probe = np.random.default_rng(np.random.SeedSequence([seed, 0xF4A])).choice(starts, min(len(starts), 20_000))
         probe_windows = obs[torch.from_numpy(probe)[:, None] + offsets]
         frame = StartFrame.fit(probe_windows)
-    model = build_dit(dataset.obs_dim, cfg)
+    model = build_dit(dataset.obs_dim, cfg).to(dev)  # initialised on the CPU
     ema = copy.deepcopy(model).requires_grad_(False).eval()
+    obs_dev, offsets_dev = obs.to(dev), offsets.to(dev)
+    frame_dev = None if frame is None else StartFrame(frame.scale.to(dev))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1))
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
     model.train()
     for step in range(1, cfg.steps + 1):
-        rows = torch.from_numpy(rng.choice(starts, size=cfg.batch_size))[:, None] + offsets
-        x0 = obs[rows]
+        rows = to_tensor(rng.choice(starts, size=cfg.batch_size), dev)[:, None] + offsets_dev
+        x0 = obs_dev[rows]
         if cfg.mask_strategy:
             x0 = apply_mask_strategy(x0, int(rng.integers(cfg.horizon - 1)))
         cond = None
-        if frame is not None:
-            x0, cond = frame.encode(x0)
-        t = torch.from_numpy(rng.uniform(T_MIN, 1.0, size=cfg.batch_size).astype(np.float32))
-        eps = torch.from_numpy(rng.standard_normal(x0.shape).astype(np.float32))
+        if frame_dev is not None:
+            x0, cond = frame_dev.encode(x0)
+        t = to_tensor(rng.uniform(T_MIN, 1.0, size=cfg.batch_size).astype(np.float32), dev)
+        eps = to_tensor(rng.standard_normal(tuple(x0.shape)).astype(np.float32), dev)
         loss = diffusion_loss(model, x0, t, eps, cond)
         opt.zero_grad(set_to_none=True)
         loss.backward()

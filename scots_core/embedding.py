@@ -21,6 +21,7 @@ import torch
 
 from scots_core.config import EmbedConfig
 from scots_core.datasets import Dataset
+from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
 from scots_core.nets import MLP, EnsembleMLP
 from scots_core.training import TrainLog
 
@@ -111,17 +112,20 @@ def train_embedding(
     cfg: EmbedConfig,
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
+    device: DeviceLike = None,
 ) -> EmbeddingResult:
+    """Batches are drawn on the CPU and moved to `device` (`scots_core.device`); the encoder stays there."""
+    dev = resolve_device(device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xE3B]))
     sampler = GoalSampler.from_dataset(dataset)
-    online = EnsembleMLP(2, dataset.obs_dim, cfg.hidden, cfg.latent_dim)
+    online = EnsembleMLP(2, dataset.obs_dim, cfg.hidden, cfg.latent_dim).to(dev)  # initialised on the CPU
     target = copy.deepcopy(online).requires_grad_(False)
     opt = torch.optim.Adam(online.parameters(), lr=cfg.lr)
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
     for step in range(1, cfg.steps + 1):
         np_batch = sampler.sample(rng, cfg.batch_size, cfg.discount, cfg.p_trajgoal, cfg.p_randomgoal)
-        batch = {k: torch.from_numpy(v) for k, v in np_batch.items()}
+        batch = {k: to_tensor(v, dev) for k, v in np_batch.items()}
         loss, info = ivl_loss(online, target, batch, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -136,9 +140,10 @@ def train_embedding(
 
 @torch.no_grad()
 def embed(encoder: MLP, observations: np.ndarray, batch: int = 65536) -> np.ndarray:
-    """φ of raw observations, [N, latent] float32 (member 0, eval mode, batched)."""
+    """φ of raw observations, [N, latent] float32 (member 0, eval mode, batched on the encoder's device)."""
+    dev = module_device(encoder)
     out = [
-        encoder(torch.from_numpy(np.ascontiguousarray(observations[i : i + batch], dtype=np.float32))).numpy()
+        to_numpy(encoder(to_tensor(np.ascontiguousarray(observations[i : i + batch], dtype=np.float32), dev)))
         for i in range(0, len(observations), batch)
     ]
     return np.concatenate(out) if out else np.zeros((0, encoder.net[-1].out_features), np.float32)

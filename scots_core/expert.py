@@ -1,6 +1,6 @@
 """The ant expert: a SAC policy that walks OGBench's ant in a commanded xy direction.
 
-OGBench collects its antmaze datasets with such a policy (method document §15), but ships no checkpoint,
+OGBench collects its antmaze datasets with such a policy (its data_gen_scripts/main_sac.py), but ships no checkpoint,
 so the product trains its own with OGBench's recipe:
 - env: OGBench's `online-ant-v0` (the maze ant's physics: frame skip 5 on a 0.02 s step, healthy torso
   height [0.2, 1.0], 1000-step episodes), observed as qpos[2:] (13) + qvel (14) + a unit direction z (2);
@@ -240,7 +240,7 @@ def oracle_success(
 
 @dataclass(frozen=True)
 class ExpertTrainConfig:
-    """OGBench's SAC recipe for the ant xy-direction task (method document §15)."""
+    """OGBench's SAC recipe for the ant xy-direction task (docs/datasets.md, "Antmaze")."""
 
     steps: int = 400_000  # env steps = gradient updates after the warm-up
     learning_starts: int = 10_000  # uniformly random actions first

@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 SPLITS = {"train": 0, "val": 1}
 
-# OGBench's published setups (episodes x rows per episode); see the method document §11a/§11b.
+# OGBench's published setups (episodes x rows per episode; docs/datasets.md).
 _PUBLISHED: dict[tuple[str, str], tuple[int, int]] = {
     ("navigate", "medium"): (1000, 1001),
     ("navigate", "large"): (1000, 1001),
@@ -52,7 +52,7 @@ _PUBLISHED: dict[tuple[str, str], tuple[int, int]] = {
     ("explore", "teleport"): (10000, 501),
     ("explore", "giant"): (10000, 501),
 }
-# OGBench's action noise per robot and dataset type (method document §11b, §15)
+# OGBench's action noise per robot and dataset type (its generate_locomaze.py; docs/datasets.md)
 _NOISE = {("point", "navigate"): 0.5, ("point", "stitch"): 0.5, ("point", "explore"): 0.5}
 _NOISE.update({("ant", "navigate"): 0.2, ("ant", "stitch"): 0.2, ("ant", "explore"): 1.0})
 

@@ -1,4 +1,4 @@
-"""OGBench's per-dataset hyperparameters (method document §11f), in one declarative table.
+"""OGBench's per-dataset hyperparameters (impls/hyperparameters.sh, each agent's get_config), as one table.
 
 Keyed by maze family (`pointmaze`, `antmaze`) and dataset type (`navigate`, `stitch`, `explore`); the maze
 size adds the giant-maze rules (γ 0.995, HD's 41-subgoal high level). Every profile of every agent reads
@@ -7,9 +7,14 @@ its dataset defaults from here, and overrides still win over them.
 
 from __future__ import annotations
 
+import os
+import re
+from pathlib import Path
+
 from pydantic import BaseModel, ConfigDict, Field
 
-from scots_core.envs import DatasetName
+from scots_core.envs import DatasetName, parse_dataset_name
+from scots_core.errors import UnknownNameError
 
 
 class DatasetHyperparams(BaseModel):
@@ -42,11 +47,34 @@ GIANT_DISCOUNT = 0.995  # OGBench's γ on giant mazes (0.99 elsewhere)
 GIANT_HD_SUBGOALS = 41  # HD's high-level horizon on giant stitch and explore sets (21 elsewhere)
 
 
+def dataset_kind(path: str | os.PathLike[str]) -> DatasetName | None:
+    """The OGBench dataset a file holds, from its name (`…/pointmaze-large-stitch-v0-augmented.npz`)."""
+    stem = re.sub(r"(-augmented)?(-val)?(\.npz)?$", "", Path(path).name)
+    try:
+        return parse_dataset_name(stem)
+    except UnknownNameError:
+        return None
+
+
+def long_horizon(kind: DatasetName | None) -> bool:
+    """Giant mazes and antmaze explore: 2001-state augmented trajectories and HD's 41-subgoal high level
+    (the SCoTS release's task configs)."""
+    return kind is not None and (kind.maze == "giant" or (kind.robot == "ant" and kind.dataset_type == "explore"))
+
+
+def augment_defaults(kind: DatasetName | None) -> dict[str, dict[str, object]]:
+    """The dataset's defaults for the augmentation: γ of φ on giant mazes, N = 80 segments where long."""
+    out: dict[str, dict[str, object]] = {}
+    if kind is not None and kind.maze == "giant":
+        out["embed"] = {"discount": GIANT_DISCOUNT}
+    if long_horizon(kind):
+        out["stitch"] = {"episode_steps": 2001}
+    return out
+
+
 def hd_high_horizon(kind: DatasetName | None) -> int:
-    """HD's high-level horizon: 41 subgoals on giant mazes and antmaze explore, 21 elsewhere (§8)."""
-    if kind is not None and (kind.maze == "giant" or (kind.robot == "ant" and kind.dataset_type == "explore")):
-        return GIANT_HD_SUBGOALS
-    return 21
+    """HD's high-level horizon: 41 subgoals on giant mazes and antmaze explore, 21 elsewhere."""
+    return GIANT_HD_SUBGOALS if long_horizon(kind) else 21
 
 
 def agent_defaults(agent: str, kind: DatasetName | None) -> dict[str, object]:

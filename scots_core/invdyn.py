@@ -16,6 +16,7 @@ from torch import nn
 
 from scots_core.config import InvDynConfig
 from scots_core.datasets import Dataset, Normalizer
+from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
 from scots_core.training import TrainLog
 
 
@@ -64,7 +65,10 @@ def train_inverse_dynamics(
     cfg: InvDynConfig,
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
+    device: DeviceLike = None,
 ) -> InvDynResult:
+    """Window rows are drawn on the CPU; the normalised dataset, the model and the loss live on `device`."""
+    dev = resolve_device(device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x1D]))
     starts = dataset.window_starts(cfg.window)
@@ -76,15 +80,16 @@ def train_inverse_dynamics(
     if cfg.delta_input:
         rows = np.flatnonzero(~dataset.terminals)
         std = (obs[rows + 1] - obs[rows]).std(0)
-        delta_scale = torch.where(std > 0, std, torch.ones_like(std)).tolist()
-    model = InverseDynamics(dataset.obs_dim, dataset.act_dim, cfg.hidden, cfg.dropout, delta_scale)
+        delta_scale = torch.where(std > 0, std, torch.ones_like(std)).tolist()  # from the CPU copy on any device
+    model = InverseDynamics(dataset.obs_dim, dataset.act_dim, cfg.hidden, cfg.dropout, delta_scale).to(dev)
+    obs, act = obs.to(dev), act.to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1), eta_min=0.0)
-    offsets = torch.arange(cfg.window - 1)
+    offsets = torch.arange(cfg.window - 1, device=dev)
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
     model.train()
     for step in range(1, cfg.steps + 1):
-        rows = (torch.from_numpy(rng.choice(starts, size=cfg.batch_windows))[:, None] + offsets).reshape(-1)
+        rows = (to_tensor(rng.choice(starts, size=cfg.batch_windows), dev)[:, None] + offsets).reshape(-1)
         pred = model(obs[rows], obs[rows + 1])
         loss = ((pred - act[rows]) ** 2).mean()
         opt.zero_grad(set_to_none=True)
@@ -99,6 +104,6 @@ def train_inverse_dynamics(
 @torch.no_grad()
 def label_actions(model: InverseDynamics, normalizer: Normalizer, trajectories: np.ndarray) -> np.ndarray:
     """Actions for stitched trajectories [B, L, obs] -> [B, L, act]; the last state is queried as (s_L, s_L)."""
-    norm = torch.from_numpy(normalizer.normalize(trajectories))
+    norm = to_tensor(normalizer.normalize(trajectories), module_device(model))
     nxt = torch.cat([norm[:, 1:], norm[:, -1:]], dim=1)
-    return model(norm, nxt).numpy()
+    return to_numpy(model(norm, nxt))

@@ -71,7 +71,7 @@ class EnsembleMLP(nn.Module):
     def member(self, e: int) -> MLP:
         """Member e as a plain `MLP` (for inference and export)."""
         hidden = tuple(int(w.shape[2]) for w in list(self.weights)[:-1])
-        mlp = MLP(int(self.weights[0].shape[1]), hidden, int(self.weights[-1].shape[2]))
+        mlp = MLP(int(self.weights[0].shape[1]), hidden, int(self.weights[-1].shape[2])).to(self.weights[0].device)
         linears = [m for m in mlp.net if isinstance(m, nn.Linear)]
         norms = [m for m in mlp.net if isinstance(m, nn.LayerNorm)]
         with torch.no_grad():

@@ -22,10 +22,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import faiss
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 from scots_core.config import StitchConfig
 from scots_core.datasets import Dataset
@@ -91,14 +94,33 @@ class KnnIndex(Protocol):
         ...
 
 
-class FaissFlatIndex:
-    """faiss IndexFlatL2 (exact) + a float64 re-rank of the top k + margin, ties broken by index."""
+def faiss_gpu_available() -> bool:
+    """faiss was built with GPU support and sees a GPU (faiss-cpu wheels have no `StandardGpuResources`)."""
+    return hasattr(faiss, "StandardGpuResources") and faiss.get_num_gpus() > 0
 
-    def __init__(self, database: np.ndarray, margin: int = 10, threads: int | None = None):
+
+class FaissFlatIndex:
+    """faiss IndexFlatL2 (exact) + a float64 re-rank of the top k + margin, ties broken by index.
+
+    `device` CUDA puts the flat index on that GPU where faiss has GPU support (`faiss_gpu_available`), else the
+    CPU index is used; the float64 re-rank on the CPU makes both return the same neighbours unless two database
+    rows sit exactly at the k + margin boundary in float32."""
+
+    def __init__(
+        self,
+        database: np.ndarray,
+        margin: int = 10,
+        threads: int | None = None,
+        device: torch.device | None = None,
+    ):
         if threads is not None:
             faiss.omp_set_num_threads(threads)
         self.database = np.ascontiguousarray(database, dtype=np.float32)
         self.index = faiss.IndexFlatL2(self.database.shape[1])
+        self.gpu_resources: Any = None
+        if device is not None and device.type == "cuda" and faiss_gpu_available():
+            self.gpu_resources = faiss.StandardGpuResources()  # kept alive as long as the index
+            self.index = faiss.index_cpu_to_gpu(self.gpu_resources, device.index or 0, self.index)
         self.index.add(self.database)
         self.margin = margin
 
@@ -133,9 +155,12 @@ class KDTreeIndex:
         return np.take_along_axis(idx, order, axis=1)
 
 
-def make_index(backend: str, database: np.ndarray, margin: int, threads: int | None = None) -> KnnIndex:
+def make_index(
+    backend: str, database: np.ndarray, margin: int, threads: int | None = None, device: torch.device | None = None
+) -> KnnIndex:
+    """`device` CUDA: faiss builds a GPU index where it can (else the CPU one); the k-d tree is CPU-only."""
     if backend == "faiss":
-        return FaissFlatIndex(database, margin, threads)
+        return FaissFlatIndex(database, margin, threads, device)
     if backend == "kdtree":
         return KDTreeIndex(database, margin, threads)
     raise ValueError(f"unknown knn backend '{backend}' (expected faiss or kdtree)")

@@ -6,15 +6,30 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException
 
 from service.api import artifacts, health, jobs
 from service.api import results as results_api
+from service.api.deps import require_read_token
 from service.db import make_engine, session_factory
 from service.migrate import upgrade_head
+from service.public import public_text
 from service.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
+
+# API docs (the OpenAPI description)
+DESCRIPTION = """Jobs (generate, augment, train, evaluate, pipeline, sweep), their artefacts and results.
+
+Mutations need the bearer token; reads too when SCOTS_PUBLIC_READS is false (all but /v1/health).
+Submissions are idempotent: the same Idempotency-Key returns the existing job (a different body under it is a
+409). Without the header the key is kind + config hash, and resubmitting a spec whose job FAILED or was
+CANCELLED starts a new attempt (a new job) instead of returning the ended one; an explicit Idempotency-Key
+always returns the job it names.
+"""
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -45,7 +60,36 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     ray.shutdown()
             engine.dispose()
 
-    app = FastAPI(title="SCoTS experiment service", version="0.1.0", lifespan=lifespan)
+    # with private reads the schema needs the token too, and the browser docs pages (which fetch it without
+    # one) are not served
+    public = settings.public_reads
+    app = FastAPI(
+        title="SCoTS experiment service",
+        description=DESCRIPTION,
+        version="0.1.0",
+        lifespan=lifespan,
+        openapi_url="/openapi.json" if public else None,
+        docs_url="/docs" if public else None,
+        redoc_url="/redoc" if public else None,
+    )
     for router in (health.router, jobs.router, artifacts.router, results_api.router):
         app.include_router(router)
+    if not public:
+
+        @app.get("/openapi.json", include_in_schema=False, dependencies=[Depends(require_read_token)])
+        def openapi() -> JSONResponse:
+            return JSONResponse(app.openapi())
+
+    @app.exception_handler(HTTPException)
+    async def _http_error(request: Request, exc: HTTPException) -> Response:
+        """Details may quote an exception's text: no server paths or traceback frames leave the server."""
+        if isinstance(exc.detail, str):
+            exc = HTTPException(exc.status_code, public_text(exc.detail, settings.data_dir), exc.headers)
+        return await http_exception_handler(request, exc)
+
+    @app.exception_handler(Exception)
+    async def _internal_error(request: Request, exc: Exception) -> Response:
+        # the exception is re-raised after this response, so the server logs its traceback; the client gets none
+        return JSONResponse({"detail": "internal server error (the server's log has the details)"}, status_code=500)
+
     return app

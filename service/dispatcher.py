@@ -1,13 +1,18 @@
 """The dispatcher: turns job and chunk rows into Ray tasks and their results back into rows.
 
 One loop (a thread in the API process) does, every `poll_seconds`:
-  1. start PENDING jobs (plan their first stage; sweeps create their child jobs, pipelines their first);
-  2. honour cancel requests (cancel the Ray tasks, CAS RUNNING -> CANCELLED);
+  1. honour cancel requests (cancel the Ray tasks, CAS RUNNING -> CANCELLED), and cancel the unfinished
+     children of a cancelled or failed sweep or pipeline, however they came to outlive it;
+  2. start PENDING jobs (plan their first stage; sweeps create their child jobs, pipelines their first);
   3. lease and submit PENDING chunks of RUNNING jobs (fractional CPUs), as many as the cluster has free CPUs;
   4. collect finished tasks: a result completes the chunk, an error (a raised exception or a dead worker)
      retries it until `max_attempts`, then fails the job; an expired lease counts as an error;
   5. advance jobs whose current stage is complete (plan the next stage, or finish the job); pipelines submit
      the child jobs of their next phase (service/pipeline.py).
+Steps 1, 2 and 5 handle each job in its own transaction: an error while handling one job rolls back what was
+done for it and fails that job with the error as its message; the other jobs and steps go on. A job moves out
+of PENDING by a compare-and-set before anything is created for it, so a cancel that lands first wins and
+nothing is started for the cancelled job.
 Ray is the executor, the database the record: on start-up every chunk a previous server left RUNNING is put
 back to PENDING, so a restart loses nothing, and since chunks are deterministic a re-run writes the same bytes.
 """
@@ -18,19 +23,34 @@ import logging
 import threading
 import traceback
 from collections import defaultdict
+from collections.abc import Callable
 from typing import Any
 
 import ray
-from sqlalchemy import select
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy import or_, select
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session, aliased, sessionmaker
 
-from service import pipeline, plans, repo
+from service import pipeline, plans, repo, submission
 from service.models import TERMINAL, Chunk, ChunkStatus, Job, JobStatus, utcnow
 from service.schemas import SweepJob
 from service.settings import Settings
 from workers.ray_tasks import ensure_ray, submit
 
 log = logging.getLogger(__name__)
+
+JobStep = Callable[[Session, Job], None]
+
+
+def describe(exc: BaseException) -> str:
+    """One line for a job's message: the task's own exception for a Ray task error (its traceback goes to the
+    server log, not the record), the message alone for the service's domain errors."""
+    cause = getattr(exc, "cause", None)
+    if isinstance(exc, ray.exceptions.RayTaskError) and isinstance(cause, BaseException):
+        exc = cause
+    if isinstance(exc, submission.InvalidSpec | repo.ConflictError | PipelineError):
+        return str(exc)
+    return "".join(traceback.format_exception_only(exc)).strip()
 
 
 class Dispatcher:
@@ -73,11 +93,17 @@ class Dispatcher:
 
     # --- one iteration ---------------------------------------------------------------------------
     def tick(self) -> None:
-        self._start_pending_jobs()
-        self._handle_cancels()
-        self._submit_pending_chunks()
-        self._collect()
-        self._advance_jobs()
+        for step in (
+            self._handle_cancels,
+            self._start_pending_jobs,
+            self._submit_pending_chunks,
+            self._collect,
+            self._advance_jobs,
+        ):
+            try:
+                step()
+            except Exception:  # e.g. Ray unreachable: the other steps still run; this one is retried next tick
+                log.exception("dispatcher step %s failed", step.__name__)
 
     def _forget(self, chunk_id: int) -> ray.ObjectRef | None:
         self.inflight_cpus.pop(chunk_id, None)
@@ -87,56 +113,103 @@ class Dispatcher:
         repo.add_log(s, job_id, msg, level)
         log.log(logging.getLevelName(level), "job %s: %s", job_id, msg)
 
+    def _cancel_tasks(self, s: Session, job_id: str) -> None:
+        for chunk in repo.chunks_of(s, job_id):
+            ref = self._forget(chunk.id)
+            if ref is not None:
+                ray.cancel(ref, force=True)
+
     def _fail_job(self, s: Session, job: Job, msg: str) -> None:
+        """FAILED with `msg`; its tasks are stopped and its unfinished children (and theirs) cancelled."""
         if repo.transition(s, job.id, [JobStatus.PENDING, JobStatus.RUNNING], JobStatus.FAILED, msg):
             self._log(s, job.id, msg, "ERROR")
-            for chunk in repo.chunks_of(s, job.id):
-                ref = self._forget(chunk.id)
-                if ref is not None:
-                    ray.cancel(ref, force=True)
+            self._cancel_tasks(s, job.id)
+            for child in repo.children_of(s, job.id):
+                if not JobStatus(child.status).is_terminal():
+                    repo.request_cancel(s, child.id, f"cancelled: its {job.kind} failed")
 
-    def _start_pending_jobs(self) -> None:
-        with self.factory.begin() as s:
-            for job in list(s.scalars(select(Job).where(Job.status == JobStatus.PENDING).order_by(Job.created_at))):
-                if job.kind == "sweep":
-                    self._expand_sweep(s, job)
-                    continue
-                if job.kind == "pipeline":
-                    self._advance_pipeline(s, job)
-                    continue
+    def _each_job(self, job_ids: list[str], step: JobStep, what: str) -> None:
+        """`step` for each job in a transaction of its own. An error rolls that job's transaction back and fails
+        the job ('<what>: <error>'); a database that is locked or unreachable only skips it until the next tick."""
+        for job_id in job_ids:
+            try:
+                with self.factory.begin() as s:
+                    job = s.get(Job, job_id)
+                    if job is not None:
+                        step(s, job)
+            except OperationalError:
+                log.exception("job %s: %s hit a database error; retried next tick", job_id, what)
+            except Exception as exc:
+                log.exception("job %s: %s; the job fails", job_id, what)
                 try:
-                    stage = plans.next_stage(s, job, self.data_dir, None, {})
-                except Exception as exc:
-                    self._fail_job(s, job, f"planning failed: {exc}")
-                    continue
-                assert stage is not None
-                repo.add_chunks(s, job.id, stage[0], stage[1])
-                if repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.RUNNING, f"stage {stage[0]}"):
-                    self._log(s, job.id, f"started: stage {stage[0]} with {len(stage[1])} chunks")
+                    with self.factory.begin() as s:
+                        job = s.get(Job, job_id)
+                        if job is not None:
+                            self._fail_job(s, job, f"{what}: {describe(exc)}")
+                except Exception:
+                    log.exception("job %s: could not record its failure; retried next tick", job_id)
+
+    # --- 1. cancels ------------------------------------------------------------------------------
+    def _handle_cancels(self) -> None:
+        parent = aliased(Job)
+        with self.factory() as s:
+            requested = select(Job.id).where(
+                Job.cancel_requested.is_(True), Job.status.in_([JobStatus.PENDING, JobStatus.RUNNING])
+            )
+            orphans = (
+                select(Job.id)
+                .join(parent, parent.id == Job.parent_id)
+                .where(
+                    Job.status.in_([JobStatus.PENDING, JobStatus.RUNNING]),
+                    parent.status.in_([JobStatus.CANCELLED, JobStatus.FAILED]),
+                )
+            )
+            ids = list(dict.fromkeys([*s.scalars(requested), *s.scalars(orphans)]))
+        self._each_job(ids, self._cancel_job, "could not cancel")
+
+    def _cancel_job(self, s: Session, job: Job) -> None:
+        if JobStatus(job.status).is_terminal():
+            return
+        parent = s.get(Job, job.parent_id) if job.parent_id else None
+        orphaned = parent is not None and parent.status in (JobStatus.CANCELLED, JobStatus.FAILED)
+        reason = f"cancelled with its {parent.kind}" if orphaned and parent is not None else "cancelled by request"
+        self._cancel_tasks(s, job.id)
+        repo.request_cancel(s, job.id, reason)  # PENDING -> CANCELLED, and the same for its descendants
+        if repo.transition(s, job.id, [JobStatus.RUNNING], JobStatus.CANCELLED, reason):
+            self._log(s, job.id, f"{reason} while running")
+
+    # --- 2. start --------------------------------------------------------------------------------
+    def _start_pending_jobs(self) -> None:
+        with self.factory() as s:
+            q = select(Job.id).where(Job.status == JobStatus.PENDING).order_by(Job.created_at, Job.id)
+            ids = list(s.scalars(q))
+        self._each_job(ids, self._start_job, "planning failed")
+
+    def _start_job(self, s: Session, job: Job) -> None:
+        if job.status != JobStatus.PENDING or job.cancel_requested:
+            return  # moved on since it was listed (e.g. cancelled)
+        if job.kind == "sweep":
+            self._expand_sweep(s, job)
+            return
+        if job.kind == "pipeline":
+            self._advance_pipeline(s, job)
+            return
+        stage = plans.next_stage(s, job, self.data_dir, None, {})
+        assert stage is not None
+        if repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.RUNNING, f"stage {stage[0]}"):
+            repo.add_chunks(s, job.id, stage[0], stage[1])
+            self._log(s, job.id, f"started: stage {stage[0]} with {len(stage[1])} chunks")
 
     def _expand_sweep(self, s: Session, job: Job) -> None:
-        from service.api.jobs import submit_spec  # one code path for every job creation
-
         sweep = SweepJob.model_validate({k: v for k, v in job.spec.items() if k != "kind"} | {"kind": "sweep"})
-        for i, child in enumerate(sweep.children()):
-            submit_spec(s, child, f"{job.idempotency_key}/{i}", parent_id=job.id)
-        repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.RUNNING, "children submitted")
-        self._log(s, job.id, f"expanded into {len(sweep.children())} child jobs")
+        children = submission.sweep_children(sweep, self.settings.max_sweep_children)
+        if not repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.RUNNING, "children submitted"):
+            return  # cancelled meanwhile: no children for it
+        for i, child in enumerate(children):
+            submission.submit_spec(s, child, f"{job.idempotency_key}/{i}", parent_id=job.id)
+        self._log(s, job.id, f"expanded into {len(children)} child jobs")
 
-    def _handle_cancels(self) -> None:
-        with self.factory.begin() as s:
-            q = select(Job).where(Job.cancel_requested.is_(True), Job.status == JobStatus.RUNNING)
-            for job in s.scalars(q):
-                for chunk in repo.chunks_of(s, job.id):
-                    ref = self._forget(chunk.id)
-                    if ref is not None:
-                        ray.cancel(ref, force=True)
-                for child in repo.children_of(s, job.id):
-                    child.cancel_requested = True
-                    repo.transition(s, child.id, [JobStatus.PENDING], JobStatus.CANCELLED, "cancelled with its sweep")
-                if repo.transition(s, job.id, [JobStatus.RUNNING], JobStatus.CANCELLED, "cancelled by request"):
-                    self._log(s, job.id, "cancelled while running")
-
+    # --- 3. submit -------------------------------------------------------------------------------
     def cluster_cpus(self) -> tuple[float, float]:
         """(CPUs of all alive nodes, the most CPUs one node has): a task asking for more than the latter
         would never be scheduled."""
@@ -162,13 +235,24 @@ class Dispatcher:
                 return
             total, largest = self.cluster_cpus()  # one cluster query per pass, not per chunk
             free = total - sum(self.inflight_cpus.values())
+            failed: set[str] = set()
             for chunk in chunks:
+                if chunk.job_id in failed:
+                    continue
                 payload = chunk.payload
                 cpus = min(payload.get("cpus") or self.settings.task_cpus, largest)
                 if cpus > free + 1e-9:
                     continue  # a smaller chunk further down may still fit
                 if repo.lease_chunk(s, chunk.id, self.lease_for(payload)):
-                    self.inflight[chunk.id] = submit(payload["task"], payload["kwargs"], cpus)
+                    try:
+                        ref = submit(payload["task"], payload["kwargs"], cpus)
+                    except Exception as exc:  # a payload Ray cannot run: its job fails, the others go on
+                        failed.add(chunk.job_id)
+                        job = s.get(Job, chunk.job_id)
+                        if job is not None:
+                            self._fail_job(s, job, f"{chunk.stage}[{chunk.chunk_index}] not submitted: {describe(exc)}")
+                        continue
+                    self.inflight[chunk.id] = ref
                     self.inflight_cpus[chunk.id] = cpus
                     free -= cpus
                     s.refresh(chunk, ["attempts"])
@@ -176,6 +260,7 @@ class Dispatcher:
                         s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] submitted (attempt {chunk.attempts})"
                     )
 
+    # --- 4. collect ------------------------------------------------------------------------------
     def _collect(self) -> None:
         if not self.inflight:
             return
@@ -194,7 +279,11 @@ class Dispatcher:
                     try:
                         result = ray.get(ref, timeout=60)
                     except Exception as exc:
-                        self._chunk_error(s, chunk, "".join(traceback.format_exception_only(exc)).strip())
+                        log.warning("chunk %d (job %s) raised: %s", chunk.id, chunk.job_id, exc)
+                        self._chunk_error(s, chunk, describe(exc))
+                        continue
+                    if not isinstance(result, dict):
+                        self._chunk_error(s, chunk, f"the task returned a {type(result).__name__}, not a manifest")
                         continue
                     if repo.finish_chunk(s, chunk.id, result):
                         secs = result.get("seconds")
@@ -213,46 +302,49 @@ class Dispatcher:
         else:
             self._log(s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] failed, will retry: {error}", "WARNING")
 
+    # --- 5. advance ------------------------------------------------------------------------------
     def _advance_jobs(self) -> None:
-        with self.factory.begin() as s:
-            for job in list(s.scalars(select(Job).where(Job.status == JobStatus.RUNNING))):
-                if job.kind == "sweep":
-                    self._advance_sweep(s, job)
-                    continue
-                if job.kind == "pipeline":
-                    self._advance_pipeline(s, job)
-                    continue
-                chunks = repo.chunks_of(s, job.id)
-                if not chunks or any(c.status != ChunkStatus.SUCCEEDED for c in chunks):
-                    continue
-                results: dict[str, list[dict[str, Any]]] = defaultdict(list)
-                for c in chunks:
-                    results[c.stage].append(c.result or {})
-                current = chunks[-1].stage
-                try:
-                    nxt = plans.next_stage(s, job, self.data_dir, current, results)
-                    if nxt is not None:
-                        repo.add_chunks(s, job.id, nxt[0], nxt[1])
-                        job.message = f"stage {nxt[0]}"
-                        self._log(s, job.id, f"stage {nxt[0]} with {len(nxt[1])} chunks")
-                        continue
-                    result = plans.finish(s, job, self.data_dir, results)
-                except Exception as exc:
-                    self._fail_job(s, job, f"{type(exc).__name__}: {exc}")
-                    continue
-                job.result = result
-                if repo.transition(s, job.id, [JobStatus.RUNNING], JobStatus.SUCCEEDED, "done"):
-                    self._log(s, job.id, "succeeded")
+        unfinished = select(Chunk.id).where(Chunk.job_id == Job.id, Chunk.status != ChunkStatus.SUCCEEDED).exists()
+        with self.factory() as s:
+            q = select(Job.id).where(
+                Job.status == JobStatus.RUNNING,
+                or_(Job.kind.in_(["sweep", "pipeline"]), ~unfinished),  # a stage job waits while a chunk runs
+            )
+            ids = list(s.scalars(q.order_by(Job.created_at, Job.id)))
+        self._each_job(ids, self._advance_job, "could not advance")
+
+    def _advance_job(self, s: Session, job: Job) -> None:
+        if job.status != JobStatus.RUNNING or job.cancel_requested:
+            return  # the cancel step owns it
+        if job.kind == "sweep":
+            self._advance_sweep(s, job)
+            return
+        if job.kind == "pipeline":
+            self._advance_pipeline(s, job)
+            return
+        chunks = repo.chunks_of(s, job.id)
+        if not chunks or any(c.status != ChunkStatus.SUCCEEDED for c in chunks):
+            return
+        results: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        for c in chunks:
+            results[c.stage].append(c.result or {})
+        current = chunks[-1].stage
+        nxt = plans.next_stage(s, job, self.data_dir, current, results)
+        if nxt is not None:
+            repo.add_chunks(s, job.id, nxt[0], nxt[1])
+            job.message = f"stage {nxt[0]}"
+            self._log(s, job.id, f"stage {nxt[0]} with {len(nxt[1])} chunks")
+            return
+        job.result = plans.finish(s, job, self.data_dir, results)
+        if repo.transition(s, job.id, [JobStatus.RUNNING], JobStatus.SUCCEEDED, "done"):
+            self._log(s, job.id, "succeeded")
 
     def _advance_pipeline(self, s: Session, job: Job) -> None:
-        from service.api.jobs import submit_spec
-
+        """Errors (e.g. a child spec that does not resolve) propagate: `_each_job` fails the pipeline with them."""
         try:
-            msg = pipeline.advance(s, job, lambda sess, spec, key, parent: submit_spec(sess, spec, key, parent))
-        except Exception as exc:  # e.g. a child spec the API rejects: the pipeline fails, saying why
-            detail = getattr(exc, "detail", None) or f"{type(exc).__name__}: {exc}"
-            self._fail_job(s, job, f"pipeline: {detail}")
-            return
+            msg = pipeline.advance(s, job, submission.submit_spec)
+        except Exception as exc:
+            raise PipelineError(describe(exc)) from exc
         if msg:
             self._log(s, job.id, msg)
 
@@ -266,6 +358,13 @@ class Dispatcher:
         msg = "all children succeeded" if not failed else f"{len(failed)} of {len(children)} children did not succeed"
         if repo.transition(s, job.id, [JobStatus.RUNNING], to, msg):
             self._log(s, job.id, msg)
+
+
+class PipelineError(Exception):
+    """A pipeline phase that could not be taken; the message says which child and why."""
+
+    def __str__(self) -> str:
+        return f"pipeline: {self.args[0]}"
 
 
 def _aware(ts: Any) -> Any:

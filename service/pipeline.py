@@ -62,7 +62,9 @@ def advance(session: Session, job: Job, submit: Submit) -> str | None:
         _fail(session, job, children, msg)
         return msg
     if job.status == JobStatus.PENDING:
-        repo.transition(session, job.id, [JobStatus.PENDING], JobStatus.RUNNING, "started")
+        # the compare-and-set comes before any child is created: a cancel that landed first wins
+        if not repo.transition(session, job.id, [JobStatus.PENDING], JobStatus.RUNNING, "started"):
+            return None
 
     dataset_id = spec.dataset_id
     if dataset_id is None:

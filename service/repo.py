@@ -32,6 +32,13 @@ def new_id() -> str:
 
 
 # --- jobs ----------------------------------------------------------------------------------------------
+RETRYABLE = frozenset({JobStatus.FAILED, JobStatus.CANCELLED})
+
+
+def job_by_key(session: Session, idempotency_key: str) -> Job | None:
+    return session.scalar(select(Job).where(Job.idempotency_key == idempotency_key))
+
+
 def create_job(
     session: Session,
     kind: str,
@@ -39,28 +46,50 @@ def create_job(
     config_hash: str,
     idempotency_key: str,
     parent_id: str | None = None,
+    retry_failed: bool = False,
+    insert_savepoint: bool = False,
 ) -> tuple[Job, bool]:
-    """Insert a PENDING job, or return the existing one with the same key (`created` False)."""
-    existing = session.scalar(select(Job).where(Job.idempotency_key == idempotency_key))
-    if existing is not None:
+    """Insert a PENDING job, or return the existing one with the same key (`created` False).
+
+    With `retry_failed` (a default key), a key whose job FAILED or was CANCELLED gets a new attempt, keyed
+    `<key>#<n>` for the n-th attempt (2, 3, ...), so the earlier attempts stay in the record as they ended and
+    the children of the new attempt get keys of their own. The same key with a different body is a conflict.
+    With `insert_savepoint` the insert alone runs in a SAVEPOINT, so that a concurrent insert of the same key
+    (an IntegrityError) rolls back only the insert and the caller can look the key up again."""
+    key, attempt, previous = idempotency_key, 1, None
+    while (existing := job_by_key(session, key)) is not None:
         if existing.config_hash != config_hash or existing.kind != kind:
             raise ConflictError(
                 f"Idempotency-Key '{idempotency_key}' was used for job {existing.id} with a different body"
             )
-        return existing, False
+        if not (retry_failed and existing.status in RETRYABLE):
+            return existing, False
+        attempt, previous = attempt + 1, existing
+        key = f"{idempotency_key}#{attempt}"
     job = Job(
         id=new_id(),
         kind=kind,
         status=JobStatus.PENDING,
         spec=spec,
         config_hash=config_hash,
-        idempotency_key=idempotency_key,
+        idempotency_key=key,
         parent_id=parent_id,
         message="waiting for the dispatcher",
         created_at=utcnow(),
     )
-    session.add(job)
-    session.flush()
+    if insert_savepoint:
+        with session.begin_nested():
+            session.add(job)
+    else:
+        session.add(job)
+        session.flush()
+    if previous is not None:
+        add_log(
+            session,
+            job.id,
+            f"attempt {attempt} of this spec; attempt {attempt - 1} was job {previous.id} "
+            f"({previous.status}: {previous.message})",
+        )
     return job, True
 
 
@@ -80,15 +109,37 @@ def transition(
     return res.rowcount == 1  # type: ignore[attr-defined]
 
 
+def request_cancel(session: Session, job_id: str, message: str) -> list[str]:
+    """Ask `job_id` and every non-terminal descendant (children of sweeps and pipelines, and theirs) to stop: each
+    is flagged `cancel_requested` and, if still PENDING, cancelled at once (CAS); the dispatcher stops the RUNNING
+    ones. `message` is the root's; a descendant's names its parent. Returns the ids flagged."""
+    messages: dict[str, str] = {}
+    frontier = list(session.scalars(select(Job).where(Job.id == job_id)))
+    parent_kind: dict[str, str] = {}
+    while frontier:
+        for job in frontier:
+            if not JobStatus(job.status).is_terminal():
+                job.cancel_requested = True
+                messages[job.id] = message if job.id == job_id else f"cancelled with its {parent_kind[job.id]}"
+        kinds = {j.id: j.kind for j in frontier}
+        frontier = list(session.scalars(select(Job).where(Job.parent_id.in_(list(kinds)))))
+        parent_kind |= {j.id: kinds[j.parent_id] for j in frontier if j.parent_id is not None}
+    session.flush()
+    for jid, msg in messages.items():
+        transition(session, jid, [JobStatus.PENDING], JobStatus.CANCELLED, msg)
+    return list(messages)
+
+
 def get_job(session: Session, job_id: str) -> Job | None:
     return session.get(Job, job_id)
 
 
-def _encode_token(created_at: datetime, job_id: str) -> str:
-    return base64.urlsafe_b64encode(json.dumps([created_at.isoformat(), job_id]).encode()).decode()
+def encode_page_token(created_at: datetime, row_id: str) -> str:
+    """Opaque keyset token of the last row of a page (newest-first or oldest-first by created_at, then id)."""
+    return base64.urlsafe_b64encode(json.dumps([created_at.isoformat(), row_id]).encode()).decode()
 
 
-def _decode_token(token: str) -> tuple[datetime, str]:
+def decode_page_token(token: str) -> tuple[datetime, str]:
     try:
         ts, job_id = json.loads(base64.urlsafe_b64decode(token.encode()))
         return datetime.fromisoformat(ts), str(job_id)
@@ -119,13 +170,13 @@ def list_jobs(
         q = q.where(Job.id.in_(sub))
     order = (Job.created_at.desc(), Job.id.desc()) if newest_first else (Job.created_at.asc(), Job.id.asc())
     if page_token:
-        ts, jid = _decode_token(page_token)
+        ts, jid = decode_page_token(page_token)
         if newest_first:
             q = q.where((Job.created_at < ts) | ((Job.created_at == ts) & (Job.id < jid)))
         else:
             q = q.where((Job.created_at > ts) | ((Job.created_at == ts) & (Job.id > jid)))
     rows = list(session.scalars(q.order_by(*order).limit(limit + 1)))
-    token = _encode_token(rows[limit - 1].created_at, rows[limit - 1].id) if len(rows) > limit else None
+    token = encode_page_token(rows[limit - 1].created_at, rows[limit - 1].id) if len(rows) > limit else None
     return rows[:limit], token
 
 

@@ -13,6 +13,7 @@ from typing import Any, Literal
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from service import repo
 from service.models import Job, JobStatus, Metric, Param
 
 Reduce = Literal["last", "best", "mean"]
@@ -52,31 +53,97 @@ def parse_filter(text: str | None) -> list[Condition]:
     return out
 
 
-def load_runs(session: Session, kind: str | None, conditions: list[Condition], metric: str | None) -> list[dict]:
-    q = select(Job.id, Job.kind, Job.status).where(Job.status == JobStatus.SUCCEEDED)
-    if kind:
-        q = q.where(Job.kind == kind)
-    jobs: dict[str, dict[str, Any]] = {
-        jid: {"id": jid, "kind": k, "status": st, "params": {}, "metrics": {}} for jid, k, st in session.execute(q)
-    }
-    for jid, key, value in session.execute(select(Param.job_id, Param.key, Param.value)):
-        if jid in jobs:
-            jobs[jid]["params"][key] = json.loads(value)
+def _matches(params: dict[str, Any], conditions: list[Condition]) -> bool:
+    return all((params.get(c.key) == c.value) if c.op == "=" else (params.get(c.key) != c.value) for c in conditions)
+
+
+def _params_of(session: Session, job_ids: list[str] | None) -> dict[str, dict[str, Any]]:
+    q = select(Param.job_id, Param.key, Param.value)
+    if job_ids is not None:
+        q = q.where(Param.job_id.in_(job_ids))
+    out: dict[str, dict[str, Any]] = defaultdict(dict)
+    for jid, key, value in session.execute(q):
+        out[jid][key] = json.loads(value)
+    return out
+
+
+def _attach_metrics(session: Session, runs: list[dict], metric: str | None, restrict: bool) -> None:
+    by_id = {r["id"]: r for r in runs}
     mq = select(Metric.job_id, Metric.key, Metric.step, Metric.value)
+    if restrict:
+        mq = mq.where(Metric.job_id.in_(list(by_id)))
     if metric:
         mq = mq.where(Metric.key == metric)
     for jid, mkey, step, mvalue in session.execute(mq.order_by(Metric.id)):
-        if jid in jobs:
-            jobs[jid]["metrics"].setdefault(mkey, []).append((step, mvalue))
-    runs = []
-    for run in jobs.values():
-        ok = all(
-            (run["params"].get(c.key) == c.value) if c.op == "=" else (run["params"].get(c.key) != c.value)
-            for c in conditions
-        )
-        if ok:
-            runs.append(run)
+        if jid in by_id:
+            by_id[jid]["metrics"].setdefault(mkey, []).append((step, mvalue))
+
+
+def load_runs(session: Session, kind: str | None, conditions: list[Condition], metric: str | None) -> list[dict]:
+    """Every succeeded run that matches: what a table aggregates."""
+    q = select(Job.id, Job.kind, Job.status).where(Job.status == JobStatus.SUCCEEDED)
+    if kind:
+        q = q.where(Job.kind == kind)
+    params = _params_of(session, None)
+    runs: list[dict[str, Any]] = [
+        {"id": jid, "kind": k, "status": st, "params": params.get(jid, {}), "metrics": {}}
+        for jid, k, st in session.execute(q)
+    ]
+    runs = [r for r in runs if _matches(r["params"], conditions)]
+    _attach_metrics(session, runs, metric, restrict=False)
     return runs
+
+
+def page_runs(
+    session: Session,
+    kind: str | None,
+    conditions: list[Condition],
+    metric: str | None,
+    limit: int = 50,
+    page_token: str | None = None,
+    batch: int = 500,
+) -> tuple[list[dict], str | None]:
+    """One page of matching succeeded runs, newest first, and the opaque token of the next page (None: last).
+
+    Jobs are read in keyset order (created_at, id) in batches and filtered on their params, so a page costs
+    O(jobs scanned until `limit` matches), not O(all runs); metrics are read for the page's runs only."""
+    base = select(Job.id, Job.kind, Job.status, Job.created_at).where(Job.status == JobStatus.SUCCEEDED)
+    if kind:
+        base = base.where(Job.kind == kind)
+    cursor = repo.decode_page_token(page_token) if page_token else None
+    page: list[dict] = []
+    last: dict[str, Any] = {}
+    while len(page) <= limit:
+        q = base
+        if cursor is not None:
+            ts, jid = cursor
+            q = q.where((Job.created_at < ts) | ((Job.created_at == ts) & (Job.id < jid)))
+        rows = session.execute(q.order_by(Job.created_at.desc(), Job.id.desc()).limit(batch)).all()
+        if not rows:
+            break
+        params = _params_of(session, [r.id for r in rows])
+        for r in rows:
+            run: dict[str, Any] = {
+                "id": r.id,
+                "kind": r.kind,
+                "status": r.status,
+                "params": params.get(r.id, {}),
+                "metrics": {},
+            }
+            if _matches(run["params"], conditions):
+                page.append(run)
+                last[r.id] = r.created_at
+                if len(page) > limit:
+                    break
+        cursor = (rows[-1].created_at, rows[-1].id)
+        if len(rows) < batch:
+            break
+    token = None
+    if len(page) > limit:
+        page = page[:limit]
+        token = repo.encode_page_token(last[page[-1]["id"]], page[-1]["id"])
+    _attach_metrics(session, page, metric, restrict=True)
+    return page, token
 
 
 def reduce_series(series: list[tuple[int, float]], how: Reduce) -> float:

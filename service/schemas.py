@@ -4,6 +4,7 @@ client's YAML files, the DB's JSON column and artefact provenance all come from 
 from __future__ import annotations
 
 import itertools
+import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
@@ -186,21 +187,32 @@ class SweepJob(_Spec):
     )
     seeds: list[int] = Field(default_factory=lambda: [0], description="Seeds; each grid point runs once per seed")
 
-    def children(self) -> list[ChildSpec]:
+    def size(self) -> int:
+        """Child jobs the sweep expands into: grid points x seeds."""
+        return math.prod(len(v) for v in self.grid.values()) * len(self.seeds)
+
+    def points(self) -> list[tuple[dict[str, Any], int]]:
+        """(grid assignment, seed) of every child, in child order."""
         keys = list(self.grid)
-        out: list[ChildSpec] = []
-        for values in itertools.product(*(self.grid[k] for k in keys)):
-            for seed in self.seeds:
-                body = self.base.model_dump(mode="json")
-                body["seed"] = seed
-                for key, value in zip(keys, values, strict=True):
-                    node = body
-                    parts = key.split(".")
-                    for p in parts[:-1]:
-                        node = node.setdefault(p, {})
-                    node[parts[-1]] = value
-                out.append(type(self.base).model_validate(body))
-        return out
+        grid = itertools.product(*(self.grid[k] for k in keys))
+        return [(dict(zip(keys, values, strict=True)), seed) for values in grid for seed in self.seeds]
+
+    def child(self, point: dict[str, Any], seed: int) -> ChildSpec:
+        """The base spec with `point`'s dotted fields set and `seed`; a ValueError names the bad key or field."""
+        body = self.base.model_dump(mode="json")
+        body["seed"] = seed
+        for key, value in point.items():
+            node = body
+            parts = key.split(".")
+            for part in parts[:-1]:
+                node = node.setdefault(part, {})
+                if not isinstance(node, dict):
+                    raise ValueError(f"grid key '{key}': '{part}' is not a mapping of fields")
+            node[parts[-1]] = value
+        return type(self.base).model_validate(body)
+
+    def children(self) -> list[ChildSpec]:
+        return [self.child(point, seed) for point, seed in self.points()]
 
     def resolved(self) -> dict[str, Any]:
         return {"kind": self.kind, **self.model_dump(mode="json")}
@@ -261,6 +273,11 @@ class ChunkOut(BaseModel):
 
 class JobList(BaseModel):
     jobs: list[JobOut]
+    next_page_token: str | None
+
+
+class RunList(BaseModel):
+    runs: list[dict[str, Any]] = Field(description="Succeeded runs, newest first: id, kind, status, params, metrics")
     next_page_token: str | None
 
 

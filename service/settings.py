@@ -15,7 +15,9 @@ class Settings(BaseSettings):
 
     data_dir: Path = Field(Path("scots-data"), description="Artefacts, uploads and (by default) the SQLite file")
     database_url: str | None = Field(None, description="SQLAlchemy URL; default sqlite:///<data_dir>/scots.db")
-    token: str | None = Field(None, description="Bearer token for mutating endpoints; generated if unset")
+    token: str | None = Field(
+        None, description="Bearer token for mutating endpoints (and reads unless public_reads); generated if unset"
+    )
     ray_address: str | None = Field(
         None,
         validation_alias=AliasChoices("RAY_ADDRESS", "SCOTS_RAY_ADDRESS"),
@@ -31,8 +33,34 @@ class Settings(BaseSettings):
     max_attempts: int = Field(3, gt=0, description="Attempts per chunk before its job fails")
     poll_seconds: float = Field(0.5, gt=0, description="Dispatcher loop period")
     task_cpus: float = Field(0.5, gt=0, description="Ray CPUs requested per chunk task (fractional on purpose)")
-    max_upload_mib: int = Field(2048, gt=0, description="Largest accepted dataset upload")
+    task_gpus: float = Field(
+        0.25,
+        gt=0,
+        le=1,
+        description="Ray GPU share of a chunk that trains or samples (workers.tasks.GPU_TASKS) when the device "
+        "($SCOTS_DEVICE: auto | cpu | cuda) is CUDA; read by workers.ray_tasks.default_task_gpus too",
+    )
+    max_upload_mib: int = Field(2048, gt=0, description="Largest accepted dataset upload, in MiB")
+    max_upload_bytes: int | None = Field(
+        None,
+        gt=0,
+        description="Largest accepted upload body, in bytes (checked while it streams); unset = max_upload_mib",
+    )
+    max_dataset_bytes: int = Field(
+        4 * 2**30,
+        gt=0,
+        description="Largest total uncompressed size of an uploaded npz's members, in bytes (read from the zip "
+        "and .npy headers before any array is loaded)",
+    )
+    max_sweep_children: int = Field(1000, gt=0, description="Most child jobs (grid points x seeds) one sweep may have")
+    public_reads: bool = Field(
+        True, description="GET endpoints answer without the token; false: all but /v1/health need it"
+    )
     start_dispatcher: bool = Field(True, description="Run the dispatcher inside the API process")
+
+    @property
+    def upload_limit_bytes(self) -> int:
+        return self.max_upload_bytes or self.max_upload_mib * 2**20
 
     @property
     def db_url(self) -> str:

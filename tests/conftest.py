@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# the suite's byte-for-byte comparisons are CPU contracts; SCOTS_DEVICE=auto (or cuda) runs it on a GPU instead
+os.environ.setdefault("SCOTS_DEVICE", "cpu")
 
 import pytest
 

@@ -237,3 +237,12 @@ def test_ant_posture_by_hand():
     assert m["data/flipped_fraction"] == 0.25
     assert m["data/torso_height_min"] == pytest.approx(0.2)
     assert m["data/torso_height_mean"] == pytest.approx(0.425)
+
+
+def test_augmentation_defaults_follow_the_dataset():
+    from scots_core.config import augment_spec
+
+    assert augment_spec("smoke", 0, None, "antmaze-large-explore-v0").stitch.episode_steps == 2001  # N = 80
+    assert augment_spec("smoke", 0, None, "antmaze-medium-stitch-v0").stitch.episode_steps == 1001
+    giant = augment_spec("smoke", 0, {"embed": {"discount": 0.98}}, "data/antmaze-giant-stitch-v0.npz")
+    assert giant.stitch.episode_steps == 2001 and giant.embed.discount == 0.98  # overrides win

@@ -170,7 +170,7 @@ def test_results_table_aggregates_over_seeds(client):
     csv = client.get("/v1/results/table", params={"metric": "data/coverage", "format": "csv"}).text
     assert csv.splitlines()[0] == "metric,mean,std,n,seeds"
     assert client.get("/v1/results/table", params={"metric": "m", "filter": "oops"}).status_code == 422
-    runs = client.get("/v1/results", params={"filter": "augment.stitch.beta=0"}).json()
+    runs = client.get("/v1/results", params={"filter": "augment.stitch.beta=0"}).json()["runs"]
     assert len(runs) == 2 and runs[0]["metrics"]["data/coverage"][-1][1] in (0.5, 0.7)
     assert results.parse_filter("a=1 and b!=x") == [results.Condition("a", "=", 1), results.Condition("b", "!=", "x")]
 
@@ -199,3 +199,213 @@ def test_every_example_spec_validates(path):
         req.spec.resolved()  # profiles and overrides of every child resolve
     if isinstance(req.spec, SweepJob):
         assert req.spec.children()
+
+
+# --- issue 16: sweeps validated at submit, idempotency races and retries, reads ------------------------------
+SWEEP = {"kind": "sweep", "base": GEN["spec"], "grid": {"episode_length": [30, 40]}, "seeds": [0, 1]}
+
+
+@pytest.mark.parametrize(
+    ("sweep", "needles"),
+    [
+        ({**SWEEP, "grid": {"episodes": [4, 0]}}, ["spec.grid", "'episodes': 0", "greater than 0"]),
+        ({**SWEEP, "grid": {"episodes.x": [1]}}, ["spec.grid", "grid key 'episodes.x'"]),
+        ({**SWEEP, "seeds": []}, ["spec.grid", "no points"]),
+        (
+            {**SWEEP, "base": {"kind": "augment", "dataset_id": "nope"}, "grid": {"seed": [1]}},
+            ["spec.grid", "spec.dataset_id", "'nope'"],
+        ),
+        ({**SWEEP, "grid": {"episode_length": list(range(30, 40))}, "seeds": [0, 1]}, ["20 child jobs", "limit of 8"]),
+    ],
+    ids=["bad-value", "bad-key", "no-points", "bad-reference", "too-many"],
+)
+def test_sweep_children_are_validated_and_capped_at_submit(tmp_path, sweep, needles):
+    with TestClient(create_app(settings_for(tmp_path, max_sweep_children=8))) as c:
+        r = c.post("/v1/jobs", json={"spec": sweep}, headers=AUTH)
+        assert r.status_code == 422, r.text
+        assert all(n in r.json()["detail"] for n in needles), r.json()["detail"]
+        assert c.get("/v1/jobs").json()["jobs"] == []  # nothing recorded
+        assert c.post("/v1/jobs", json={"spec": SWEEP}, headers=AUTH).status_code == 201  # 4 children: fine
+
+
+def test_a_failed_or_cancelled_spec_is_resubmitted_as_a_new_attempt(client):
+    first = client.post("/v1/jobs", json=GEN, headers=AUTH).json()
+    client.post(f"/v1/jobs/{first['id']}/cancel", headers=AUTH)
+    second = client.post("/v1/jobs", json=GEN, headers=AUTH)
+    assert second.status_code == 201 and second.json()["id"] != first["id"]
+    assert second.json()["status"] == "PENDING"
+    again = client.post("/v1/jobs", json=GEN, headers=AUTH)
+    assert again.status_code == 200 and again.json()["id"] == second.json()["id"]  # a live attempt is reused
+    logs = client.get(f"/v1/jobs/{second.json()['id']}/logs").json()["lines"]
+    assert f"attempt 1 was job {first['id']} (CANCELLED" in logs[0]["message"]
+    with client.app.state.session_factory.begin() as s:
+        repo.transition(s, second.json()["id"], [JobStatus.PENDING], JobStatus.FAILED, "boom")
+    third = client.post("/v1/jobs", json=GEN, headers=AUTH)
+    assert third.status_code == 201 and third.json()["id"] not in (first["id"], second.json()["id"])
+    assert client.get(f"/v1/jobs/{first['id']}").json()["status"] == "CANCELLED"  # earlier attempts stay
+
+    keyed = {**AUTH, "Idempotency-Key": "mine"}
+    mine = client.post("/v1/jobs", json={"spec": {**GEN["spec"], "seed": 7}}, headers=keyed).json()
+    client.post(f"/v1/jobs/{mine['id']}/cancel", headers=AUTH)
+    repeat = client.post("/v1/jobs", json={"spec": {**GEN["spec"], "seed": 7}}, headers=keyed)
+    assert repeat.status_code == 200 and repeat.json()["id"] == mine["id"]  # an explicit key names that job
+    assert repeat.json()["status"] == "CANCELLED"
+
+
+def test_a_resubmitted_sweep_gets_children_of_its_own(client):
+    from service.dispatcher import Dispatcher
+
+    factory = client.app.state.session_factory
+    disp = Dispatcher(client.app.state.settings, factory)
+    old = client.post("/v1/jobs", json={"spec": SWEEP}, headers=AUTH).json()
+    disp._start_pending_jobs()  # expands the sweep into 4 PENDING children
+    client.post(f"/v1/jobs/{old['id']}/cancel", headers=AUTH)
+    disp._handle_cancels()
+    assert client.get(f"/v1/jobs/{old['id']}").json()["status"] == "CANCELLED"
+    new = client.post("/v1/jobs", json={"spec": SWEEP}, headers=AUTH)
+    assert new.status_code == 201 and new.json()["id"] != old["id"]
+    disp._start_pending_jobs()
+    old_kids = client.get(f"/v1/jobs/{old['id']}").json()["children"]
+    new_kids = client.get(f"/v1/jobs/{new.json()['id']}").json()["children"]
+    assert len(old_kids) == len(new_kids) == 4 and not set(old_kids) & set(new_kids)
+    assert {client.get(f"/v1/jobs/{k}").json()["status"] for k in new_kids} == {"PENDING"}
+    assert {client.get(f"/v1/jobs/{k}").json()["status"] for k in old_kids} == {"CANCELLED"}
+
+
+def test_two_identical_concurrent_posts_return_the_same_job(client, monkeypatch):
+    """Both requests look the key up before either inserts (a barrier right after the lookup): the loser's
+    insert hits the unique key and it answers with the winner's job, not a 500."""
+    import threading
+    import uuid
+
+    barrier = threading.Barrier(2, timeout=10)
+    calls = []
+
+    def new_id_after_both_looked() -> str:
+        calls.append(1)
+        if len(calls) <= 2:
+            barrier.wait()
+        return uuid.uuid4().hex[:16]
+
+    monkeypatch.setattr(repo, "new_id", new_id_after_both_looked)
+    out: list = []
+
+    def post() -> None:
+        try:
+            r = client.post("/v1/jobs", json=GEN, headers=AUTH)
+            out.append((r.status_code, r.json()["id"]))
+        except Exception as exc:  # the server's exception, re-raised by TestClient
+            out.append((500, repr(exc)))
+
+    threads = [threading.Thread(target=post) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert sorted(code for code, _ in out) == [200, 201], out
+    assert len({job_id for _, job_id in out}) == 1
+    assert len(client.get("/v1/jobs").json()["jobs"]) == 1
+
+
+def test_private_reads_need_the_token_except_health(tmp_path):
+    with TestClient(create_app(settings_for(tmp_path, public_reads=False))) as c:
+        reads = [
+            "/v1/jobs",
+            "/v1/jobs/x",
+            "/v1/jobs/x/chunks",
+            "/v1/jobs/x/logs",
+            "/v1/artifacts",
+            "/v1/artifacts/x",
+            "/v1/artifacts/x/download",
+            "/v1/datasets",
+            "/v1/results",
+            "/v1/results/table?metric=m",
+            "/openapi.json",
+        ]
+        for path in reads:
+            assert c.get(path).status_code == 401, path
+            assert c.get(path, headers={"Authorization": "Bearer nope"}).status_code == 401, path
+            assert c.get(path, headers=AUTH).status_code in (200, 404), path
+        assert c.get("/v1/health").status_code == 200
+        assert c.get("/docs").status_code == 404  # the browser docs cannot send the token: not served
+    with TestClient(create_app(settings_for(tmp_path / "public"))) as c:
+        assert c.get("/v1/jobs").status_code == 200 and c.get("/openapi.json").status_code == 200  # the default
+
+
+def test_a_non_ascii_authorization_header_is_401(tmp_path):
+    with TestClient(create_app(settings_for(tmp_path, public_reads=False))) as c:
+        for value in ("Bearer tökén".encode(), "Bearer tökén".encode("latin-1"), b"Bearer \xff\xfe"):
+            assert c.post("/v1/jobs", json=GEN, headers={"Authorization": value}).status_code == 401
+            assert c.get("/v1/jobs", headers={"Authorization": value}).status_code == 401
+
+
+def test_results_are_paged_with_opaque_tokens(client):
+    factory = client.app.state.session_factory
+    ids = []
+    with factory.begin() as s:
+        for i in range(7):
+            job, _ = repo.create_job(s, "augment", {}, f"h{i}", f"k{i}")
+            repo.write_params(s, job.id, {"augment.seed": i, "parity": i % 2})
+            repo.append_metrics(s, job.id, [("data/coverage", 0, i / 10)])
+            repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.SUCCEEDED)
+            ids.append(job.id)
+    for filter_, expect in ((None, ids[::-1]), ("parity=1", [ids[i] for i in (5, 3, 1)])):
+        seen, token = [], None
+        while True:
+            params = {
+                "limit": 2,
+                **({"filter": filter_} if filter_ else {}),
+                **({"page_token": token} if token else {}),
+            }
+            page = client.get("/v1/results", params=params).json()
+            assert len(page["runs"]) <= 2
+            seen += [r["id"] for r in page["runs"]]
+            token = page["next_page_token"]
+            if token is None:
+                break
+        assert seen == expect  # newest first, each run exactly once
+    one = client.get("/v1/results", params={"limit": 1, "metric": "data/coverage"}).json()["runs"][0]
+    assert one["params"] == {"augment.seed": 6, "parity": 0} and one["metrics"] == {"data/coverage": [[0, 0.6]]}
+    assert client.get("/v1/results", params={"page_token": "garbage"}).status_code == 422
+    assert client.get("/v1/results", params={"limit": 0}).status_code == 422
+
+
+def test_responses_carry_no_server_paths_or_tracebacks(tmp_path):
+    data_dir = (tmp_path / "data").resolve()
+    trace = (
+        "ray.exceptions.RayTaskError(FileNotFoundError): ray::run_task() (pid=1, ip=10.0.0.1)\n"
+        "Traceback (most recent call last):\n"
+        f'  File "{data_dir.parent}/venv/lib/python3.11/site-packages/workers/tasks.py", line 12, in run_task\n'
+        "    return fn(**kwargs)\n"
+        "           ^^^^^^^^^^^^\n"
+        f"FileNotFoundError: [Errno 2] No such file or directory: '{data_dir}/jobs/abc/parts/a.npz'"
+    )
+    with TestClient(create_app(settings_for(tmp_path)), raise_server_exceptions=False) as c:
+        with c.app.state.session_factory.begin() as s:
+            job, _ = repo.create_job(s, "generate", {}, "h", "k")
+            repo.add_chunks(s, job.id, "episodes", [{"task": "t", "kwargs": {}}])
+            repo.lease_chunk(s, repo.chunks_of(s, job.id)[0].id, 60)
+            repo.fail_chunk(s, repo.chunks_of(s, job.id)[0].id, trace, 1)
+            repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.FAILED, f"episodes[0] failed 1 times: {trace}")
+            repo.add_log(s, job.id, trace, "ERROR")
+            repo.add_artifact(s, job.id, "plot", "p.png", "jobs/p.png", "0" * 64, 1, {"src": f"{data_dir}/jobs/p"})
+        bodies = [
+            c.get(f"/v1/jobs/{job.id}").text,
+            c.get("/v1/jobs").text,
+            c.get(f"/v1/jobs/{job.id}/chunks").text,
+            c.get(f"/v1/jobs/{job.id}/logs").text,
+            c.get("/v1/artifacts").text,
+        ]
+        for body in bodies:
+            assert str(tmp_path) not in body and "Traceback" not in body and 'File \\"' not in body, body
+        assert "jobs/abc/parts/a.npz" in bodies[0]  # a data-dir path is kept, relative to the data dir
+        assert "No such file or directory" in bodies[0] and "RayTaskError" in bodies[2]  # the message stays
+
+        def broken(*_a, **_k):
+            raise RuntimeError(f"boom in {data_dir}/secret/x.py")
+
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(repo, "get_job", broken)
+            r = c.get(f"/v1/jobs/{job.id}")
+        assert r.status_code == 500 and r.json()["detail"].startswith("internal server error")
+        assert "secret" not in r.text and "Traceback" not in r.text

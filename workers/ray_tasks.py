@@ -1,15 +1,23 @@
-"""Ray side: connect (or start a local Ray) and submit chunk tasks with fractional CPUs."""
+"""Ray side: connect (or start a local Ray) and submit chunk tasks with fractional CPUs (and GPUs).
+
+A chunk that trains or samples a torch model (`GPU_TASKS`) asks Ray for `$SCOTS_TASK_GPUS` of a GPU (the
+service setting `task_gpus`) when the device the service runs with (`$SCOTS_DEVICE`, see `scots_core.device`)
+is CUDA, or auto and the cluster has GPUs; every other chunk asks for none. Ray hides the GPUs from a task
+that asked for none (CUDA_VISIBLE_DEVICES=""), so the task's own `resolve_device` lands where Ray put it.
+"""
 
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import threading
 from typing import Any
 
 import ray
 
-from workers.tasks import run_task
+from scots_core.device import DEVICE_ENV, device_name
+from workers.tasks import GPU_TASKS, run_task
 
 log = logging.getLogger(__name__)
 
@@ -31,20 +39,61 @@ def ensure_ray(address: str | None, num_cpus: float | None = None) -> None:
     handlers in place before the call are put back."""
     if ray.is_initialized():
         return
+    device_name()  # a bad $SCOTS_DEVICE fails here, at start-up, not at the first submission
+    # the workers resolve their device from the same variable (on a joined cluster they do not inherit ours)
+    device_env = {DEVICE_ENV: os.environ[DEVICE_ENV]} if os.environ.get(DEVICE_ENV) else {}
     in_main = threading.current_thread() is threading.main_thread()
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)} if in_main else {}
     if address:
-        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+        extra: dict[str, Any] = {"runtime_env": {"env_vars": device_env}} if device_env else {}
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, **extra)
     else:
         kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "ignore_reinit_error": True}
         if num_cpus is not None:
             kwargs["num_cpus"] = num_cpus
-        kwargs["runtime_env"] = {"env_vars": {"MUJOCO_GL": "egl"}}
+        kwargs["runtime_env"] = {"env_vars": {"MUJOCO_GL": "egl", **device_env}}
         ray.init(**kwargs)
     for sig, handler in saved.items():
         signal.signal(sig, handler)
     log.info("ray: %s", ray.cluster_resources())
 
 
-def submit(task: str, kwargs: dict[str, Any], num_cpus: float) -> ray.ObjectRef:
-    return _remote_run_task.options(num_cpus=num_cpus).remote(task, kwargs)
+TASK_GPUS_ENV = "SCOTS_TASK_GPUS"
+DEFAULT_TASK_GPUS = 0.25  # the service setting's default: four chunks share one GPU (small models)
+
+
+def default_task_gpus() -> float:
+    """`$SCOTS_TASK_GPUS` (the service's `task_gpus` setting), else `DEFAULT_TASK_GPUS`."""
+    raw = os.environ.get(TASK_GPUS_ENV)
+    try:
+        value = float(raw) if raw else DEFAULT_TASK_GPUS
+    except ValueError:
+        value = -1.0
+    if not 0 < value <= 1:
+        raise ValueError(f"{TASK_GPUS_ENV}={raw}: expected a GPU share in (0, 1]")
+    return value
+
+
+def task_options(
+    task: str, num_cpus: float, device: str | None, cluster_gpus: float, task_gpus: float
+) -> dict[str, float]:
+    """The `.options(...)` resources of one chunk: `num_cpus` always; `num_gpus` = `task_gpus` for a GPU task
+    when `device` (None: `$SCOTS_DEVICE`, else auto) is cuda, or auto, and the cluster has GPUs. cuda on a
+    cluster without GPUs asks for none: the task's `resolve_device('cuda')` then fails with a message that
+    names the option, instead of the chunk waiting in Ray for a GPU that never comes."""
+    options: dict[str, float] = {"num_cpus": num_cpus}
+    if task in GPU_TASKS and device_name(device) != "cpu" and cluster_gpus > 0:
+        options["num_gpus"] = task_gpus
+    return options
+
+
+def cluster_gpus() -> float:
+    return float(ray.cluster_resources().get("GPU", 0.0))
+
+
+def submit(task: str, kwargs: dict[str, Any], num_cpus: float, num_gpus: float | None = None) -> ray.ObjectRef:
+    """Run chunk `task` on Ray; `num_gpus` is the GPU share of a GPU task (None: `default_task_gpus()`)."""
+    gpus = cluster_gpus() if task in GPU_TASKS and device_name() != "cpu" else 0.0
+    share = default_task_gpus() if num_gpus is None else num_gpus
+    options = task_options(task, num_cpus, None, gpus, share)
+    return _remote_run_task.options(**options).remote(task, kwargs)

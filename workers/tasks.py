@@ -3,6 +3,10 @@ return a small JSON-able manifest. No algorithm logic lives here.
 
 Each function is plain Python (callable in-process for tests); `workers.ray_tasks` runs them as Ray tasks.
 Paths are absolute and chosen by the dispatcher under the service's data directory.
+
+Devices: the tasks of `GPU_TASKS` train or sample on the device `scots_core.device` resolves (`$SCOTS_DEVICE`,
+else auto); Ray gives them a GPU share when there is one. The other tasks that load a model run it on the CPU:
+Ray gives them no GPU (and hides the GPUs from them), whatever `$SCOTS_DEVICE` says.
 """
 
 from __future__ import annotations
@@ -34,6 +38,11 @@ from scots_core.datasets import concat, load_npz, save_npz, val_path
 from scots_core.envs import make_env
 from scots_core.generate import GenerateConfig, generate_episodes
 from scots_core.metrics import MetricsConfig, dataset_metrics
+
+# Chunks whose time goes into torch training or sampling. Evaluation stays on the CPU: it steps a MuJoCo env
+# with one batch-1 policy call per step, and its many parallel chunks would queue for a shared GPU.
+GPU_TASKS = frozenset({"augment_train", "augment_stitch", "augment_refine", "agent_train"})
+CPU_ONLY = "cpu"  # the device of the torch work of a task outside GPU_TASKS
 
 
 def _save_array(path: Path, arr: np.ndarray) -> None:
@@ -128,7 +137,7 @@ def augment_finalize(
     replay_samples: int,
 ) -> dict[str, Any]:
     s = AugmentSpec.model_validate(spec)
-    models = load_models(Path(ck_dir))
+    models = load_models(Path(ck_dir), CPU_ONLY)  # action labelling only (not a GPU task)
     stitched = np.concatenate([np.load(p) for p in stitched_parts])
     refined = np.concatenate([np.load(p) for p in refined_parts])
     out = Path(out_dir)
@@ -194,7 +203,7 @@ def _policy_and_env(checkpoint_dir: str, env: str, max_steps: int) -> tuple[Any,
         for old in list(_EVAL_CACHE):
             _EVAL_CACHE.pop(old)[1].close()
         torch.set_num_threads(1)
-        policy = load_policy(Path(checkpoint_dir))
+        policy = load_policy(Path(checkpoint_dir), CPU_ONLY)  # evaluation is not a GPU task
         _EVAL_CACHE[key] = (policy, make_env(env, max_episode_steps=max_steps, terminate_at_goal=True))
     return _EVAL_CACHE[key]
 

@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 from scots_core.datasets import Dataset
+from scots_core.device import DeviceLike, resolve_device, to_tensor
 from scots_core.nets import MLP
 from scots_core.training import TrainLog
 
@@ -202,16 +203,21 @@ def train_agent(
     cfg: AgentConfig,
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
+    device: DeviceLike = None,
 ) -> TrainResult:
-    """Adam over all the agent's parameters on the sum of its losses, then the target update, every step."""
+    """Adam over all the agent's parameters on the sum of its losses, then the target update, every step.
+
+    The agent is moved to `device` (`scots_core.device`) and stays there; batches are drawn on the CPU."""
+    dev = resolve_device(device)
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xA6E]))
+    agent.to(dev)
     opt = torch.optim.Adam([p for p in agent.parameters() if p.requires_grad], lr=cfg.lr)
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
     agent.train()
     t0 = time.perf_counter()
     for step in range(1, cfg.steps + 1):
-        batch = {k: torch.from_numpy(v) for k, v in sampler.sample(rng, cfg).items()}
+        batch = {k: to_tensor(v, dev) for k, v in sampler.sample(rng, cfg).items()}
         loss, info = agent.loss(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -56,10 +56,10 @@ class CRL(GCAgent):
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         s, a, g = batch["observations"], batch["actions"], batch["value_goals"]
         logits = self.logits(s, a, g)
-        eye = torch.eye(len(s)).expand_as(logits)
+        eye = torch.eye(len(s), device=s.device).expand_as(logits)
         critic_loss = F.binary_cross_entropy_with_logits(logits, eye)
         diag = torch.diagonal(logits, dim1=1, dim2=2).detach()
-        correct = (logits.detach().argmax(-1) == torch.arange(len(s))).float().mean()
+        correct = (logits.detach().argmax(-1) == torch.arange(len(s), device=s.device)).float().mean()
 
         ga = batch["actor_goals"]
         mean = self.actor(torch.cat([s, ga], -1))

@@ -4,7 +4,7 @@
     critic  L_Q = Σ_i mean (r + γ m V(s', g) - Q_i(s, a, g))²
     actor   L_π = -Q(s, μ, g) / stopgrad(mean |Q|) - α log π(a | s, g),   μ = clip(mean action, -1, 1),
             Q = min_i Q_i over the online twins, which get no gradient from L_π.
-Value goals 0.2 current / 0.5 geometric future / 0.3 random; actor goals per dataset type (§11f).
+Value goals 0.2 current / 0.5 geometric future / 0.3 random; actor goals per dataset type (scots_core/hyperparams.py).
 """
 
 from __future__ import annotations

@@ -29,6 +29,7 @@ from scots_core.agents.common import GCAgent
 from scots_core.agents.gciql import GCIQLConfig
 from scots_core.config import StitcherConfig
 from scots_core.datasets import Dataset, Normalizer
+from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
 from scots_core.diffusion import StitcherModel, train_stitcher
 
 # planners never refine, so they keep no xy support grid (StitcherConfig.support_resolution)
@@ -72,8 +73,10 @@ def train_hd_diffusers(
     cfg: HDConfig,
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
+    device: DeviceLike = None,
 ) -> tuple[StitcherModel, StitcherModel, HDConfig]:
-    """(high, low, resolved cfg); both levels are trained on `dataset`'s xy."""
+    """(high, low, resolved cfg); both levels are trained on `dataset`'s xy, on `device`."""
+    dev = resolve_device(device)
     torch.set_num_threads(cfg.threads)
     xy = xy_dataset(dataset)
     h = fitted_high_horizon(xy, cfg)
@@ -82,13 +85,16 @@ def train_hd_diffusers(
     if h != cfg.high.horizon:
         cfg = cfg.model_copy(update={"high": cfg.high.model_copy(update={"horizon": h})})
     norm = Normalizer.fit(xy.observations)
-    high = train_stitcher(xy, norm, cfg.high, seed, on_log, stride=cfg.subgoal_stride, prefix="hd_high").model
-    low = train_stitcher(xy, norm, cfg.low, seed + 1, on_log, prefix="hd_low").model
+    high = train_stitcher(
+        xy, norm, cfg.high, seed, on_log, stride=cfg.subgoal_stride, prefix="hd_high", device=dev
+    ).model
+    low = train_stitcher(xy, norm, cfg.low, seed + 1, on_log, prefix="hd_low", device=dev).model
     return high, low, cfg
 
 
 class HDPlanner:
-    """Stateful policy: `reset(goal, rng)` per episode, then `act(obs)` every step."""
+    """Stateful policy: `reset(goal, rng)` per episode, then `act(obs)` every step. Each model runs on the
+    device its weights are on (numpy in and out)."""
 
     def __init__(self, high: StitcherModel, low: StitcherModel, controller: GCAgent, cfg: HDConfig):
         self.high, self.low, self.controller, self.cfg = high, low, controller, cfg
@@ -123,6 +129,7 @@ class HDPlanner:
         self.t += 1
         sub_goal = np.array(obs, np.float32)
         sub_goal[:2] = self.plan_xy[self.pointer]
+        dev = module_device(self.controller)
         with torch.inference_mode():
-            o = torch.from_numpy(np.asarray(obs, np.float32)[None])
-            return self.controller.act(o, torch.from_numpy(sub_goal[None]))[0].numpy().astype(np.float64)
+            o = to_tensor(np.asarray(obs, np.float32)[None], dev)
+            return to_numpy(self.controller.act(o, to_tensor(sub_goal[None], dev))[0]).astype(np.float64)

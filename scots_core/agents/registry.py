@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -25,9 +24,9 @@ from scots_core.agents.qrl import QRL, QRLConfig
 from scots_core.checkpoints import stitcher_from_state, stitcher_state
 from scots_core.config import Profile, _merge
 from scots_core.datasets import Dataset, concat
-from scots_core.envs import DatasetName, parse_dataset_name
+from scots_core.device import DeviceLike, cpu_state, load_file, module_device, resolve_device, to_numpy, to_tensor
 from scots_core.errors import UnknownNameError
-from scots_core.hyperparams import agent_defaults, hd_high_horizon
+from scots_core.hyperparams import agent_defaults, dataset_kind, hd_high_horizon
 
 AnyAgentConfig = GCBCConfig | GCIQLConfig | HIQLConfig | CRLConfig | QRLConfig | HDConfig
 GC_AGENTS: dict[str, tuple[type[GCAgent], type[BaseModel]]] = {
@@ -41,7 +40,6 @@ AGENTS: tuple[str, ...] = (*GC_AGENTS, "hd")
 
 _GC_PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
-    # measured on 2 cores: ~4-8 ms per step at these sizes (bench/bench_agents.py)
     "cpu": {"hidden": (256, 256, 256), "batch_size": 256, "steps": 20_000, "log_every": 1000},
     "smoke": {"hidden": (32, 32), "batch_size": 64, "steps": 20, "log_every": 10},
 }
@@ -72,15 +70,6 @@ _HD_LEVEL_PROFILES: dict[str, dict[str, Any]] = {
         "log_every": 10,
     },
 }
-
-
-def dataset_kind(path: str | os.PathLike[str]) -> DatasetName | None:
-    """The OGBench dataset a file holds, from its name (`…/pointmaze-large-stitch-v0-augmented.npz`)."""
-    stem = re.sub(r"(-augmented)?(-val)?\.npz$", "", Path(path).name)
-    try:
-        return parse_dataset_name(stem)
-    except UnknownNameError:
-        return None
 
 
 def agent_config(
@@ -117,19 +106,21 @@ class Policy(Protocol):
 
 
 class AgentPolicy:
-    """A GC agent as a policy: the deterministic (mean, clipped) action towards the episode's goal."""
+    """A GC agent as a policy: the deterministic (mean, clipped) action towards the episode's goal, computed on
+    the device the agent's weights are on."""
 
     def __init__(self, agent: GCAgent):
         self.agent = agent.eval()
-        self.goal = torch.zeros(1)
+        self.device = module_device(agent)
+        self.goal = torch.zeros(1, device=self.device)
 
     def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
-        self.goal = torch.from_numpy(np.asarray(goal, np.float32)[None])
+        self.goal = to_tensor(np.asarray(goal, np.float32)[None], self.device)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
-            o = torch.from_numpy(np.asarray(obs, np.float32)[None])
-            return self.agent.act(o, self.goal)[0].numpy().astype(np.float64)
+            o = to_tensor(np.asarray(obs, np.float32)[None], self.device)
+            return to_numpy(self.agent.act(o, self.goal)[0]).astype(np.float64)
 
 
 @dataclass
@@ -169,8 +160,11 @@ def train(
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
     controller: GCAgent | None = None,
+    device: DeviceLike = None,
 ) -> Trained:
-    """Train on the concatenation of `datasets` (e.g. original + augmented: OGBench's aug_only = False)."""
+    """Train on the concatenation of `datasets` (e.g. original + augmented: OGBench's aug_only = False), on
+    `device` (`scots_core.device`; a given HD controller is moved there)."""
+    dev = resolve_device(device)
     data = concat(list(datasets)) if len(datasets) > 1 else datasets[0]
     dims = (data.obs_dim, data.act_dim)
     torch.manual_seed(seed)
@@ -183,32 +177,33 @@ def train(
             if on_log is not None:
                 on_log(step, info)
 
-        high, low, cfg = train_hd_diffusers(data, cfg, seed, log)
+        high, low, cfg = train_hd_diffusers(data, cfg, seed, log, dev)
         if controller is None:
             res = train_agent(
-                build_agent(cfg.controller, *dims), GoalSampler.from_dataset(data), cfg.controller, seed + 2
+                build_agent(cfg.controller, *dims), GoalSampler.from_dataset(data), cfg.controller, seed + 2, device=dev
             )
             controller = res.agent
             history += [(s, {f"controller/{k}": v for k, v in i.items()}) for s, i in res.history]
-        return Trained(cfg, dims, hd=(high, low, controller.eval()), history=history, seconds=time.perf_counter() - t0)
-    res = train_agent(build_agent(cfg, *dims), GoalSampler.from_dataset(data), cfg, seed, on_log)
+        hd = (high, low, controller.to(dev).eval())
+        return Trained(cfg, dims, hd=hd, history=history, seconds=time.perf_counter() - t0)
+    res = train_agent(build_agent(cfg, *dims), GoalSampler.from_dataset(data), cfg, seed, on_log, dev)
     return Trained(cfg, dims, agent=res.agent, history=res.history, seconds=time.perf_counter() - t0)
 
 
 def _gc_state(agent: GCAgent) -> dict[str, Any]:
-    return {"cfg": agent.cfg.model_dump(mode="json"), "state": agent.state_dict()}
+    return {"cfg": agent.cfg.model_dump(mode="json"), "state": cpu_state(agent)}
 
 
-def _gc_from_state(ck: dict[str, Any], dims: tuple[int, int]) -> GCAgent:
+def _gc_from_state(ck: dict[str, Any], dims: tuple[int, int], device: torch.device) -> GCAgent:
     name = ck["cfg"]["agent"]
     cfg = GC_AGENTS[name][1].model_validate(ck["cfg"])
-    agent = build_agent(cfg, *dims)
+    agent = build_agent(cfg, *dims).to(device)
     agent.load_state_dict(ck["state"])
     return agent.eval()
 
 
 def save_checkpoint(out: Path, trained: Trained, meta: dict[str, Any] | None = None) -> list[Path]:
-    """DIR/agent.pt (weights + configs), DIR/config.json (resolved config + meta), DIR/train_metrics.json."""
+    """DIR/agent.pt (CPU weights + configs), DIR/config.json (resolved config + meta), DIR/train_metrics.json."""
     out.mkdir(parents=True, exist_ok=True)
     payload: dict[str, Any] = {"agent": trained.cfg.agent, "dims": list(trained.dims)}
     if trained.hd is not None:
@@ -232,20 +227,26 @@ def save_checkpoint(out: Path, trained: Trained, meta: dict[str, Any] | None = N
     return written
 
 
-def load_trained(path: Path) -> Trained:
+def load_trained(path: Path, device: DeviceLike = None) -> Trained:
+    """A checkpoint directory's agent (or HD's three parts), its tensors mapped onto `device`."""
     ck_path = Path(path) / "agent.pt"
     if not ck_path.is_file():
         raise FileNotFoundError(f"{path} is not a checkpoint directory: no agent.pt")
-    ck = torch.load(ck_path, weights_only=True)
+    dev = resolve_device(device)
+    ck = load_file(ck_path, dev)
     dims = (int(ck["dims"][0]), int(ck["dims"][1]))
     config = json.loads((Path(path) / "config.json").read_text())
     if ck["agent"] == "hd":
         cfg = HDConfig.model_validate(config["config"])
-        hd = (stitcher_from_state(ck["high"]), stitcher_from_state(ck["low"]), _gc_from_state(ck["controller"], dims))
+        hd = (
+            stitcher_from_state(ck["high"], dev),
+            stitcher_from_state(ck["low"], dev),
+            _gc_from_state(ck["controller"], dims, dev),
+        )
         return Trained(cfg, dims, hd=hd)
-    agent = _gc_from_state(ck, dims)
+    agent = _gc_from_state(ck, dims, dev)
     return Trained(agent.cfg, dims, agent=agent)
 
 
-def load_policy(path: Path) -> Policy:
-    return load_trained(path).policy()
+def load_policy(path: Path, device: DeviceLike = None) -> Policy:
+    return load_trained(path, device).policy()

@@ -3,26 +3,39 @@ reaches the file system."""
 
 from __future__ import annotations
 
-import hashlib
-import os
 import shutil
-import tempfile
-from pathlib import Path
-from typing import Annotated
+from typing import Any
 
-from fastapi import APIRouter, File, Form, HTTPException, UploadFile
+from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 
-from scots_core.datasets import load_npz
-from scots_core.envs import parse_env_id
-from scots_core.errors import DatasetError, UnknownNameError
-from service import repo
-from service.api.deps import AuthDep, SessionDep, SettingsDep
+from service import uploads
+from service.api.deps import AuthDep, SessionDep, SettingsDep, require_read_token
 from service.models import Artifact
+from service.public import public_json
 from service.schemas import ArtifactOut
 
-router = APIRouter(prefix="/v1", tags=["artifacts"])
+router = APIRouter(prefix="/v1", tags=["artifacts"], dependencies=[Depends(require_read_token)])
+
+_UPLOAD_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {"type": "string", "format": "binary", "description": "An OGBench-format npz"},
+                        "env": {"type": "string", "description": "Env id; default: from the file name"},
+                    },
+                }
+            }
+        },
+    }
+}
 
 
 def to_out(a: Artifact) -> ArtifactOut:
@@ -33,70 +46,38 @@ def to_out(a: Artifact) -> ArtifactOut:
         name=a.name,
         sha256=a.sha256,
         size_bytes=a.size_bytes,
-        meta=a.meta,
+        meta=public_json(a.meta or {}),
         created_at=a.created_at,
     )
 
 
-@router.post("/datasets", response_model=ArtifactOut, status_code=201)
-def upload_dataset(
-    session: SessionDep,
-    settings: SettingsDep,
-    _: AuthDep,
-    file: Annotated[UploadFile, File(description="An OGBench-format npz")],
-    env: Annotated[str | None, Form(description="Env id; default: from the file name")] = None,
-) -> ArtifactOut:
-    """Validated before anything is stored: a bad file is a 422 naming the key, and nothing is kept."""
-    name = Path(file.filename or "dataset.npz").name
-    if not name.endswith(".npz"):
-        raise HTTPException(422, f"file: '{name}' is not an .npz file")
+@router.post("/datasets", response_model=ArtifactOut, status_code=201, openapi_extra=_UPLOAD_BODY)
+async def upload_dataset(request: Request, _: AuthDep, settings: SettingsDep, session: SessionDep) -> ArtifactOut:
+    """Upload an OGBench npz (multipart: `file`, optional `env`). The token is checked before the body is read;
+    the body is streamed to a staging folder and refused (413) past SCOTS_MAX_UPLOAD_BYTES; the npz is bounded
+    from its zip and .npy headers (413 past SCOTS_MAX_DATASET_BYTES) and validated (422 naming the key) before
+    it is stored. A refused file leaves nothing on disk."""
+    staging = settings.data_dir.resolve() / "uploads"
     try:
-        env_id = parse_env_id(env or name.removesuffix(".npz"))[1]
-    except UnknownNameError as exc:
-        raise HTTPException(422, f"env: {exc}") from exc
-    uploads = settings.data_dir.resolve() / "uploads"
-    uploads.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=uploads, prefix=".upload-", suffix=".npz")
-    tmp = Path(tmp_name)
-    try:
-        digest = hashlib.sha256()
-        size = 0
-        with os.fdopen(fd, "wb") as out:
-            while block := file.file.read(1 << 20):
-                size += len(block)
-                if size > settings.max_upload_mib * 2**20:
-                    raise HTTPException(413, f"file: larger than {settings.max_upload_mib} MiB")
-                digest.update(block)
-                out.write(block)
-        try:
-            dataset = load_npz(tmp)
-        except DatasetError as exc:
-            raise HTTPException(422, f"file: {exc}") from exc
-        art_id = repo.new_id()
-        dest = uploads / art_id / name
-        dest.parent.mkdir(parents=True)
-        shutil.move(tmp, dest)
-        meta = {
-            "env": env_id,
-            "shapes": {k: list(v.shape) for k, v in dataset.arrays().items()},
-            "episodes": dataset.num_episodes,
-            "uploaded": True,
-        }
-        art = Artifact(
-            id=art_id,
-            job_id=None,
-            kind="dataset",
-            name=name,
-            path=str(dest.relative_to(settings.data_dir.resolve())),
-            sha256=digest.hexdigest(),
-            size_bytes=size,
-            meta=meta,
+        received = await uploads.receive_multipart(
+            request.headers, request.stream(), staging, settings.upload_limit_bytes
         )
-        session.add(art)
-        session.flush()
-        return to_out(art)
+    except uploads.UploadError as exc:
+        raise HTTPException(exc.status, str(exc)) from exc
+    try:
+        art = await run_in_threadpool(
+            uploads.store_dataset,
+            session,
+            settings.data_dir,
+            received,
+            received.fields.get("env") or None,
+            settings.max_dataset_bytes,
+        )
+    except uploads.UploadError as exc:
+        raise HTTPException(exc.status, str(exc)) from exc
     finally:
-        tmp.unlink(missing_ok=True)
+        shutil.rmtree(received.staging, ignore_errors=True)
+    return to_out(art)
 
 
 @router.get("/datasets", response_model=list[ArtifactOut])

@@ -26,10 +26,29 @@ def get_session(request: Request) -> Iterator[Session]:
 _bearer = HTTPBearer(auto_error=False)
 
 
+def _token_matches(given: str, expected: str) -> bool:
+    """Constant-time comparison of bytes: the header arrives latin-1 decoded, so any byte sequence (non-ASCII
+    included) compares, where comparing the strings would raise on non-ASCII text."""
+    try:
+        raw = given.encode("latin-1")
+    except UnicodeEncodeError:
+        return False
+    return secrets.compare_digest(raw, expected.encode("utf-8"))
+
+
 def require_token(request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
     expected: str = request.app.state.token
-    if creds is None or not secrets.compare_digest(creds.credentials, expected):
+    if creds is None or not _token_matches(creds.credentials, expected):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong bearer token (Authorization header)")
+
+
+def require_read_token(
+    request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> None:
+    """Reads are open unless SCOTS_PUBLIC_READS is false; then they need the token too."""
+    settings: Settings = request.app.state.settings
+    if not settings.public_reads:
+        require_token(request, creds)
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]

@@ -5,87 +5,32 @@ from __future__ import annotations
 import asyncio
 import json
 from collections.abc import AsyncIterator
+from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Header, HTTPException, Query, Request, Response, status
+from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
-from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
-from service import repo
-from service.api.deps import AuthDep, SessionDep
-from service.models import Artifact, Job, JobStatus
-from service.schemas import (
-    AugmentJob,
-    ChunkOut,
-    EvaluateJob,
-    GenerateJob,
-    JobList,
-    JobOut,
-    JobRequest,
-    LogsOut,
-    PipelineJob,
-    StageProgress,
-    SweepJob,
-    TrainJob,
-    spec_hash,
-)
+from service import repo, submission
+from service.api.deps import AuthDep, SessionDep, SettingsDep, require_read_token
+from service.models import Job, JobStatus
+from service.public import public_json, public_text
+from service.schemas import ChunkOut, JobList, JobOut, JobRequest, LogsOut, StageProgress
 
-AnySpec = GenerateJob | AugmentJob | TrainJob | EvaluateJob | PipelineJob | SweepJob
-
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(require_read_token)])
 
 
-def _dataset_artifact(session: Session, artifact_id: str, field: str) -> Artifact:
-    art = session.get(Artifact, artifact_id)
-    if art is None or art.kind != "dataset":
-        raise HTTPException(422, f"{field}: no dataset artefact '{artifact_id}'")
-    return art
-
-
-def resolve_spec(session: Session, spec: AnySpec) -> dict[str, Any]:
-    """The fully resolved spec stored with the job (profiles applied), or a 422 naming the field."""
-    try:
-        if isinstance(spec, AugmentJob):
-            return spec.resolved(_dataset_artifact(session, spec.dataset_id, "spec.dataset_id").name)
-        if isinstance(spec, TrainJob):
-            arts = [_dataset_artifact(session, i, "spec.dataset_ids") for i in spec.dataset_ids]
-            if spec.controller_id is not None:
-                ctrl = session.get(Artifact, spec.controller_id)
-                if ctrl is None or ctrl.kind != "checkpoint" or (ctrl.meta or {}).get("agent") not in ("gciql", "crl"):
-                    raise HTTPException(422, f"spec.controller_id: no GCIQL/CRL checkpoint '{spec.controller_id}'")
-            return spec.resolved([a.name for a in arts])
-        if isinstance(spec, EvaluateJob):
-            ck = session.get(Artifact, spec.checkpoint_id)
-            if ck is None or ck.kind != "checkpoint" or "agent" not in (ck.meta or {}):
-                raise HTTPException(422, f"spec.checkpoint_id: no agent checkpoint artefact '{spec.checkpoint_id}'")
-            env = spec.env or (ck.meta or {}).get("env")
-            if env is None:
-                raise HTTPException(422, "spec.env: the checkpoint's training data names no env; give one")
-            return spec.resolved(env)
-        if isinstance(spec, PipelineJob) and spec.dataset_id is not None:
-            _dataset_artifact(session, spec.dataset_id, "spec.dataset_id")
-        return spec.resolved()
-    except (ValidationError, ValueError) as exc:
-        raise HTTPException(422, f"spec: {exc}") from exc
-
-
-def submit_spec(session: Session, spec: AnySpec, key: str | None, parent_id: str | None = None) -> tuple[Job, bool]:
-    resolved = resolve_spec(session, spec)
-    chash = spec_hash(resolved)
-    return repo.create_job(session, spec.kind, resolved, chash, key or f"{spec.kind}:{chash}", parent_id)
-
-
-def to_out(session: Session, job: Job) -> JobOut:
+def to_out(session: Session, job: Job, data_dir: Path) -> JobOut:
     return JobOut(
         id=job.id,
         kind=job.kind,
         status=job.status,
-        message=job.message,
+        message=public_text(job.message, data_dir),
         spec=job.spec,
         config_hash=job.config_hash,
         parent_id=job.parent_id,
-        result=job.result,
+        result=public_json(job.result, data_dir),
         progress={k: StageProgress(**v) for k, v in repo.stage_progress(session, job.id).items()},
         created_at=job.created_at,
         started_at=job.started_at,
@@ -98,25 +43,46 @@ def to_out(session: Session, job: Job) -> JobOut:
 def create_job(
     body: JobRequest,
     session: SessionDep,
+    settings: SettingsDep,
     _: AuthDep,
     response: Response,
-    idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key", max_length=200)] = None,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            alias="Idempotency-Key",
+            max_length=200,
+            description="Returns the job submitted under this key, whatever its state (default: kind + config hash)",
+        ),
+    ] = None,
 ) -> JobOut:
-    """Submit a job. The same Idempotency-Key (default: kind + config hash, seed included) returns the existing
-    job (200); the same key with a different body is a 409."""
+    """Submit a job (201), or get the one already submitted (200).
+
+    - An explicit Idempotency-Key returns the job submitted under it, whatever its state; the same key with a
+      different body is a 409.
+    - Without one, the key is kind + config hash (seed included): a repeat returns the existing job while it is
+      PENDING, RUNNING or SUCCEEDED; if that job FAILED or was CANCELLED, the spec runs again as a new job (a
+      new attempt; the earlier one stays as it ended, and the new job's log names it).
+    - A sweep is validated whole (every child spec, and at most SCOTS_MAX_SWEEP_CHILDREN children) before
+      anything is stored; a bad child is a 422 naming the grid point and the field.
+    """
+    # API docs: resubmitting a FAILED/CANCELLED spec without an Idempotency-Key starts a new attempt; with one,
+    # the existing job comes back (see submission.submit_request).
     try:
-        job, created = submit_spec(session, body.spec, idempotency_key)
+        job, created = submission.submit_request(session, body.spec, idempotency_key, settings.max_sweep_children)
+    except submission.InvalidSpec as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
     except repo.ConflictError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     if not created:
         response.status_code = 200
-    return to_out(session, job)
+    return to_out(session, job, settings.data_dir)
 
 
 @router.get("", response_model=JobList)
 def list_jobs(
     request: Request,
     session: SessionDep,
+    settings: SettingsDep,
     kind: str | None = None,
     status_: Annotated[str | None, Query(alias="status")] = None,
     sweep: Annotated[str | None, Query(description="Children of this sweep job")] = None,
@@ -132,7 +98,7 @@ def list_jobs(
         jobs, token = repo.list_jobs(session, kind, status_, sweep, params, sort.startswith("-"), limit, page_token)
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from exc
-    return JobList(jobs=[to_out(session, j) for j in jobs], next_page_token=token)
+    return JobList(jobs=[to_out(session, j, settings.data_dir) for j in jobs], next_page_token=token)
 
 
 def _job_or_404(session: Session, job_id: str) -> Job:
@@ -143,12 +109,12 @@ def _job_or_404(session: Session, job_id: str) -> Job:
 
 
 @router.get("/{job_id}", response_model=JobOut)
-def get_job(job_id: str, session: SessionDep) -> JobOut:
-    return to_out(session, _job_or_404(session, job_id))
+def get_job(job_id: str, session: SessionDep, settings: SettingsDep) -> JobOut:
+    return to_out(session, _job_or_404(session, job_id), settings.data_dir)
 
 
 @router.get("/{job_id}/chunks", response_model=list[ChunkOut])
-def job_chunks(job_id: str, session: SessionDep) -> list[ChunkOut]:
+def job_chunks(job_id: str, session: SessionDep, settings: SettingsDep) -> list[ChunkOut]:
     """Every chunk of the job: stage, index, status, attempts, last error, timings and the node it ran on."""
     _job_or_404(session, job_id)
     out = []
@@ -161,7 +127,7 @@ def job_chunks(job_id: str, session: SessionDep) -> list[ChunkOut]:
                 index=c.chunk_index,
                 status=c.status,
                 attempts=c.attempts,
-                error=c.error,
+                error=public_text(c.error, settings.data_dir),
                 started_at=c.started_at,
                 finished_at=c.finished_at,
                 seconds=float(secs) if isinstance(secs, int | float) else None,
@@ -172,20 +138,16 @@ def job_chunks(job_id: str, session: SessionDep) -> list[ChunkOut]:
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut)
-def cancel_job(job_id: str, session: SessionDep, _: AuthDep) -> JobOut:
-    """PENDING jobs are cancelled at once; RUNNING ones when the dispatcher has stopped their tasks."""
+def cancel_job(job_id: str, session: SessionDep, settings: SettingsDep, _: AuthDep) -> JobOut:
+    """PENDING jobs are cancelled at once; RUNNING ones when the dispatcher has stopped their tasks. A sweep's or
+    pipeline's children (and theirs) are cancelled with it, whatever state it is in."""
     job = _job_or_404(session, job_id)
     if JobStatus(job.status).is_terminal():
         raise HTTPException(409, f"job {job_id} is already {job.status}")
-    job.cancel_requested = True
-    session.flush()
-    repo.transition(session, job_id, [JobStatus.PENDING], JobStatus.CANCELLED, "cancelled before it started")
-    for child in repo.children_of(session, job_id):
-        child.cancel_requested = True
-        repo.transition(session, child.id, [JobStatus.PENDING], JobStatus.CANCELLED, f"cancelled with its {job.kind}")
+    repo.request_cancel(session, job_id, "cancelled before it started")
     session.flush()
     session.refresh(job)
-    return to_out(session, job)
+    return to_out(session, job, settings.data_dir)
 
 
 @router.get("/{job_id}/logs", response_model=LogsOut)
@@ -196,6 +158,7 @@ async def job_logs(
     follow: Annotated[bool, Query(description="Stream NDJSON lines until the job ends")] = False,
 ) -> Any:
     factory = request.app.state.session_factory
+    data_dir = request.app.state.settings.data_dir
 
     def read(after: int) -> tuple[list[dict[str, Any]], int, bool]:
         with factory() as s:
@@ -203,7 +166,13 @@ async def job_logs(
             lines = repo.read_logs(s, job_id, after)
             done = JobStatus(job.status).is_terminal()
         out = [
-            {"id": ln.id, "time": ln.created_at.isoformat(), "level": ln.level, "message": ln.message} for ln in lines
+            {
+                "id": ln.id,
+                "time": ln.created_at.isoformat(),
+                "level": ln.level,
+                "message": public_text(ln.message, data_dir),
+            }
+            for ln in lines
         ]
         return out, (lines[-1].id if lines else after), done
 

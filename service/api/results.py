@@ -2,28 +2,37 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from service import results
-from service.api.deps import SessionDep
+from service.api.deps import SessionDep, require_read_token
+from service.schemas import RunList
 
-router = APIRouter(prefix="/v1/results", tags=["results"])
+router = APIRouter(prefix="/v1/results", tags=["results"], dependencies=[Depends(require_read_token)])
 
 
-@router.get("")
+@router.get("", response_model=RunList)
 def list_results(
     session: SessionDep,
     kind: str | None = None,
     filter_: Annotated[str | None, Query(alias="filter", description="key=value,key!=value (AND)")] = None,
-    metric: str | None = None,
-) -> list[dict[str, Any]]:
+    metric: Annotated[str | None, Query(description="Only this metric's series (default: all)")] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    page_token: Annotated[str | None, Query(description="next_page_token of the previous page")] = None,
+) -> RunList:
+    """Succeeded runs with their params and metric series, newest first, paged like GET /v1/jobs."""
     try:
-        return results.load_runs(session, kind, results.parse_filter(filter_), metric)
+        conditions = results.parse_filter(filter_)
     except ValueError as exc:
         raise HTTPException(422, f"filter: {exc}") from exc
+    try:
+        runs, token = results.page_runs(session, kind, conditions, metric, limit, page_token)
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from exc
+    return RunList(runs=runs, next_page_token=token)
 
 
 @router.get("/table")
