@@ -83,7 +83,14 @@ def evaluate(
         expert = load_expert(checkpoint)
     except ExpertError as exc:
         _fail(str(exc))
-    figures: dict[str, object] = {"checkpoint": str(checkpoint), "noise": noise, "episodes_per_task": episodes}
+    figures: dict[str, object] = {
+        "checkpoint": str(checkpoint),
+        "noise": noise,
+        "episodes_per_task": episodes,
+        "directions": directions,
+        "max_steps": max_steps,
+        "steps_trained": expert.meta.get("steps"),
+    }
     figures.update(direction_speed(expert, directions=directions, seed=seed))
     console.print({k: v for k, v in figures.items() if k.startswith("expert/")})
     with stage_bars() as progress:

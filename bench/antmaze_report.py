@@ -1,0 +1,82 @@
+"""Markdown tables of the ant expert's figures and of every generated antmaze dataset (from bench/results/).
+
+.venv/bin/python bench/antmaze_report.py        # prints the tables docs/datasets.md shows
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+RESULTS = Path(__file__).parent / "results"
+KEYS = [
+    ("trajectories × length", None),
+    ("coverage (all cells)", "data/coverage"),
+    ("coverage per trajectory (mean)", "data/coverage_per_traj_mean"),
+    ("cells travelled (median / p90)", ("data/cells_travelled_median", "data/cells_travelled_p90")),
+    ("BFS start → end (median / p90)", ("data/horizon_start_end_median", "data/horizon_start_end_p90")),
+    ("BFS max reach (median / p90)", ("data/horizon_max_reach_median", "data/horizon_max_reach_p90")),
+    ("tasks reachable within one trajectory", "data/tasks_reachable"),
+    ("xy step (mean / p95)", ("data/xy_step_mean", "data/xy_step_p95")),
+    ("torso height (mean / min)", ("data/torso_height_mean", "data/torso_height_min")),
+    ("flipped (on its back)", "data/flipped_fraction"),
+    ("replay error (mean / max)", ("data/replay_error_mean", "data/replay_error_max")),
+]
+
+
+def fmt(v: float) -> str:
+    if float(v).is_integer():
+        return f"{v:.0f}"
+    return f"{v:.2e}" if abs(v) < 1e-3 else f"{v:.3g}"
+
+
+def expert_table() -> str:
+    path = RESULTS / "expert_ant.json"
+    if not path.is_file():
+        return "(no bench/results/expert_ant.json yet)"
+    e = json.loads(path.read_text())
+    lines = ["| figure | value |", "|---|---|"]
+    lines.append(
+        f"| speed along a fixed direction, deterministic (m / step) | {e['expert/speed']:.3f} "
+        f"(min over {e.get('directions', 8)} directions {e['expert/speed_min']:.3f}) |"
+    )
+    lines.append(f"| fall rate (1000-step episodes) | {e['expert/fall_rate']:.2f} |")
+    for maze in ("medium", "large", "giant"):
+        if f"{maze}/oracle/success" in e:
+            tasks = " / ".join(f"{e[f'{maze}/oracle/task{k}_success']:.2f}" for k in range(1, 6))
+            lines.append(
+                f"| BFS oracle + expert, σ {e['noise']}, {maze} (tasks 1–5) | **{e[f'{maze}/oracle/success']:.2f}** "
+                f"({tasks}; {e['episodes_per_task']} episodes per task) |"
+            )
+    return "\n".join(lines)
+
+
+def dataset_tables() -> str:
+    files = sorted(RESULTS.glob("generate_antmaze-*.json"))
+    if not files:
+        return "(no antmaze datasets generated yet)"
+    runs = [json.loads(p.read_text()) for p in files]
+    speed = ["| dataset | rows | workers: seconds (rows/s) | byte-identical |", "|---|---|---|---|"]
+    for r in runs:
+        cells = ", ".join(f"{x['workers']}: {x['seconds']:.0f} s ({x['rows_per_second']:.0f})" for x in r["runs"])
+        speed.append(f"| {r['dataset']} | {r['rows_total']} | {cells} | {r['byte_identical_across_runs']} |")
+    head = "| metric | " + " | ".join(r["dataset"].removeprefix("antmaze-").removesuffix("-v0") for r in runs) + " |"
+    metrics = [head, "|---|" + "---|" * len(runs)]
+    for label, key in KEYS:
+        row = []
+        for r in runs:
+            m = r["metrics"]
+            if key is None:
+                row.append(f"{m['data/trajectories']:.0f} × {m['data/length_mean']:.0f}")
+            elif isinstance(key, tuple):
+                row.append(" / ".join(fmt(m[k]) for k in key if k in m))
+            else:
+                row.append(fmt(m[key]) if key in m else "–")
+        metrics.append(f"| {label} | " + " | ".join(row) + " |")
+    return "\n".join(speed) + "\n\n" + "\n".join(metrics)
+
+
+if __name__ == "__main__":
+    print(expert_table())
+    print()
+    print(dataset_tables())
