@@ -11,6 +11,7 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException
 
+from service import dashboard
 from service.api import artifacts, health, jobs
 from service.api import results as results_api
 from service.api.deps import require_read_token
@@ -74,6 +75,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     for router in (health.router, jobs.router, artifacts.router, results_api.router):
         app.include_router(router)
+    dashboard.mount(app)  # the web dashboard at / (static files calling the routes above)
     if not public:
 
         @app.get("/openapi.json", include_in_schema=False, dependencies=[Depends(require_read_token)])
