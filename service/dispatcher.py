@@ -13,15 +13,28 @@ Steps 1, 2 and 5 handle each job in its own transaction: an error while handling
 done for it and fails that job with the error as its message; the other jobs and steps go on. A job moves out
 of PENDING by a compare-and-set before anything is created for it, so a cancel that lands first wins and
 nothing is started for the cancelled job.
-Ray is the executor, the database the record: on start-up every chunk a previous server left RUNNING is put
-back to PENDING, so a restart loses nothing, and since chunks are deterministic a re-run writes the same bytes.
+Ray is the executor, the database the record: when a dispatcher takes the lock, every chunk an earlier holder
+left RUNNING is put back to PENDING, so a restart loses nothing, and since chunks are deterministic a re-run
+writes the same bytes.
+
+One dispatcher per database: every tick starts by taking or renewing a lock row (`dispatcher_lock_seconds`); a
+second server on the same database serves the API, and its dispatcher idles until the holder's lock expires.
+A chunk is leased (and its attempt counted) in a committed transaction before its Ray task is submitted; its
+result or error is accepted only from that attempt, and the task's handle is dropped only after the result is
+committed. While a task is alive the dispatcher renews its chunk's lease every tick (the heartbeat): a slow
+chunk is never stopped, and a chunk nobody hears from (its task lost, its dispatcher dead) is retried once its
+lease (`lease_seconds`) runs out. A job's intermediate parts are removed only after it committed SUCCEEDED.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import shutil
+import socket
 import threading
 import traceback
+import uuid
 from collections import defaultdict
 from collections.abc import Callable
 from typing import Any
@@ -32,7 +45,7 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from service import pipeline, plans, repo, submission
-from service.models import TERMINAL, Chunk, ChunkStatus, Job, JobStatus, utcnow
+from service.models import TERMINAL, Chunk, ChunkStatus, Job, JobStatus
 from service.schemas import SweepJob
 from service.settings import Settings
 from workers.ray_tasks import ensure_ray, submit
@@ -60,16 +73,16 @@ class Dispatcher:
         self.data_dir = settings.data_dir.resolve()
         self.inflight: dict[int, ray.ObjectRef] = {}  # chunk id -> task
         self.inflight_cpus: dict[int, float] = {}  # chunk id -> CPUs it asked Ray for
+        self.inflight_attempt: dict[int, int] = {}  # chunk id -> the attempt its task runs
+        self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.has_lock = False
+        self._succeeded: list[str] = []  # jobs whose SUCCEEDED commit is pending; their parts go after it
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     # --- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
         ensure_ray(self.settings.ray_address, self.settings.ray_num_cpus)
-        with self.factory.begin() as s:
-            n = repo.requeue_running_chunks(s)
-            if n:
-                log.info("reconciled %d chunks left running by a previous server", n)
         self._thread = threading.Thread(target=self._run, name="scots-dispatcher", daemon=True)
         self._thread.start()
 
@@ -77,11 +90,37 @@ class Dispatcher:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout)
+        self._drop_tasks()
+        if self.has_lock:
+            try:
+                with self.factory.begin() as s:
+                    repo.release_lock(s, LOCK_NAME, self.owner)
+            except Exception:  # the lock then expires by itself
+                log.exception("could not release the dispatcher lock")
+            self.has_lock = False
+        log.info("dispatcher stopped")
+
+    def _drop_tasks(self) -> None:
         for ref in self.inflight.values():
             ray.cancel(ref, force=True)
         self.inflight.clear()
         self.inflight_cpus.clear()
-        log.info("dispatcher stopped")
+        self.inflight_attempt.clear()
+
+    def hold_lock(self) -> bool:
+        """Take or renew the single-dispatcher lock. On taking it, chunks left RUNNING by an earlier holder are
+        requeued (nobody can hear from their tasks); on losing it, this dispatcher's tasks are dropped (the
+        new holder reruns their chunks)."""
+        with self.factory.begin() as s:
+            held = repo.hold_lock(s, LOCK_NAME, self.owner, self.settings.dispatcher_lock_seconds)
+            if held and not self.has_lock:
+                n = repo.requeue_running_chunks(s, exclude=list(self.inflight))
+                log.info("dispatcher %s took the lock; requeued %d chunks left running", self.owner, n)
+        if not held and self.has_lock:
+            log.warning("dispatcher %s lost the lock; its %d tasks are dropped", self.owner, len(self.inflight))
+            self._drop_tasks()
+        self.has_lock = held
+        return held
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -93,11 +132,20 @@ class Dispatcher:
 
     # --- one iteration ---------------------------------------------------------------------------
     def tick(self) -> None:
+        """One pass, only while this dispatcher holds the lock."""
+        try:
+            if not self.hold_lock():
+                return
+        except Exception:  # e.g. the database is locked: no pass this tick
+            log.exception("dispatcher lock check failed")
+            return
         for step in (
             self._handle_cancels,
             self._start_pending_jobs,
             self._submit_pending_chunks,
+            self._heartbeat,
             self._collect,
+            self._expire_leases,
             self._advance_jobs,
         ):
             try:
@@ -107,6 +155,7 @@ class Dispatcher:
 
     def _forget(self, chunk_id: int) -> ray.ObjectRef | None:
         self.inflight_cpus.pop(chunk_id, None)
+        self.inflight_attempt.pop(chunk_id, None)
         return self.inflight.pop(chunk_id, None)
 
     def _log(self, s: Session, job_id: str, msg: str, level: str = "INFO") -> None:
@@ -217,89 +266,133 @@ class Dispatcher:
         return float(sum(nodes)), (max(nodes, default=1.0) or 1.0)
 
     def lease_for(self, payload: dict[str, Any]) -> float:
-        return self.settings.long_lease_seconds if payload.get("long") else self.settings.lease_seconds
+        """Every chunk's lease: renewed by the heartbeat while its task is alive, so it bounds how long a chunk
+        goes unheard, not how long it runs."""
+        return self.settings.lease_seconds
 
     def _submit_pending_chunks(self) -> None:
         """Admission control: a chunk is submitted only when the cluster has the CPUs it asks for free, so a
-        submitted task starts at once and its lease measures its run time, and a chunk waiting for CPUs stays
-        PENDING in the record (the progress shows it as such) instead of queueing inside Ray."""
-        with self.factory.begin() as s:
+        submitted task starts at once, and a chunk waiting for CPUs stays PENDING in the record (the progress
+        shows it as such) instead of queueing inside Ray. Each lease (and its attempt) is committed before its
+        task is submitted: a task never runs for a lease the record does not hold."""
+        with self.factory() as s:
             q = (
-                select(Chunk)
+                select(Chunk.id, Chunk.job_id, Chunk.stage, Chunk.chunk_index, Chunk.payload)
                 .join(Job, Job.id == Chunk.job_id)
                 .where(Chunk.status == ChunkStatus.PENDING, Job.status == JobStatus.RUNNING)
                 .order_by(Chunk.id)
             )
-            chunks = list(s.scalars(q))
-            if not chunks:
-                return
-            total, largest = self.cluster_cpus()  # one cluster query per pass, not per chunk
-            free = total - sum(self.inflight_cpus.values())
-            failed: set[str] = set()
-            for chunk in chunks:
-                if chunk.job_id in failed:
+            chunks = list(s.execute(q))
+        if not chunks:
+            return
+        total, largest = self.cluster_cpus()  # one cluster query per pass, not per chunk
+        free = total - sum(self.inflight_cpus.values())
+        failed: set[str] = set()
+        for chunk_id, job_id, stage, index, payload in chunks:
+            if job_id in failed:
+                continue
+            cpus = min(payload.get("cpus") or self.settings.task_cpus, largest)
+            if cpus > free + 1e-9:
+                continue  # a smaller chunk further down may still fit
+            with self.factory.begin() as s:
+                if not repo.lease_chunk(s, chunk_id, self.lease_for(payload)):
                     continue
-                payload = chunk.payload
-                cpus = min(payload.get("cpus") or self.settings.task_cpus, largest)
-                if cpus > free + 1e-9:
-                    continue  # a smaller chunk further down may still fit
-                if repo.lease_chunk(s, chunk.id, self.lease_for(payload)):
-                    try:
-                        ref = submit(payload["task"], payload["kwargs"], cpus)
-                    except Exception as exc:  # a payload Ray cannot run: its job fails, the others go on
-                        failed.add(chunk.job_id)
-                        job = s.get(Job, chunk.job_id)
-                        if job is not None:
-                            self._fail_job(s, job, f"{chunk.stage}[{chunk.chunk_index}] not submitted: {describe(exc)}")
-                        continue
-                    self.inflight[chunk.id] = ref
-                    self.inflight_cpus[chunk.id] = cpus
-                    free -= cpus
-                    s.refresh(chunk, ["attempts"])
-                    self._log(
-                        s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] submitted (attempt {chunk.attempts})"
-                    )
+                attempt = int(s.scalar(select(Chunk.attempts).where(Chunk.id == chunk_id)) or 1)
+                self._log(s, job_id, f"{stage}[{index}] submitted (attempt {attempt})")
+            try:
+                ref = submit(
+                    payload["task"], payload["kwargs"], cpus, attempt=attempt, fault=self.settings.fault_inject
+                )
+            except Exception as exc:  # a payload Ray cannot run: its job fails, the others go on
+                failed.add(job_id)
+                with self.factory.begin() as s:
+                    job = s.get(Job, job_id)
+                    if job is not None:
+                        self._fail_job(s, job, f"{stage}[{index}] not submitted: {describe(exc)}")
+                continue
+            self.inflight[chunk_id] = ref
+            self.inflight_cpus[chunk_id] = cpus
+            self.inflight_attempt[chunk_id] = attempt
+            free -= cpus
+
+    def _heartbeat(self) -> None:
+        """Renew the lease of every chunk whose task is alive (not finished: a finished one is collected next)."""
+        if not self.inflight:
+            return
+        ready, _ = ray.wait(list(self.inflight.values()), num_returns=len(self.inflight), timeout=0)
+        done = set(ready)
+        with self.factory.begin() as s:
+            for chunk_id, ref in self.inflight.items():
+                if ref not in done:
+                    repo.renew_lease(s, chunk_id, self.inflight_attempt[chunk_id], self.settings.lease_seconds)
 
     # --- 4. collect ------------------------------------------------------------------------------
     def _collect(self) -> None:
+        """Each finished task's result (or error) is committed in a transaction of its own, and only then is its
+        handle dropped: a failed commit leaves the handle for the next tick."""
         if not self.inflight:
             return
         refs = list(self.inflight.values())
         ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
         ready_set = set(ready)
-        now = utcnow()
-        with self.factory.begin() as s:
-            for chunk_id, ref in list(self.inflight.items()):
-                chunk = s.get(Chunk, chunk_id)
-                if chunk is None:
-                    self._forget(chunk_id)
-                    continue
-                if ref in ready_set:
-                    self._forget(chunk_id)
-                    try:
-                        result = ray.get(ref, timeout=60)
-                    except Exception as exc:
-                        log.warning("chunk %d (job %s) raised: %s", chunk.id, chunk.job_id, exc)
-                        self._chunk_error(s, chunk, describe(exc))
-                        continue
-                    if not isinstance(result, dict):
-                        self._chunk_error(s, chunk, f"the task returned a {type(result).__name__}, not a manifest")
-                        continue
-                    if repo.finish_chunk(s, chunk.id, result):
-                        secs = result.get("seconds")
-                        took = f" in {secs:.1f} s" if isinstance(secs, float) else ""
-                        self._log(s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] done{took}")
-                elif chunk.lease_expires_at is not None and _aware(chunk.lease_expires_at) < now:
-                    self._forget(chunk_id)
-                    ray.cancel(ref, force=True)
-                    self._chunk_error(s, chunk, f"lease of {self.lease_for(chunk.payload):.0f} s expired")
+        for chunk_id, ref in list(self.inflight.items()):
+            if ref not in ready_set:
+                continue
+            attempt = self.inflight_attempt.get(chunk_id)
+            result: Any = None
+            error = None
+            try:
+                result = ray.get(ref, timeout=60)
+            except Exception as exc:
+                log.warning("chunk %d (attempt %s) raised: %s", chunk_id, attempt, exc)
+                error = describe(exc)
+            try:
+                with self.factory.begin() as s:
+                    self._record_result(s, chunk_id, attempt, result, error)
+            except Exception:
+                log.exception("chunk %d: could not record its result; retried next tick", chunk_id)
+                continue
+            self._forget(chunk_id)
 
-    def _chunk_error(self, s: Session, chunk: Chunk, error: str) -> None:
-        status = repo.fail_chunk(s, chunk.id, error, self.settings.max_attempts)
+    def _record_result(self, s: Session, chunk_id: int, attempt: int | None, result: Any, error: str | None) -> None:
+        chunk = s.get(Chunk, chunk_id)
+        if chunk is None:
+            return
+        if error is None and not isinstance(result, dict):
+            error = f"the task returned a {type(result).__name__}, not a manifest"
+        if chunk.status != ChunkStatus.RUNNING or (attempt is not None and chunk.attempts != attempt):
+            self._log(
+                s,
+                chunk.job_id,
+                f"{chunk.stage}[{chunk.chunk_index}]: the outcome of attempt {attempt} is ignored "
+                f"(the chunk is {chunk.status} at attempt {chunk.attempts})",
+                "WARNING",
+            )
+            return
+        if error is not None:
+            self._chunk_error(s, chunk, error, attempt)
+            return
+        assert isinstance(result, dict)
+        if repo.finish_chunk(s, chunk.id, result, attempt):
+            secs = result.get("seconds")
+            took = f" in {secs:.1f} s" if isinstance(secs, float) else ""
+            self._log(s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] done{took}")
+
+    def _expire_leases(self) -> None:
+        """RUNNING chunks with no live task here whose lease ran out (a task submitted by a dispatcher that died,
+        or lost): retried, or their job fails past max_attempts."""
+        with self.factory.begin() as s:
+            for chunk in repo.expired_chunks(s, exclude=list(self.inflight)):
+                self._chunk_error(
+                    s, chunk, f"lease of {self.lease_for(chunk.payload):.0f} s expired: no live task", chunk.attempts
+                )
+
+    def _chunk_error(self, s: Session, chunk: Chunk, error: str, attempt: int | None = None) -> None:
+        status = repo.fail_chunk(s, chunk.id, error, self.settings.max_attempts, attempt)
         job = s.get(Job, chunk.job_id)
         if status == ChunkStatus.FAILED and job is not None:
             self._fail_job(s, job, f"{chunk.stage}[{chunk.chunk_index}] failed {chunk.attempts} times: {error}")
-        else:
+        elif status == ChunkStatus.PENDING:
             self._log(s, chunk.job_id, f"{chunk.stage}[{chunk.chunk_index}] failed, will retry: {error}", "WARNING")
 
     # --- 5. advance ------------------------------------------------------------------------------
@@ -312,6 +405,19 @@ class Dispatcher:
             )
             ids = list(s.scalars(q.order_by(Job.created_at, Job.id)))
         self._each_job(ids, self._advance_job, "could not advance")
+        self._clean_succeeded()
+
+    def _clean_succeeded(self) -> None:
+        """After a job's SUCCEEDED commit: its intermediate parts and staging folders go (its outputs stay)."""
+        done, self._succeeded = self._succeeded, []
+        if not done:
+            return
+        with self.factory() as s:
+            ok = [j for j in done if (job := s.get(Job, j)) is not None and job.status == JobStatus.SUCCEEDED]
+        for job_id in ok:
+            root = plans.job_dir(self.data_dir, job_id)
+            for sub in ("parts", ".staging"):
+                shutil.rmtree(root / sub, ignore_errors=True)
 
     def _advance_job(self, s: Session, job: Job) -> None:
         if job.status != JobStatus.RUNNING or job.cancel_requested:
@@ -338,6 +444,7 @@ class Dispatcher:
         job.result = plans.finish(s, job, self.data_dir, results)
         if repo.transition(s, job.id, [JobStatus.RUNNING], JobStatus.SUCCEEDED, "done"):
             self._log(s, job.id, "succeeded")
+            self._succeeded.append(job.id)
 
     def _advance_pipeline(self, s: Session, job: Job) -> None:
         """Errors (e.g. a child spec that does not resolve) propagate: `_each_job` fails the pipeline with them."""
@@ -360,15 +467,11 @@ class Dispatcher:
             self._log(s, job.id, msg)
 
 
+LOCK_NAME = "dispatcher"
+
+
 class PipelineError(Exception):
     """A pipeline phase that could not be taken; the message says which child and why."""
 
     def __str__(self) -> str:
         return f"pipeline: {self.args[0]}"
-
-
-def _aware(ts: Any) -> Any:
-    """SQLite returns naive datetimes; the record is UTC."""
-    from datetime import UTC
-
-    return ts if ts.tzinfo is not None else ts.replace(tzinfo=UTC)

@@ -123,3 +123,15 @@ class LogLine(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     level: Mapped[str] = mapped_column(String(10), default="INFO")
     message: Mapped[str] = mapped_column(Text)
+
+
+class DispatcherLock(Base):
+    """The single-dispatcher lock: one row per lock name, held by `owner` until `expires_at`. The holder renews
+    it every tick; another server takes it over only once it has expired, so one dispatcher runs at a time."""
+
+    __tablename__ = "dispatcher_locks"
+
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    owner: Mapped[str] = mapped_column(String(200))
+    expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    renewed_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))

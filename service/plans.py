@@ -31,7 +31,7 @@ def job_dir(data_dir: Path, job_id: str) -> Path:
 
 def _chunk(task: str, cpus: float | None = None, long: bool = False, **kwargs: Any) -> Payload:
     """A chunk payload; `cpus` asks Ray for as many CPUs as the task runs threads (None: the default share);
-    `long` marks model training, leased for `long_lease_seconds` instead of `lease_seconds`."""
+    `long` marks model training (kept in the record; every chunk's lease is renewed by heartbeats alike)."""
     return {"task": task, "kwargs": kwargs, "cpus": cpus, "long": long}
 
 

@@ -13,10 +13,23 @@ from collections.abc import Iterable, Sequence
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import func, select, update
+from sqlalchemy import delete, func, or_, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.models import TERMINAL, Artifact, Chunk, ChunkStatus, Job, JobStatus, LogLine, Metric, Param, utcnow
+from service.models import (
+    TERMINAL,
+    Artifact,
+    Chunk,
+    ChunkStatus,
+    DispatcherLock,
+    Job,
+    JobStatus,
+    LogLine,
+    Metric,
+    Param,
+    utcnow,
+)
 
 
 class ConflictError(Exception):
@@ -214,37 +227,98 @@ def lease_chunk(session: Session, chunk_id: int, lease_seconds: float) -> bool:
     return res.rowcount == 1  # type: ignore[attr-defined]
 
 
-def finish_chunk(session: Session, chunk_id: int, result: dict[str, Any]) -> bool:
+def finish_chunk(session: Session, chunk_id: int, result: dict[str, Any], attempt: int | None = None) -> bool:
+    """RUNNING -> SUCCEEDED with `result`, only from `attempt` (None: any) while it holds the lease: the result
+    of a stale attempt (one whose lease expired and was retried) is refused, so a chunk counts one result."""
+    cond = [Chunk.id == chunk_id, Chunk.status == ChunkStatus.RUNNING]
+    if attempt is not None:
+        cond.append(Chunk.attempts == attempt)
     res = session.execute(
         update(Chunk)
-        .where(Chunk.id == chunk_id, Chunk.status == ChunkStatus.RUNNING)
+        .where(*cond)
         .values(status=ChunkStatus.SUCCEEDED, result=result, finished_at=utcnow(), lease_expires_at=None)
     )
     return res.rowcount == 1  # type: ignore[attr-defined]
 
 
-def fail_chunk(session: Session, chunk_id: int, error: str, max_attempts: int) -> str:
-    """RUNNING -> PENDING (retry) or FAILED when attempts are used up; returns the new status."""
+def fail_chunk(session: Session, chunk_id: int, error: str, max_attempts: int, attempt: int | None = None) -> str:
+    """RUNNING -> PENDING (retry) or FAILED when attempts are used up; returns the new status. An error from an
+    attempt other than `attempt` (None: any) changes nothing and returns the chunk's status."""
     chunk = session.get(Chunk, chunk_id)
-    if chunk is None or chunk.status != ChunkStatus.RUNNING:
+    if chunk is None or chunk.status != ChunkStatus.RUNNING or (attempt is not None and chunk.attempts != attempt):
         return chunk.status if chunk else "missing"
     new = ChunkStatus.PENDING if chunk.attempts < max_attempts else ChunkStatus.FAILED
     session.execute(
         update(Chunk)
-        .where(Chunk.id == chunk_id, Chunk.status == ChunkStatus.RUNNING)
+        .where(Chunk.id == chunk_id, Chunk.status == ChunkStatus.RUNNING, Chunk.attempts == chunk.attempts)
         .values(status=new, error=error[-4000:], lease_expires_at=None)
     )
     return new
 
 
-def requeue_running_chunks(session: Session) -> int:
-    """On start-up: chunks a previous server was running have no live task any more; run them again."""
+def renew_lease(session: Session, chunk_id: int, attempt: int, lease_seconds: float) -> bool:
+    """The heartbeat of a running attempt: its lease runs `lease_seconds` from now."""
     res = session.execute(
         update(Chunk)
-        .where(Chunk.status == ChunkStatus.RUNNING)
+        .where(Chunk.id == chunk_id, Chunk.status == ChunkStatus.RUNNING, Chunk.attempts == attempt)
+        .values(lease_expires_at=utcnow() + timedelta(seconds=lease_seconds))
+    )
+    return res.rowcount == 1  # type: ignore[attr-defined]
+
+
+def expired_chunks(session: Session, exclude: Iterable[int] = ()) -> list[Chunk]:
+    """RUNNING chunks whose lease has run out (no heartbeat), except those in `exclude`."""
+    q = select(Chunk).where(Chunk.status == ChunkStatus.RUNNING, Chunk.lease_expires_at < utcnow())
+    skip = list(exclude)
+    if skip:
+        q = q.where(Chunk.id.not_in(skip))
+    return list(session.scalars(q.order_by(Chunk.id)))
+
+
+def requeue_running_chunks(session: Session, exclude: Iterable[int] = ()) -> int:
+    """When a dispatcher takes the lock: chunks left RUNNING by an earlier holder have no live task it can hear
+    from; run them again (except `exclude`, its own tasks)."""
+    cond = [Chunk.status == ChunkStatus.RUNNING]
+    skip = list(exclude)
+    if skip:
+        cond.append(Chunk.id.not_in(skip))
+    res = session.execute(
+        update(Chunk)
+        .where(*cond)
         .values(status=ChunkStatus.PENDING, lease_expires_at=None, error="requeued after a server restart")
     )
     return int(res.rowcount)  # type: ignore[attr-defined]
+
+
+# --- the single-dispatcher lock --------------------------------------------------------------------------
+def hold_lock(session: Session, name: str, owner: str, seconds: float) -> bool:
+    """Take or renew lock `name` for `owner` for `seconds` from now: renewed if `owner` holds it, taken if it is
+    free or expired; False while another owner holds it."""
+    now = utcnow()
+    until = now + timedelta(seconds=seconds)
+    res = session.execute(
+        update(DispatcherLock)
+        .where(DispatcherLock.name == name, or_(DispatcherLock.owner == owner, DispatcherLock.expires_at < now))
+        .values(owner=owner, expires_at=until, renewed_at=now)
+    )
+    if res.rowcount == 1:  # type: ignore[attr-defined]
+        return True
+    if session.get(DispatcherLock, name) is not None:
+        return False
+    try:
+        with session.begin_nested():
+            session.add(DispatcherLock(name=name, owner=owner, expires_at=until, renewed_at=now))
+    except IntegrityError:  # another server inserted it first
+        return False
+    return True
+
+
+def release_lock(session: Session, name: str, owner: str) -> None:
+    session.execute(delete(DispatcherLock).where(DispatcherLock.name == name, DispatcherLock.owner == owner))
+
+
+def lock_holder(session: Session, name: str) -> DispatcherLock | None:
+    return session.get(DispatcherLock, name)
 
 
 def stage_progress(session: Session, job_id: str) -> dict[str, dict[str, int]]:

@@ -290,6 +290,9 @@ class ArtifactOut(BaseModel):
     size_bytes: int
     meta: dict[str, Any]
     created_at: datetime
+    verified: bool | None = Field(
+        None, description="With ?verify=true: whether the file's sha256, recomputed now, equals `sha256`"
+    )
 
 
 class LogsOut(BaseModel):

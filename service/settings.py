@@ -26,9 +26,29 @@ class Settings(BaseSettings):
     ray_num_cpus: float | None = Field(None, description="CPUs of the local Ray (default: all)")
     host: str = Field("127.0.0.1", description="Bind address of `scots serve`")
     port: int = Field(8000, description="Port of `scots serve`")
-    lease_seconds: float = Field(600.0, gt=0, description="A running chunk not heard of for this long is retried")
+    lease_seconds: float = Field(
+        60.0,
+        gt=0,
+        description="A running chunk not heard of for this long is retried, in seconds. The dispatcher renews the "
+        "lease of every chunk whose Ray task is alive each tick (its heartbeat), so a slow chunk is never stopped "
+        "for being slow and a chunk whose task or dispatcher died is retried within this time",
+    )
     long_lease_seconds: float = Field(
-        172800.0, gt=0, description="Lease of training chunks (a paper-profile training runs for hours)"
+        172800.0,
+        gt=0,
+        description="Accepted for compatibility: model-training chunks heartbeat like every other chunk, so their "
+        "lease is lease_seconds too",
+    )
+    dispatcher_lock_seconds: float = Field(
+        30.0,
+        gt=0,
+        description="Lease of the single-dispatcher lock (a row in the database), renewed every tick: a second "
+        "server on the same database serves the API but dispatches only after the holder's lock expired",
+    )
+    fault_inject: str | None = Field(
+        None,
+        description="Tests only: 'task:point[:attempt],...' passed to every chunk (workers.tasks.FAULT_ENV); unset "
+        "in production",
     )
     max_attempts: int = Field(3, gt=0, description="Attempts per chunk before its job fails")
     poll_seconds: float = Field(0.5, gt=0, description="Dispatcher loop period")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import shutil
 import tempfile
 import zipfile
@@ -220,6 +221,15 @@ def check_npz_bounds(path: Path, max_bytes: int) -> None:
         raise UploadError(f"file: {path.name}: not a readable npz archive: {exc}") from exc
 
 
+def fsync_path(path: Path) -> None:
+    """Flush a file's (or a folder's entries') data to the disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def store_dataset(
     session: Session, data_dir: Path, upload: ReceivedUpload, env: str | None, max_dataset_bytes: int
 ) -> Artifact:
@@ -245,6 +255,9 @@ def store_dataset(
     dest.parent.mkdir(parents=True)
     shutil.move(upload.path, dest)
     try:
+        # durable before its row is committed: the file, then the folder entries that name it
+        for p in (dest, dest.parent, dest.parent.parent):
+            fsync_path(p)
         return _record(session, art_id, name, dest, root, upload, env_id, dataset)
     except BaseException:
         shutil.rmtree(dest.parent, ignore_errors=True)

@@ -22,9 +22,9 @@ from workers.tasks import GPU_TASKS, run_task
 log = logging.getLogger(__name__)
 
 
-def run_task_on_node(name: str, kwargs: dict[str, Any]) -> dict[str, Any]:
+def run_task_on_node(name: str, kwargs: dict[str, Any], attempt: int = 1, fault: str | None = None) -> dict[str, Any]:
     """`run_task`, with the id of the node that ran it (for logs and the multi-node test)."""
-    return {**run_task(name, kwargs), "node": ray.get_runtime_context().get_node_id()}
+    return {**run_task(name, kwargs, attempt, fault), "node": ray.get_runtime_context().get_node_id()}
 
 
 run_task_on_node.__name__ = "run_task"  # the worker's process title while busy: ray::run_task
@@ -91,9 +91,18 @@ def cluster_gpus() -> float:
     return float(ray.cluster_resources().get("GPU", 0.0))
 
 
-def submit(task: str, kwargs: dict[str, Any], num_cpus: float, num_gpus: float | None = None) -> ray.ObjectRef:
-    """Run chunk `task` on Ray; `num_gpus` is the GPU share of a GPU task (None: `default_task_gpus()`)."""
+def submit(
+    task: str,
+    kwargs: dict[str, Any],
+    num_cpus: float,
+    num_gpus: float | None = None,
+    attempt: int = 1,
+    fault: str | None = None,
+) -> ray.ObjectRef:
+    """Run chunk `task` on Ray; `num_gpus` is the GPU share of a GPU task (None: `default_task_gpus()`);
+    `attempt` is the dispatcher's attempt number, `fault` the tests' fault injection (workers.tasks)."""
     gpus = cluster_gpus() if task in GPU_TASKS and device_name() != "cpu" else 0.0
     share = default_task_gpus() if num_gpus is None else num_gpus
     options = task_options(task, num_cpus, None, gpus, share)
-    return _remote_run_task.options(**options).remote(task, kwargs)
+    extra = (attempt, fault) if attempt != 1 or fault is not None else ()  # the defaults travel as defaults
+    return _remote_run_task.options(**options).remote(task, kwargs, *extra)

@@ -4,6 +4,16 @@ return a small JSON-able manifest. No algorithm logic lives here.
 Each function is plain Python (callable in-process for tests); `workers.ray_tasks` runs them as Ray tasks.
 Paths are absolute and chosen by the dispatcher under the service's data directory.
 
+Every writer is idempotent and atomic under two overlapping runs of the same chunk: it writes into a
+per-attempt staging folder (`<job>/.staging/<task>-<random>`), fsyncs each file, renames each into place and
+fsyncs the folder; a chunk never deletes its inputs (the dispatcher removes a job's intermediate parts after the
+job's terminal commit). A chunk is deterministic, so any run's files are the same bytes.
+
+Fault injection (tests only, off by default): `run_task(..., fault="task:point[:attempt],...")`, or
+`$SCOTS_FAULT_INJECT`, stops the named task at `point` on the given attempt (default 1): `after_write` raises
+`InjectedFault`, `kill_after_write` ends the worker process, both after the chunk's files are in place and before
+its result reaches the dispatcher (the window between a chunk's write and its commit).
+
 Devices: the tasks of `GPU_TASKS` train or sample on the device `scots_core.device` resolves (`$SCOTS_DEVICE`,
 else auto); Ray gives them a GPU share when there is one. The other tasks that load a model run it on the CPU:
 Ray gives them no GPU (and hides the GPUs from them), whatever `$SCOTS_DEVICE` says.
@@ -45,12 +55,52 @@ GPU_TASKS = frozenset({"augment_train", "augment_stitch", "augment_refine", "age
 CPU_ONLY = "cpu"  # the device of the torch work of a task outside GPU_TASKS
 
 
+FAULT_ENV = "SCOTS_FAULT_INJECT"
+FAULT_POINTS = frozenset({"after_write", "kill_after_write"})
+
+
+class InjectedFault(RuntimeError):
+    """Raised by the fault-injection hook (tests only)."""
+
+
+def fsync_path(path: Path) -> None:
+    """Flush a file's (or a folder's entries') data to the disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _staging(dest: Path, task: str) -> Path:
+    """A fresh staging folder of this attempt, beside the job's `out` folder (never inside it: the augment
+    manifest lists every file under `out`)."""
+    root = next((p.parent for p in (dest, *dest.parents) if p.name == "out"), dest.parent) / ".staging"
+    root.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f"{task}-", dir=root))
+
+
+def _publish(stage: Path, dest: Path, names: list[str]) -> list[Path]:
+    """Move `names` from `stage` into `dest`, each fsynced then renamed (atomic: a reader sees one whole run's
+    file), then fsync `dest`; the staging folder is removed."""
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        fsync_path(stage / name)
+        os.replace(stage / name, dest / name)
+    fsync_path(dest)
+    shutil.rmtree(stage, ignore_errors=True)
+    return [dest / name for name in names]
+
+
 def _save_array(path: Path, arr: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     with os.fdopen(fd, "wb") as fh:
         np.save(fh, arr, allow_pickle=False)
+        fh.flush()
+        os.fsync(fh.fileno())
     os.replace(tmp, path)
+    fsync_path(path.parent)
 
 
 def _file_entry(path: Path) -> dict[str, Any]:
@@ -62,7 +112,9 @@ def generate_chunk(cfg: dict[str, Any], split: str, first: int, count: int, out:
     t0 = time.perf_counter()
     gen = GenerateConfig.model_validate(cfg)
     part = generate_episodes(gen, split, first, count)
-    path = save_npz(Path(out), part)
+    path = save_npz(Path(out), part)  # temp file + rename
+    fsync_path(path)
+    fsync_path(path.parent)
     return {"files": [_file_entry(path)], "seconds": time.perf_counter() - t0}
 
 
@@ -70,15 +122,16 @@ def generate_assemble(
     cfg: dict[str, Any], train_parts: list[str], val_parts: list[str], out_dir: str
 ) -> dict[str, Any]:
     gen = GenerateConfig.model_validate(cfg)
-    train = save_npz(Path(out_dir) / f"{gen.dataset}.npz", concat([load_npz(p) for p in train_parts]))
-    val = save_npz(val_path(train), concat([load_npz(p) for p in val_parts]))
+    out = Path(out_dir)
+    stage = _staging(out, "generate_assemble")
+    staged = save_npz(stage / f"{gen.dataset}.npz", concat([load_npz(p) for p in train_parts]))
+    save_npz(val_path(staged), concat([load_npz(p) for p in val_parts]))
     env = make_env(gen.dataset)
     try:
-        metrics = dataset_metrics(load_npz(train), env, MetricsConfig())
+        metrics = dataset_metrics(load_npz(staged), env, MetricsConfig())
     finally:
         env.close()
-    for p in (*train_parts, *val_parts):
-        Path(p).unlink(missing_ok=True)
+    train, val = _publish(stage, out, [staged.name, val_path(staged).name])
     return {"files": [_file_entry(train), _file_entry(val)], "metrics": metrics, "datasets": [str(train), str(val)]}
 
 
@@ -88,16 +141,17 @@ def augment_train(
 ) -> dict[str, Any]:
     s = AugmentSpec.model_validate(spec)
     history: list[tuple[str, int, dict[str, float]]] = []
+    stage_dir = _staging(Path(ck_dir), "augment_train")
     timings = train_models(
         load_npz(dataset),
         s,
-        Path(ck_dir),
+        stage_dir,
         {k: Path(v) for k, v in checkpoints.items()},
         on_metrics=lambda stage, step, info: history.append((stage, step, info)),
         only=only,
     )
     names = [CHECKPOINT_FILES[k] for k in (only or CHECKPOINT_FILES)]
-    files = [_file_entry(Path(ck_dir) / name) for name in names]
+    files = [_file_entry(p) for p in _publish(stage_dir, Path(ck_dir), names)]
     return {"files": files, "timings": timings, "history": history}
 
 
@@ -141,15 +195,34 @@ def augment_finalize(
     stitched = np.concatenate([np.load(p) for p in stitched_parts])
     refined = np.concatenate([np.load(p) for p in refined_parts])
     out = Path(out_dir)
+    stage = _staging(out, "augment_finalize")
     metrics = finalize(
-        load_npz(dataset), name, env_id, stitched, refined, models, s, out, MetricsConfig(replay_samples=replay_samples)
+        load_npz(dataset),
+        name,
+        env_id,
+        stitched,
+        refined,
+        models,
+        s,
+        stage,
+        MetricsConfig(replay_samples=replay_samples),
     )
-    for p in (*stitched_parts, *refined_parts):
-        Path(p).unlink(missing_ok=True)
-    manifest = write_manifest(out, Path(dataset), env_id, s, metrics, {})
-    train = out / f"{name}-augmented.npz"
-    files = [_file_entry(p) for p in (train, val_path(train), out / f"{name}-augmented.png", manifest)]
-    return {"files": files, "metrics": metrics, "datasets": [str(train), str(val_path(train))]}
+    names = [f"{name}-augmented.npz", f"{name}-augmented-val.npz", f"{name}-augmented.png"]
+    assert val_path(stage / names[0]).name == names[1]
+    # the manifest lists every file under out (checkpoints included): the staged folder gets links to them
+    ck = Path(ck_dir)
+    if ck.parent == out and ck.is_dir():
+        (stage / ck.name).mkdir()
+        for p in ck.iterdir():
+            if p.is_file() and not p.name.startswith("."):
+                try:
+                    os.link(p, stage / ck.name / p.name)
+                except OSError:  # a file system without hard links
+                    shutil.copy2(p, stage / ck.name / p.name)
+    write_manifest(stage, Path(dataset), env_id, s, metrics, {})
+    train, val, plot, manifest = _publish(stage, out, [*names, "manifest.json"])
+    files = [_file_entry(p) for p in (train, val, plot, manifest)]
+    return {"files": files, "metrics": metrics, "datasets": [str(train), str(val)]}
 
 
 # --- train ---------------------------------------------------------------------------------------------
@@ -165,8 +238,7 @@ def agent_train(
     ctrl = load_trained(Path(controller).parent).agent if controller else None
     trained = train(resolved, [load_npz(p) for p in datasets], seed, controller=ctrl)
     out = Path(out_dir)
-    stage = out.parent / f".{out.name}.staging"
-    shutil.rmtree(stage, ignore_errors=True)
+    stage = _staging(out, "agent_train")
     meta = {
         "datasets": datasets,
         "seed": seed,
@@ -174,9 +246,7 @@ def agent_train(
         "train_seconds": trained.seconds,
     }
     save_checkpoint(stage, trained, meta)
-    shutil.rmtree(out, ignore_errors=True)
-    os.replace(stage, out)
-    files = [_file_entry(out / name) for name in ("agent.pt", "config.json", "train_metrics.json")]
+    files = [_file_entry(p) for p in _publish(stage, out, ["agent.pt", "config.json", "train_metrics.json"])]
     return {
         "files": files,
         "seconds": trained.seconds,
@@ -229,9 +299,10 @@ def evaluate_summarize(parts: list[list[dict[str, Any]]], env: str, title: str, 
     results = sorted((EpisodeResult(**e) for part in parts for e in part), key=lambda r: (r.task_id, r.index))
     summary = {**summarize(results), "env": env}
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    write_report(summary, results, out / "eval.json", out / "eval.png", title, env)
-    return {"files": [_file_entry(out / "eval.json"), _file_entry(out / "eval.png")], "summary": summary}
+    stage = _staging(out, "evaluate_summarize")
+    write_report(summary, results, stage / "eval.json", stage / "eval.png", title, env)
+    files = [_file_entry(p) for p in _publish(stage, out, ["eval.json", "eval.png"])]
+    return {"files": files, "summary": summary}
 
 
 TASKS: dict[str, Callable[..., dict[str, Any]]] = {
@@ -247,6 +318,27 @@ TASKS: dict[str, Callable[..., dict[str, Any]]] = {
 }
 
 
-def run_task(name: str, kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Entry point of every chunk: look up the task by name and call it with its payload."""
-    return TASKS[name](**kwargs)
+def _faults(spec: str | None, name: str, attempt: int) -> set[str]:
+    """The points of `spec` ('task:point[:attempt],...') that apply to task `name` at `attempt`."""
+    points = set()
+    for item in (spec or "").split(","):
+        parts = item.strip().split(":")
+        if len(parts) < 2 or parts[0] != name:
+            continue
+        if parts[1] not in FAULT_POINTS:
+            raise ValueError(f"{FAULT_ENV}: unknown point '{parts[1]}' (one of {sorted(FAULT_POINTS)})")
+        if attempt == (int(parts[2]) if len(parts) > 2 else 1):
+            points.add(parts[1])
+    return points
+
+
+def run_task(name: str, kwargs: dict[str, Any], attempt: int = 1, fault: str | None = None) -> dict[str, Any]:
+    """Entry point of every chunk: look up the task by name and call it with its payload. `attempt` is the
+    dispatcher's attempt number (echoed in the result); `fault` (else `$SCOTS_FAULT_INJECT`) is for tests."""
+    points = _faults(fault if fault is not None else os.environ.get(FAULT_ENV), name, attempt)
+    result = TASKS[name](**kwargs)
+    if "kill_after_write" in points:
+        os._exit(137)  # as a SIGKILL would: no cleanup, no result
+    if "after_write" in points:
+        raise InjectedFault(f"{name}: injected fault after its write (attempt {attempt})")
+    return {**result, "attempt": attempt}

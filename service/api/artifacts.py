@@ -11,6 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 
+from scots_core.augment import sha256_file
 from service import uploads
 from service.api.deps import AuthDep, SessionDep, SettingsDep, require_read_token
 from service.models import Artifact
@@ -104,8 +105,16 @@ def _artifact(session: SessionDep, artifact_id: str) -> Artifact:
 
 
 @router.get("/artifacts/{artifact_id}", response_model=ArtifactOut)
-def get_artifact(artifact_id: str, session: SessionDep) -> ArtifactOut:
-    return to_out(_artifact(session, artifact_id))
+def get_artifact(artifact_id: str, session: SessionDep, settings: SettingsDep, verify: bool = False) -> ArtifactOut:
+    """With `verify=true` the file's sha256 is recomputed and `verified` says whether it matches the record
+    (false also when the file is gone)."""
+    art = _artifact(session, artifact_id)
+    out = to_out(art)
+    if verify:
+        root = settings.data_dir.resolve()
+        path = (root / art.path).resolve()
+        out.verified = path.is_file() and root in path.parents and sha256_file(path) == art.sha256
+    return out
 
 
 @router.get("/artifacts/{artifact_id}/download")
