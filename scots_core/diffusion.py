@@ -251,7 +251,3 @@ def train_stitcher(
     r, _ = frame.encode(probe_windows)
     bounds = (r.amin((0, 1)).numpy(), r.amax((0, 1)).numpy())
     return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds, frame.scale.numpy(), support), log.rows)
-
-
-def sampling_flops(model: DiT1D, horizon: int, windows: int, steps: int) -> float:
-    return model.flops_per_window(horizon) * windows * steps

@@ -134,10 +134,6 @@ class MazeEnv:
         """(qpos, qvel) for datasets that store no simulator state (the observation is the full state)."""
         raise NotImplementedError
 
-    @staticmethod
-    def xy(obs: np.ndarray) -> np.ndarray:
-        return obs[..., :2]
-
     def close(self) -> None:
         self._env.close()
 

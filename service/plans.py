@@ -319,7 +319,6 @@ def plan_evaluate(
         return "episodes", [
             _chunk(
                 "evaluate_chunk",
-                cpus=0.5,
                 checkpoint_dir=ck_dir,
                 env=spec["env"],
                 episodes=plan[k : k + step],
@@ -332,7 +331,6 @@ def plan_evaluate(
         return "summary", [
             _chunk(
                 "evaluate_summarize",
-                cpus=0.5,
                 parts=[r["episodes"] for r in results["episodes"]],
                 env=spec["env"],
                 title=f"{(ck.meta or {}).get('agent', 'agent')} {ck.job_id}",
