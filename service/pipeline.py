@@ -35,6 +35,7 @@ def _fail(session: Session, job: Job, children: list[Job], message: str) -> None
 
 
 def success_table(session: Session, pipeline_id: str) -> list[dict[str, Any]]:
+    """A pipeline's result: evaluation success grouped by agent × augmented (mean, std, n over seeds)."""
     conditions = results.parse_filter(f"pipeline={pipeline_id}")
     runs = results.load_runs(session, "evaluate", conditions, "eval/success")
     return results.table(runs, ["agent", "augmented"], "eval/success", "last")

@@ -26,6 +26,7 @@ class PlanError(Exception):
 
 
 def job_dir(data_dir: Path, job_id: str) -> Path:
+    """A job's own folder under the data dir (staging, parts, outputs)."""
     return (data_dir / "jobs" / job_id).resolve()
 
 
@@ -36,6 +37,7 @@ def _chunk(task: str, cpus: float | None = None, long: bool = False, **kwargs: A
 
 
 def flatten(prefix: str, value: Any, out: dict[str, Any]) -> dict[str, Any]:
+    """Nested dicts as dotted keys (`augment.stitch.beta`) into `out`, for params rows."""
     if isinstance(value, dict):
         for k, v in value.items():
             flatten(f"{prefix}.{k}" if prefix else k, v, out)
@@ -46,6 +48,7 @@ def flatten(prefix: str, value: Any, out: dict[str, Any]) -> dict[str, Any]:
 
 # --- generate ------------------------------------------------------------------------------------------
 def plan_generate(job: Job, data_dir: Path, stage: str | None, results: dict[str, list[dict]]) -> Stage | None:
+    """The generate job's next stage: episode chunks per split, then one assemble chunk; None when done."""
     cfg = GenerateConfig.model_validate(job.spec["generate"])
     step = int(job.spec["chunk_episodes"])
     root = job_dir(data_dir, job.id)
@@ -80,6 +83,7 @@ def plan_generate(job: Job, data_dir: Path, stage: str | None, results: dict[str
 
 
 def finish_generate(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
+    """Register the dataset artefacts and metrics of a finished generate job; returns its result."""
     out = results["assemble"][0]
     cfg = GenerateConfig.model_validate(job.spec["generate"])
     ids = []
@@ -116,6 +120,7 @@ def _input_dataset(session: Session, job: Job, data_dir: Path) -> tuple[Path, st
 def plan_augment(
     session: Session, job: Job, data_dir: Path, stage: str | None, results: dict[str, list[dict]]
 ) -> Stage | None:
+    """The augment job's next stage: train, stitch chunks, refine chunks, finalize; None when done."""
     from scots_core.augment import chunk_ranges
 
     spec = AugmentSpec.model_validate(job.spec["augment"])
@@ -184,6 +189,7 @@ def plan_augment(
 
 
 def finish_augment(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
+    """Register the augmented datasets, plot, manifest and checkpoints, and write params + metrics."""
     out = results["finalize"][0]
     root = data_dir.resolve()
     kinds = ("dataset", "dataset-val", "plot", "manifest")
@@ -250,6 +256,7 @@ def _env_of(art: Artifact) -> str | None:
 
 
 def plan_train(session: Session, job: Job, data_dir: Path, stage: str | None) -> Stage | None:
+    """One agent-training chunk on the dataset artefacts (with a controller checkpoint for HD)."""
     if stage is not None:
         return None
     arts = _dataset_paths(session, job.spec["dataset_ids"], data_dir)
@@ -275,6 +282,7 @@ def plan_train(session: Session, job: Job, data_dir: Path, stage: str | None) ->
 
 
 def finish_train(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
+    """Register the checkpoint artefact and write the train params and losses."""
     out = results["train"][0]
     root = data_dir.resolve()
     arts = _dataset_paths(session, job.spec["dataset_ids"], data_dir)
@@ -308,6 +316,7 @@ def finish_train(session: Session, job: Job, data_dir: Path, results: dict[str, 
 def plan_evaluate(
     session: Session, job: Job, data_dir: Path, stage: str | None, results: dict[str, list[dict]]
 ) -> Stage | None:
+    """Episode chunks of the evaluation, then one summary chunk; None when done."""
     spec = job.spec
     ck = session.get(Artifact, spec["checkpoint_id"])
     if ck is None or not (data_dir / ck.path).is_file():
@@ -341,6 +350,7 @@ def plan_evaluate(
 
 
 def finish_evaluate(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
+    """Register the evaluation report and plot, and write `eval/*` metrics (per task and overall)."""
     out = results["summary"][0]
     summary = out["summary"]
     root = data_dir.resolve()
@@ -374,6 +384,7 @@ def finish_evaluate(session: Session, job: Job, data_dir: Path, results: dict[st
 def next_stage(
     session: Session, job: Job, data_dir: Path, stage: str | None, results: dict[str, list[dict]]
 ) -> Stage | None:
+    """Dispatch to the job kind's `plan_*`: the next stage's chunk payloads, or None when none is left."""
     if job.kind == "generate":
         return plan_generate(job, data_dir, stage, results)
     if job.kind == "augment":
@@ -386,6 +397,7 @@ def next_stage(
 
 
 def finish(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
+    """Dispatch to the job kind's `finish_*` after its last stage; returns the job's result."""
     if job.kind == "generate":
         return finish_generate(session, job, data_dir, results)
     if job.kind == "train":

@@ -88,6 +88,7 @@ def task_options(
 
 
 def cluster_gpus() -> float:
+    """GPUs the connected Ray cluster reports (0 on a CPU-only cluster)."""
     return float(ray.cluster_resources().get("GPU", 0.0))
 
 

@@ -109,6 +109,7 @@ def _file_entry(path: Path) -> dict[str, Any]:
 
 # --- generate ------------------------------------------------------------------------------------------
 def generate_chunk(cfg: dict[str, Any], split: str, first: int, count: int, out: str) -> dict[str, Any]:
+    """Episodes [first, first + count) of one split as an npz part at `out` (fsynced); deterministic."""
     t0 = time.perf_counter()
     gen = GenerateConfig.model_validate(cfg)
     part = generate_episodes(gen, split, first, count)
@@ -121,6 +122,9 @@ def generate_chunk(cfg: dict[str, Any], split: str, first: int, count: int, out:
 def generate_assemble(
     cfg: dict[str, Any], train_parts: list[str], val_parts: list[str], out_dir: str
 ) -> dict[str, Any]:
+    """Concatenate the parts into the train and val npz (staged, then renamed into `out_dir`), with metrics.
+
+    The parts are left in place: the dispatcher removes them only after the job commits SUCCEEDED."""
     gen = GenerateConfig.model_validate(cfg)
     out = Path(out_dir)
     stage = _staging(out, "generate_assemble")
@@ -139,6 +143,9 @@ def generate_assemble(
 def augment_train(
     dataset: str, spec: dict[str, Any], ck_dir: str, checkpoints: dict[str, str], only: list[str] | None = None
 ) -> dict[str, Any]:
+    """Train the augmentation models (φ, inverse dynamics, stitcher; `only` a subset) into `ck_dir`.
+
+    Checkpoints given in `checkpoints` are reused instead of trained; files are staged, then renamed."""
     s = AugmentSpec.model_validate(spec)
     history: list[tuple[str, int, dict[str, float]]] = []
     stage_dir = _staging(Path(ck_dir), "augment_train")
@@ -164,6 +171,7 @@ def _pool(dataset: str, spec_json: str, ck_dir: str) -> tuple[Any, Any, Any]:
 
 
 def augment_stitch(dataset: str, spec: dict[str, Any], ck_dir: str, first: int, count: int, out: str) -> dict[str, Any]:
+    """Stitch trajectories [first, first + count) over the pool of `dataset`; writes an .npy of states."""
     t0 = time.perf_counter()
     s = AugmentSpec.model_validate(spec)
     models, pool, index = _pool(dataset, s.model_dump_json(), ck_dir)
@@ -172,6 +180,7 @@ def augment_stitch(dataset: str, spec: dict[str, Any], ck_dir: str, first: int, 
 
 
 def augment_refine(spec: dict[str, Any], ck_dir: str, first: int, stitched: str, out: str) -> dict[str, Any]:
+    """Refine the stitched trajectories of one chunk (the stitcher regenerates every window)."""
     t0 = time.perf_counter()
     s = AugmentSpec.model_validate(spec)
     models = load_models(Path(ck_dir))
@@ -190,6 +199,7 @@ def augment_finalize(
     out_dir: str,
     replay_samples: int,
 ) -> dict[str, Any]:
+    """Label actions, write the augmented train/val npz, plot and manifest, and the metrics side by side."""
     s = AugmentSpec.model_validate(spec)
     models = load_models(Path(ck_dir), CPU_ONLY)  # action labelling only (not a GPU task)
     stitched = np.concatenate([np.load(p) for p in stitched_parts])
@@ -281,6 +291,7 @@ def _policy_and_env(checkpoint_dir: str, env: str, max_steps: int) -> tuple[Any,
 def evaluate_chunk(
     checkpoint_dir: str, env: str, episodes: list[list[int]], seed: int, max_steps: int, keep_paths: int = 2
 ) -> dict[str, Any]:
+    """Roll out `episodes` ([task_id, index] pairs) of a checkpoint on `env`; one env per worker, reused."""
     from dataclasses import asdict
 
     from scots_core.evaluate import Episode, run_episodes
