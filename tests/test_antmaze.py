@@ -246,3 +246,12 @@ def test_augmentation_defaults_follow_the_dataset():
     assert augment_spec("smoke", 0, None, "antmaze-medium-stitch-v0").stitch.episode_steps == 1001
     giant = augment_spec("smoke", 0, {"embed": {"discount": 0.98}}, "data/antmaze-giant-stitch-v0.npz")
     assert giant.stitch.episode_steps == 2001 and giant.embed.discount == 0.98  # overrides win
+
+
+def test_explore_data_follows_random_directions_with_the_explore_noise(ant_env):
+    cfg = default_generate_config("antmaze-medium-explore-v0", episodes=2, episode_length=31, seed=2)
+    assert cfg.action_noise == 1.0 and cfg.explore_redraw_every == 10
+    ds = generate_episodes(cfg, "train", 0, 2, env=ant_env)
+    assert ds.observations.shape == (62, 29)
+    # σ = 1 on top of a tanh action: the clip at ±1 binds far more often than with σ = 0.2
+    assert np.mean(np.abs(ds.actions) == 1.0) > 0.25
