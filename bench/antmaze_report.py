@@ -56,10 +56,11 @@ def dataset_tables() -> str:
     if not files:
         return "(no antmaze datasets generated yet)"
     runs = [json.loads(p.read_text()) for p in files]
-    speed = ["| dataset | rows | workers: seconds (rows/s) | byte-identical |", "|---|---|---|---|"]
+    speed = ["| dataset | rows | workers: seconds (rows/s) | same bytes on 1 and 2 workers |", "|---|---|---|---|"]
     for r in runs:
         cells = ", ".join(f"{x['workers']}: {x['seconds']:.0f} s ({x['rows_per_second']:.0f})" for x in r["runs"])
-        speed.append(f"| {r['dataset']} | {r['rows_total']} | {cells} | {r['byte_identical_across_runs']} |")
+        same = r["byte_identical_across_runs"] if len(r["runs"]) > 1 else "–"
+        speed.append(f"| {r['dataset']} | {r['rows_total']} | {cells} | {same} |")
     head = "| metric | " + " | ".join(r["dataset"].removeprefix("antmaze-").removesuffix("-v0") for r in runs) + " |"
     metrics = [head, "|---|" + "---|" * len(runs)]
     for label, key in KEYS:
