@@ -314,6 +314,15 @@ def load_npz(path: str | os.PathLike[str]) -> Dataset:
     return Dataset.from_arrays(arrays, source)
 
 
+def fsync_path(path: str | os.PathLike[str]) -> None:
+    """Flush a file's (or a folder's entries') data to the disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def save_npz(path: str | os.PathLike[str], dataset: Dataset, compress: bool = False) -> Path:
     """Write atomically (temp file + rename) and deterministically (fixed member timestamps)."""
     path = Path(path)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import shutil
 import tempfile
 import zipfile
@@ -22,7 +21,7 @@ import numpy as np
 from python_multipart.multipart import MultipartParser, parse_options_header
 from sqlalchemy.orm import Session
 
-from scots_core.datasets import load_npz
+from scots_core.datasets import fsync_path, load_npz
 from scots_core.envs import parse_env_id
 from scots_core.errors import DatasetError, UnknownNameError
 from service import repo
@@ -219,15 +218,6 @@ def check_npz_bounds(path: Path, max_bytes: int) -> None:
         raise
     except (zipfile.BadZipFile, ValueError, OSError, EOFError, NotImplementedError, RuntimeError) as exc:
         raise UploadError(f"file: {path.name}: not a readable npz archive: {exc}") from exc
-
-
-def fsync_path(path: Path) -> None:
-    """Flush a file's (or a folder's entries') data to the disk."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def store_dataset(

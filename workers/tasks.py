@@ -44,7 +44,7 @@ from scots_core.augment import (
     write_manifest,
 )
 from scots_core.config import AugmentSpec
-from scots_core.datasets import concat, load_npz, save_npz, val_path
+from scots_core.datasets import concat, fsync_path, load_npz, save_npz, val_path
 from scots_core.envs import make_env
 from scots_core.generate import GenerateConfig, generate_episodes
 from scots_core.metrics import MetricsConfig, dataset_metrics
@@ -61,15 +61,6 @@ FAULT_POINTS = frozenset({"after_write", "kill_after_write"})
 
 class InjectedFault(RuntimeError):
     """Raised by the fault-injection hook (tests only)."""
-
-
-def fsync_path(path: Path) -> None:
-    """Flush a file's (or a folder's entries') data to the disk."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _staging(dest: Path, task: str) -> Path:
