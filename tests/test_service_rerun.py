@@ -95,7 +95,7 @@ def test_every_chunk_kind_run_back_to_back_and_overlapping(tmp_path, clean, monk
 
 
 def test_a_chunk_slower_than_its_lease_lives_on_heartbeats(tmp_path):
-    spec = {**GEN, "episodes": 40, "chunk_episodes": 40, "seed": 8}
+    spec = {**GEN, "episodes": 160, "chunk_episodes": 160, "seed": 8}  # ~3 s: ten leases of 0.3 s
     with TestClient(create_app(settings_for(tmp_path, start_dispatcher=True, lease_seconds=0.3))) as c:
         done = _run(c, spec)
         chunks = c.get(f"/v1/jobs/{done['id']}/chunks").json()
