@@ -22,7 +22,7 @@ import torch
 from scots_core.config import EmbedConfig
 from scots_core.datasets import Dataset
 from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
-from scots_core.nets import MLP, EnsembleMLP
+from scots_core.nets import MLP, EnsembleMLP, polyak_, retain_freed_memory
 from scots_core.training import TrainLog
 
 
@@ -113,26 +113,29 @@ def train_embedding(
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
     device: DeviceLike = None,
+    bf16: bool = False,
 ) -> EmbeddingResult:
-    """Batches are drawn on the CPU and moved to `device` (`scots_core.device`); the encoder stays there."""
+    """Batches are drawn on the CPU and moved to `device` (`scots_core.device`); the encoder stays there.
+    Fused Adam and one foreach Polyak update per step (the per-parameter updates, to float rounding).
+    `bf16`: the hidden-layer matmuls under bfloat16 autocast (φ's output layer and the loss stay float32)."""
     dev = resolve_device(device)
+    retain_freed_memory()
     torch.manual_seed(seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xE3B]))
     sampler = GoalSampler.from_dataset(dataset)
     online = EnsembleMLP(2, dataset.obs_dim, cfg.hidden, cfg.latent_dim).to(dev)  # initialised on the CPU
     target = copy.deepcopy(online).requires_grad_(False)
-    opt = torch.optim.Adam(online.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(online.parameters(), lr=cfg.lr, fused=True)
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
     for step in range(1, cfg.steps + 1):
         np_batch = sampler.sample(rng, cfg.batch_size, cfg.discount, cfg.p_trajgoal, cfg.p_randomgoal)
         batch = {k: to_tensor(v, dev) for k, v in np_batch.items()}
-        loss, info = ivl_loss(online, target, batch, cfg)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+            loss, info = ivl_loss(online, target, batch, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        with torch.no_grad():
-            for p, tp in zip(online.parameters(), target.parameters(), strict=True):
-                tp.lerp_(p, cfg.tau)
+        polyak_(online.parameters(), target.parameters(), cfg.tau)
         if log.due(step):
             log.add(step, info)
     return EmbeddingResult(online.member(0).eval(), log.rows)

@@ -1,16 +1,71 @@
-"""Network building blocks: MLPs (single and ensembled) and the DiT-1D denoiser.
+"""Network building blocks: MLPs (single and ensembled), the Polyak update, and the DiT-1D denoiser.
 
 Shapes are written [batch, ...]; E = ensemble members, H = window length, D = d_model.
+
+Both MLPs take `frozen=True` to evaluate with detached parameters (gradients reach the input, never the
+weights: what a DDPG actor loss needs from its critic), and under bfloat16 autocast they run their output
+layer in float32: value targets such as r + γ·V with |V| ~ 100 need float32's 24-bit mantissa (bfloat16
+rounds 100 to steps of 0.5), while the hidden matmuls, which hold almost all the FLOPs, run in bfloat16.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import itertools
 import math
+from collections.abc import Iterable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+
+def polyak_(online: Iterable[torch.Tensor], target: Iterable[torch.Tensor], rate: float) -> None:
+    """target <- target + rate · (online - target), pairwise, in place: one foreach kernel over all tensors."""
+    tgt, src = list(target), list(online)
+    if len(tgt) != len(src):
+        raise ValueError(f"polyak_: {len(src)} online tensors but {len(tgt)} targets")
+    with torch.no_grad():
+        torch._foreach_lerp_(tgt, src, rate)
+
+
+@functools.cache
+def retain_freed_memory() -> bool:
+    """Keep freed tensor memory in the process heap for reuse (glibc malloc; a no-op elsewhere).
+
+    glibc serves blocks above a size threshold with fresh mmap pages and unmaps them on free, and trims the
+    heap top; a training step allocates and frees the same activation sizes every step, so each step
+    page-faults its working set back in (hundreds to thousands of faults per agent step at batch 256).
+    Raising the mmap threshold to its 32 MiB maximum and the trim threshold to 1 GiB keeps that memory
+    mapped (RSS stays at the peak working set). Process-wide, called once by the training loops.
+    Returns whether the settings were applied."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    return bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
+
+
+def _param(p: torch.Tensor | None, frozen: bool) -> torch.Tensor | None:
+    return p.detach() if frozen and p is not None else p
+
+
+def _output_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """F.linear, in float32 when autocast is on (see the module docstring)."""
+    if torch.is_autocast_enabled(x.device.type):
+        with torch.autocast(x.device.type, enabled=False):
+            return F.linear(x.float(), weight, bias)
+    return F.linear(x, weight, bias)
+
+
+def _output_baddbmm(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """torch.baddbmm, in float32 when autocast is on."""
+    if torch.is_autocast_enabled(x.device.type):
+        with torch.autocast(x.device.type, enabled=False):
+            return torch.baddbmm(b, x.float(), w)
+    return torch.baddbmm(b, x, w)
 
 
 class MLP(nn.Module):
@@ -32,8 +87,20 @@ class MLP(nn.Module):
                 nn.init.xavier_uniform_(m.weight)
                 nn.init.zeros_(m.bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+    def forward(self, x: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        if not frozen and not torch.is_autocast_enabled(x.device.type):
+            return self.net(x)
+        layers = list(self.net)
+        for m in layers[:-1]:
+            if isinstance(m, nn.Linear):
+                x = F.linear(x, _param(m.weight, frozen), _param(m.bias, frozen))
+            elif isinstance(m, nn.LayerNorm):
+                x = F.layer_norm(x, m.normalized_shape, _param(m.weight, frozen), _param(m.bias, frozen), m.eps)
+            else:
+                x = m(x)
+        out = layers[-1]
+        assert isinstance(out, nn.Linear)
+        return _output_linear(x, _param(out.weight, frozen), _param(out.bias, frozen))
 
 
 class EnsembleMLP(nn.Module):
@@ -57,16 +124,19 @@ class EnsembleMLP(nn.Module):
             self.ln_b.append(nn.Parameter(torch.zeros(members, 1, h)))
         self.members = members
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        """[B, in] (shared by every member) or [E, B, in] -> [E, B, out]."""
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(self.members, -1, -1)
         n = len(self.weights)
-        for k in range(n):
-            x = torch.baddbmm(self.biases[k], x, self.weights[k])
-            if k < n - 1:
-                x = F.gelu(x)
-                x = F.layer_norm(x, x.shape[-1:], eps=1e-5) * self.ln_w[k] + self.ln_b[k]
-        return x
+        for k in range(n - 1):
+            x = torch.baddbmm(_param(self.biases[k], frozen), x, _param(self.weights[k], frozen))
+            x = F.gelu(x)
+            # per-member affine b + LN(x)·w in one addcmul pass, in the activations' dtype (bfloat16 under
+            # autocast: mixed-dtype elementwise kernels are several times slower on the CPU)
+            ln_w, ln_b = _param(self.ln_w[k], frozen).to(x.dtype), _param(self.ln_b[k], frozen).to(x.dtype)
+            x = torch.addcmul(ln_b, F.layer_norm(x, x.shape[-1:], eps=1e-5), ln_w)
+        return _output_baddbmm(_param(self.biases[-1], frozen), x, _param(self.weights[-1], frozen))
 
     def member(self, e: int) -> MLP:
         """Member e as a plain `MLP` (for inference and export)."""

@@ -8,13 +8,19 @@ trajectory whose last transition is f(i), a goal is
     a uniformly random dataset state        with p_random.
 Rewards are 0 when the goal index equals i (success) else -1; masks are 1 - success. Value/critic goals and
 actor goals are drawn independently, each with its own probabilities.
+
+Training step (`train_agent`): one vectorised batch draw, the agent's losses as tensors (no host sync; floats
+only on logged steps), fused Adam (one kernel over all parameters), one foreach Polyak update; freed
+activations stay in the heap (`scots_core.nets.retain_freed_memory`). `bf16` runs the hidden-layer matmuls
+under bfloat16 autocast (AMX / AVX512-BF16 CPUs, GPUs) with float32 outputs and float32 optimiser state;
+`threads` pins torch's intra-op threads (1 per training when trainings share cores).
 """
 
 from __future__ import annotations
 
 import copy
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -25,7 +31,7 @@ from torch import nn
 
 from scots_core.datasets import Dataset
 from scots_core.device import DeviceLike, resolve_device, to_tensor
-from scots_core.nets import MLP
+from scots_core.nets import MLP, polyak_, retain_freed_memory
 from scots_core.training import TrainLog
 
 
@@ -53,6 +59,7 @@ class AgentConfig(BaseModel):
     subgoal_steps: int = Field(25, gt=0, description="Steps to the subgoal state (HIQL's low-level goal)")
     log_every: int = Field(1000, gt=0, description="Steps between logged metric rows")
     threads: int = Field(2, gt=0, description="torch threads while training")
+    bf16: bool = Field(False, description="bfloat16 autocast for the hidden-layer matmuls while training")
 
 
 @dataclass
@@ -144,27 +151,33 @@ class GaussianActor(nn.Module):
 
 
 def polyak(online: nn.Module, target: nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for p, tp in zip(online.parameters(), target.parameters(), strict=True):
-            tp.lerp_(p, tau)
+    """Target parameters <- lerp(target, online, tau), in one foreach call."""
+    polyak_(online.parameters(), target.parameters(), tau)
 
 
 def frozen_copy(module: nn.Module) -> nn.Module:
     return copy.deepcopy(module).requires_grad_(False)
 
 
-def ddpg_bc_loss(q: torch.Tensor, log_prob: torch.Tensor, alpha: float) -> tuple[torch.Tensor, dict[str, float]]:
+Info = dict[str, torch.Tensor]  # detached scalar tensors, turned into floats only when logged
+
+
+def ddpg_bc_loss(q: torch.Tensor, log_prob: torch.Tensor, alpha: float) -> tuple[torch.Tensor, Info]:
     """-Q(s, μ, g) / stopgrad(mean |Q|) - α log π(a | s, g), both means over the batch."""
     q_loss = -q.mean() / (q.abs().mean().detach() + 1e-6)
     bc_loss = -(alpha * log_prob).mean()
-    return q_loss + bc_loss, {"actor/q_loss": float(q_loss.detach()), "actor/bc_loss": float(bc_loss.detach())}
+    return q_loss + bc_loss, {"actor/q_loss": q_loss.detach(), "actor/bc_loss": bc_loss.detach()}
 
 
-def awr_loss(adv: torch.Tensor, log_prob: torch.Tensor, alpha: float) -> tuple[torch.Tensor, dict[str, float]]:
+def awr_loss(adv: torch.Tensor, log_prob: torch.Tensor, alpha: float) -> tuple[torch.Tensor, Info]:
     """-mean(min(exp(α · adv), 100) · log π): advantage-weighted regression."""
     w = torch.clamp(torch.exp(alpha * adv.detach()), max=100.0)
     loss = -(w * log_prob).mean()
-    return loss, {"adv": float(adv.mean().detach()), "weight": float(w.mean()), "loss": float(loss.detach())}
+    return loss, {"adv": adv.mean().detach(), "weight": w.mean().detach(), "loss": loss.detach()}
+
+
+def as_floats(info: Mapping[str, torch.Tensor | float]) -> dict[str, float]:
+    return {k: float(v) for k, v in info.items()}
 
 
 def expectile_loss(adv: torch.Tensor, diff: torch.Tensor, expectile: float) -> torch.Tensor:
@@ -179,8 +192,14 @@ class GCAgent(nn.Module):
     name: ClassVar[str]
     cfg: Any
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        """(total loss, named detached scalars): what the training loop runs, with no host synchronisation."""
         raise NotImplementedError
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        """`losses` with the named scalars as floats."""
+        total, info = self.losses(batch)
+        return total, as_floats(info)
 
     def update_targets(self) -> None:
         """Polyak-average target networks (after every optimiser step); no-op for agents without any."""
@@ -207,23 +226,26 @@ def train_agent(
 ) -> TrainResult:
     """Adam over all the agent's parameters on the sum of its losses, then the target update, every step.
 
-    The agent is moved to `device` (`scots_core.device`) and stays there; batches are drawn on the CPU."""
+    The agent is moved to `device` (`scots_core.device`) and stays there; batches are drawn on the CPU.
+    Adam is the fused implementation (the same update as the per-parameter loop, to float rounding)."""
     dev = resolve_device(device)
     torch.set_num_threads(cfg.threads)
+    retain_freed_memory()
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xA6E]))
     agent.to(dev)
-    opt = torch.optim.Adam([p for p in agent.parameters() if p.requires_grad], lr=cfg.lr)
+    opt = torch.optim.Adam([p for p in agent.parameters() if p.requires_grad], lr=cfg.lr, fused=True)
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
     agent.train()
     t0 = time.perf_counter()
     for step in range(1, cfg.steps + 1):
         batch = {k: to_tensor(v, dev) for k, v in sampler.sample(rng, cfg).items()}
-        loss, info = agent.loss(batch)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            loss, info = agent.losses(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         agent.update_targets()
         if log.due(step):
-            log.add(step, {**info, "train/steps_per_s": step / (time.perf_counter() - t0)})
+            log.add(step, {**as_floats(info), "train/steps_per_s": step / (time.perf_counter() - t0)})
     agent.eval()
     return TrainResult(agent, log.rows, time.perf_counter() - t0)

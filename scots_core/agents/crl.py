@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from pydantic import Field
 
-from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, ddpg_bc_loss
+from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, Info, ddpg_bc_loss
 from scots_core.nets import EnsembleMLP
 
 
@@ -47,35 +47,35 @@ class CRL(GCAgent):
         psi = self.g_encoder(g)
         return phi @ psi.transpose(1, 2) / math.sqrt(self.cfg.latent_dim)
 
-    def log_q(self, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        """[2, B] matched logits φ_i(s_j, a_j)·ψ_i(g_j) / sqrt(d)."""
-        phi = self.sa_encoder(torch.cat([s, a], -1))
-        psi = self.g_encoder(g)
+    def log_q(self, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        """[2, B] matched logits φ_i(s_j, a_j)·ψ_i(g_j) / sqrt(d) (`frozen`: no gradient into the encoders)."""
+        phi = self.sa_encoder(torch.cat([s, a], -1), frozen=frozen)
+        psi = self.g_encoder(g, frozen=frozen)
         return (phi * psi).sum(-1) / math.sqrt(self.cfg.latent_dim)
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
         s, a, g = batch["observations"], batch["actions"], batch["value_goals"]
+        b = len(s)
         logits = self.logits(s, a, g)
-        eye = torch.eye(len(s), device=s.device).expand_as(logits)
+        eye = torch.eye(b, device=s.device, dtype=logits.dtype).expand_as(logits)
         critic_loss = F.binary_cross_entropy_with_logits(logits, eye)
-        diag = torch.diagonal(logits, dim1=1, dim2=2).detach()
-        correct = (logits.detach().argmax(-1) == torch.arange(len(s), device=s.device)).float().mean()
+        with torch.no_grad():
+            detached = logits.detach()
+            diag = torch.diagonal(detached, dim1=1, dim2=2)
+            correct = (detached.argmax(-1) == torch.arange(b, device=s.device)).float().mean()
+            logits_neg = (detached.sum((1, 2)) - diag.sum(-1)).mean() / (b**2 - b)
 
         ga = batch["actor_goals"]
         mean = self.actor(torch.cat([s, ga], -1))
-        self.sa_encoder.requires_grad_(False)
-        self.g_encoder.requires_grad_(False)
-        q_pi = self.log_q(s, mean.clamp(-1, 1), ga).min(0).values
-        self.sa_encoder.requires_grad_(True)
-        self.g_encoder.requires_grad_(True)
+        q_pi = self.log_q(s, mean.clamp(-1, 1), ga, frozen=True).min(0).values
         actor_loss, actor_info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
 
         info = {
-            "critic/loss": float(critic_loss.detach()),
-            "critic/logits_pos": float(diag.mean()),
-            "critic/logits_neg": float((logits.detach().sum((1, 2)) - diag.sum(-1)).mean() / (len(s) ** 2 - len(s))),
-            "critic/accuracy": float(correct),
-            "actor/loss": float(actor_loss.detach()),
+            "critic/loss": critic_loss.detach(),
+            "critic/logits_pos": diag.mean(),
+            "critic/logits_neg": logits_neg,
+            "critic/accuracy": correct,
+            "actor/loss": actor_loss.detach(),
             **actor_info,
         }
         return critic_loss + actor_loss, info

@@ -11,7 +11,7 @@ from typing import Literal
 import torch
 from pydantic import Field
 
-from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent
+from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, Info
 
 
 class GCBCConfig(AgentConfig):
@@ -26,12 +26,12 @@ class GCBC(GCAgent):
         self.cfg = cfg
         self.actor = GaussianActor(2 * obs_dim, cfg.hidden, act_dim)
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
         mean = self.actor(torch.cat([batch["observations"], batch["actor_goals"]], -1))
         log_prob = GaussianActor.log_prob(mean, batch["actions"])
         loss = -log_prob.mean()
-        mse = ((mean - batch["actions"]) ** 2).mean()
-        return loss, {"actor/loss": float(loss.detach()), "actor/mse": float(mse.detach())}
+        mse = ((mean.detach() - batch["actions"]) ** 2).mean()
+        return loss, {"actor/loss": loss.detach(), "actor/mse": mse}
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:

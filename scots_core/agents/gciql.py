@@ -18,6 +18,7 @@ from scots_core.agents.common import (
     AgentConfig,
     GaussianActor,
     GCAgent,
+    Info,
     ddpg_bc_loss,
     expectile_loss,
     frozen_copy,
@@ -43,14 +44,16 @@ class GCIQL(GCAgent):
         self.target_critic = frozen_copy(self.critic)
         self.actor = GaussianActor(2 * obs_dim, cfg.hidden, act_dim)
 
-    def q(self, critic: torch.nn.Module, s: torch.Tensor, g: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """[2, B] twin Q values."""
-        return critic(torch.cat([s, g, a], -1))[..., 0]
+    def q(
+        self, critic: EnsembleMLP, s: torch.Tensor, g: torch.Tensor, a: torch.Tensor, frozen: bool = False
+    ) -> torch.Tensor:
+        """[2, B] twin Q values (`frozen`: no gradient into the critic's weights)."""
+        return critic(torch.cat([s, g, a], -1), frozen=frozen)[..., 0]
 
     def v(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         return self.value(torch.cat([s, g], -1))[..., 0]
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
         s, a, s2 = batch["observations"], batch["actions"], batch["next_observations"]
         g, r, m = batch["value_goals"], batch["rewards"], batch["masks"]
         with torch.no_grad():
@@ -65,17 +68,15 @@ class GCIQL(GCAgent):
 
         ga = batch["actor_goals"]
         mean = self.actor(torch.cat([s, ga], -1))
-        self.critic.requires_grad_(False)
-        q_pi = self.q(self.critic, s, ga, mean.clamp(-1, 1)).min(0).values
-        self.critic.requires_grad_(True)
+        q_pi = self.q(self.critic, s, ga, mean.clamp(-1, 1), frozen=True).min(0).values
         actor_loss, actor_info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
 
         info = {
-            "value/loss": float(value_loss.detach()),
-            "value/v_mean": float(v.detach().mean()),
-            "critic/loss": float(critic_loss.detach()),
-            "critic/q_mean": float(q.detach().mean()),
-            "actor/loss": float(actor_loss.detach()),
+            "value/loss": value_loss.detach(),
+            "value/v_mean": v.detach().mean(),
+            "critic/loss": critic_loss.detach(),
+            "critic/q_mean": q.detach().mean(),
+            "actor/loss": actor_loss.detach(),
             **actor_info,
         }
         return value_loss + critic_loss + actor_loss, info

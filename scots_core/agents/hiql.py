@@ -9,6 +9,10 @@ actor into the representation), AWR weight exp(α_l (V(s', w) - V(s, w))) capped
 High actor π_h(z | s, g) predicts the representation of the subgoal target t (`subgoal_steps` ahead, not
 past g), AWR weight exp(α_h (V(t, g) - V(s, g))). V in the actor weights = mean of the online twins.
 Acting: z = normalised high-actor mean, then the low actor's mean action clipped to [-1, 1].
+
+The gradient-free evaluations of a step run as two batched forwards: the target twins on (s, g) and (s', g)
+together, and the online value on the four actor-weight pairs together with the representations both actors
+need (φ([s; w]) is the one the value computes for V(s, w)).
 """
 
 from __future__ import annotations
@@ -20,7 +24,16 @@ import torch
 from pydantic import Field
 from torch import nn
 
-from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, awr_loss, expectile_loss, frozen_copy, polyak
+from scots_core.agents.common import (
+    AgentConfig,
+    GaussianActor,
+    GCAgent,
+    Info,
+    awr_loss,
+    expectile_loss,
+    frozen_copy,
+    polyak,
+)
 from scots_core.nets import MLP, EnsembleMLP
 
 
@@ -53,7 +66,11 @@ class TwinValue(nn.Module):
         self.heads = EnsembleMLP(2, obs_dim + rep_dim, hidden, 1)
 
     def forward(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        return self.heads(torch.cat([s, self.rep(s, g)], -1))[..., 0]  # [2, B]
+        return self.of_rep(s, self.rep(s, g))  # [2, B]
+
+    def of_rep(self, s: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """[2, B] twin values at states s [B, obs] with goal representations z [B, rep_dim]."""
+        return self.heads(torch.cat([s, z], -1))[..., 0]
 
 
 class HIQL(GCAgent):
@@ -67,12 +84,13 @@ class HIQL(GCAgent):
         self.low_actor = GaussianActor(obs_dim + cfg.rep_dim, cfg.hidden, act_dim)
         self.high_actor = GaussianActor(2 * obs_dim, cfg.hidden, cfg.rep_dim)
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
         s, a, s2 = batch["observations"], batch["actions"], batch["next_observations"]
         g, r, m = batch["value_goals"], batch["rewards"], batch["masks"]
-        gamma, cfg = self.cfg.discount, self.cfg
+        gamma, cfg, b = self.cfg.discount, self.cfg, len(s)
         with torch.no_grad():
-            tv, tv_next = self.target_value(s, g), self.target_value(s2, g)
+            tv_both = self.target_value(torch.cat([s, s2]), torch.cat([g, g]))  # [2, 2B]
+            tv, tv_next = tv_both[:, :b], tv_both[:, b:]
             adv = r + gamma * m * tv_next.min(0).values - tv.mean(0)
             q = r + gamma * m * tv_next
         v = self.value(s, g)
@@ -80,18 +98,21 @@ class HIQL(GCAgent):
 
         w, ga, t = batch["low_goals"], batch["actor_goals"], batch["high_targets"]
         with torch.no_grad():
-            low_adv = self.value(s2, w).mean(0) - self.value(s, w).mean(0)
-            high_adv = self.value(t, ga).mean(0) - self.value(s, ga).mean(0)
-            w_rep = self.value.rep(s, w)
-            t_rep = self.value.rep(s, t)
+            # representations of (s', w), (s, w), (t, ga), (s, ga) for the four values, and of (s, t)
+            states = torch.cat([s2, s, t, s])
+            reps = self.value.rep(torch.cat([states, s]), torch.cat([w, w, ga, ga, t]))  # [5B, rep]
+            vals = self.value.of_rep(states, reps[: 4 * b]).mean(0)  # [4B]
+            low_adv = vals[:b] - vals[b : 2 * b]
+            high_adv = vals[2 * b : 3 * b] - vals[3 * b : 4 * b]
+            w_rep, t_rep = reps[b : 2 * b], reps[4 * b :]
         low_mean = self.low_actor(torch.cat([s, w_rep], -1))
         low_loss, low_info = awr_loss(low_adv, GaussianActor.log_prob(low_mean, a), cfg.alpha)
         high_mean = self.high_actor(torch.cat([s, ga], -1))
         high_loss, high_info = awr_loss(high_adv, GaussianActor.log_prob(high_mean, t_rep), cfg.alpha)
 
         info = {
-            "value/loss": float(value_loss.detach()),
-            "value/v_mean": float(v.detach().mean()),
+            "value/loss": value_loss.detach(),
+            "value/v_mean": v.detach().mean(),
             **{f"low_actor/{k}": x for k, x in low_info.items()},
             **{f"high_actor/{k}": x for k, x in high_info.items()},
         }

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from pydantic import Field
 from torch import nn
 
-from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, ddpg_bc_loss
+from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, Info, ddpg_bc_loss
 from scots_core.nets import MLP
 
 
@@ -38,8 +38,11 @@ class QRLConfig(AgentConfig):
 
 
 def interval_union_length(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Total length of the union of [x_i, max(x_i, y_i)] over the last dim: [..., m] -> [...]."""
+    """Total length of the union of [x_i, max(x_i, y_i)] over the last dim: [..., m] -> [...].
+
+    y may carry extra leading dims ([N, ..., m] -> [N, ...]): N right-hand sides share one sort of x."""
     lo, order = torch.sort(x, dim=-1)
+    lo, order = lo.expand(y.shape), order.expand(y.shape)
     hi = torch.gather(torch.maximum(x, y), -1, order)
     reach = torch.cummax(hi, dim=-1).values  # furthest right end among intervals starting before i
     prev = torch.cat([torch.full_like(reach[..., :1], -math.inf), reach[..., :-1]], -1)
@@ -55,12 +58,15 @@ class IQE(nn.Module):
         self.raw_weight = nn.Parameter(torch.tensor(0.0))
 
     def components_of(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        shape = (*x.shape[:-1], self.k, x.shape[-1] // self.k)
-        return interval_union_length(x.reshape(shape), y.reshape(shape))  # [..., K]
+        m = x.shape[-1] // self.k
+        xs, ys = x.reshape(*x.shape[:-1], self.k, m), y.reshape(*y.shape[:-1], self.k, m)
+        return interval_union_length(xs, ys)  # [..., K]
 
-    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, y: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        """d(x, y) [...] for latents [..., latent_dim] (`frozen`: no gradient into the mixing weight)."""
         d = self.components_of(x, y)
-        w = torch.sigmoid(self.raw_weight)
+        raw = self.raw_weight.detach() if frozen else self.raw_weight
+        w = torch.sigmoid(raw)
         return w * d.max(-1).values + (1 - w) * d.mean(-1)
 
 
@@ -76,44 +82,40 @@ class QRL(GCAgent):
         self.raw_lam = nn.Parameter(torch.tensor(0.0))
         self.actor = GaussianActor(2 * obs_dim, cfg.hidden, act_dim)
 
-    def next_latent(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        return z + self.dynamics(torch.cat([z, a], -1))
+    def next_latent(self, z: torch.Tensor, a: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        return z + self.dynamics(torch.cat([z, a], -1), frozen=frozen)
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
         s, a, s2, g = batch["observations"], batch["actions"], batch["next_observations"], batch["value_goals"]
         b = len(s)
         z_all = self.encoder(torch.cat([s, s2, g]))
         z, z2, zg = z_all[:b], z_all[b : 2 * b], z_all[2 * b :]
-        d_neg = self.metric(z, zg)
-        d_pos = self.metric(z, z2)
+        d_neg, d_pos = self.metric(z, torch.stack([zg, z2]))  # one sort of z for both
         dist_loss = (100.0 * F.softplus(5.0 - d_neg / 100.0)).mean()
         c = (F.relu(d_pos - 1.0) ** 2).mean() - self.cfg.eps**2
         lam = F.softplus(self.raw_lam)
         lam_loss = lam.detach() * c - lam * c.detach()
 
+        # the dynamics and actor terms see φ and the metric's weight as constants
         zd, z2d = z.detach(), z2.detach()
-        self.metric.requires_grad_(False)
         pred = self.next_latent(zd, a)
-        dyn_loss = (self.metric(pred, z2d) + self.metric(z2d, pred)).mean()
+        dyn_loss = (self.metric(pred, z2d, frozen=True) + self.metric(z2d, pred, frozen=True)).mean()
 
         ga = batch["actor_goals"]
         mean = self.actor(torch.cat([s, ga], -1))
-        self.dynamics.requires_grad_(False)
         with torch.no_grad():
-            zs, zga = self.encoder(s), self.encoder(ga)
-        q_pi = -self.metric(self.next_latent(zs, mean.clamp(-1, 1)), zga)
-        self.dynamics.requires_grad_(True)
-        self.metric.requires_grad_(True)
+            zga = self.encoder(ga)
+        q_pi = -self.metric(self.next_latent(zd, mean.clamp(-1, 1), frozen=True), zga, frozen=True)
         actor_loss, actor_info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
 
         info = {
-            "value/dist_loss": float(dist_loss.detach()),
-            "value/d_neg": float(d_neg.detach().mean()),
-            "value/d_pos": float(d_pos.detach().mean()),
-            "value/constraint": float(c.detach()),
-            "value/lambda": float(lam.detach()),
-            "dynamics/loss": float(dyn_loss.detach()),
-            "actor/loss": float(actor_loss.detach()),
+            "value/dist_loss": dist_loss.detach(),
+            "value/d_neg": d_neg.detach().mean(),
+            "value/d_pos": d_pos.detach().mean(),
+            "value/constraint": c.detach(),
+            "value/lambda": lam.detach(),
+            "dynamics/loss": dyn_loss.detach(),
+            "actor/loss": actor_loss.detach(),
             **actor_info,
         }
         return dist_loss + lam_loss + dyn_loss + actor_loss, info
