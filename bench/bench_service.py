@@ -1,17 +1,32 @@
-"""Benchmark the service: status-endpoint latency under 100 concurrent clients (a real uvicorn server on
-loopback), results-table query time over 10k runs, and stitching scaling from 1 to 2 Ray workers.
+"""Benchmark the service against its floor, side by side in one run, with the dispatcher on (as users run it).
 
-Prints tables and writes bench/results/service.json. Usage:
-    .venv/bin/python bench/bench_service.py [--runs 10000] [--clients 100] [--requests 20]
+- The floor: bench/bare_app.py (bare FastAPI + one pooled DB connection per thread, one SELECT by id) served
+  by the same uvicorn from the same venv, on the same database.
+- Saturation: `wrk -t1 -c100 -d10s` of `GET /v1/jobs/{id}` (req/s), service and floor.
+- Paced: `hey -z 20s -c 100 -q 2` (100 clients polling at 2 req/s each): p99 and errors, service and floor.
+- The ablation table (`GET /v1/results/table`, grouped by one param over `--runs` runs of 7 metric rows each).
+- Ray: the same 4 stitching chunks on a local Ray of 1 and then 2 CPUs (bit-identical outputs checked).
+
+Load generators: Debian's `wrk` and `hey` (apt-get install wrk hey), on loopback. Prints a table and writes
+bench/results/service.json (service_postgresql.json with --database postgresql). Usage:
+    .venv/bin/python bench/bench_service.py [--database sqlite|postgresql] [--runs 10000] [--skip-ray]
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
+import hashlib
 import json
+import os
+import re
+import shutil
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -19,52 +34,139 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from service.localserver import local_server
+from service.localserver import free_port, local_server
 
 TOKEN = "bench"
+ROOT = Path(__file__).resolve().parent.parent
+TARGETS = {"saturation_ratio_min": 0.5, "paced_p99_ratio_max": 2.0, "table_ms_max": 50.0, "ray_speedup_min": 1.8}
+METRIC_STEPS = 7  # metric rows per run: 10k runs -> 70k rows
 
 
-def seed_runs(data_dir: Path, runs: int) -> str:
-    """Write `runs` finished augment jobs with params and metrics straight into a migrated database."""
+def seed_runs(db_url: str, runs: int) -> str:
+    """`runs` finished augment jobs with params and metrics, inserted in bulk into a migrated database; returns
+    the id of one of them (the job the status benchmarks poll)."""
     from service import repo
     from service.db import make_engine, session_factory
     from service.migrate import upgrade_head
-    from service.models import JobStatus
-    from service.settings import Settings
+    from service.models import Job, JobStatus, Metric, Param, utcnow
 
-    settings = Settings(data_dir=data_dir, token=TOKEN)
-    upgrade_head(settings.db_url)
-    factory = session_factory(make_engine(settings.db_url))
+    upgrade_head(db_url)
+    engine = make_engine(db_url)
     rng = np.random.default_rng(0)
-    job_id = ""
-    with factory.begin() as s:
-        for i in range(runs):
-            beta, seed = [0, 1, 2, 4, 8][i % 5], i // 5
-            job, _ = repo.create_job(s, "augment", {"i": i}, f"hash{i}", f"key{i}")
-            repo.write_params(s, job.id, {"augment.stitch.beta": beta, "augment.seed": seed, "profile": "cpu"})
-            repo.append_metrics(s, job.id, [("data/coverage", step, float(rng.random())) for step in range(3)])
-            repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.SUCCEEDED)
-            job_id = job.id
-    return job_id
+    jobs, params, metrics = [], [], []
+    for i in range(runs):
+        beta, seed = [0, 1, 2, 4, 8][i % 5], i // 5
+        jid = repo.new_id()
+        spec = {"kind": "augment", "profile": "cpu", "seed": seed, "stitch": {"beta": beta}}
+        now = utcnow()
+        jobs.append(
+            dict(
+                id=jid, kind="augment", status=JobStatus.SUCCEEDED, spec=spec, config_hash=f"{i:064x}",
+                idempotency_key=f"key{i}", parent_id=None, message="done", result={"artifacts": []},
+                cancel_requested=False, created_at=now, started_at=now, finished_at=now,
+            )
+        )  # fmt: skip
+        for key, value in {"augment.stitch.beta": beta, "augment.seed": seed, "profile": "cpu"}.items():
+            params.append(dict(job_id=jid, key=key, value=json.dumps(value)))
+        metrics += [dict(job_id=jid, key="data/coverage", step=s, value=float(rng.random())) for s in range(5)]
+        metrics += [dict(job_id=jid, key="data/size", step=0, value=1000.0), dict(job_id=jid, key="s", step=0, value=1)]
+    with session_factory(engine).begin() as s:
+        for model, rows in ((Job, jobs), (Param, params), (Metric, metrics)):
+            for start in range(0, len(rows), 5000):
+                s.execute(model.__table__.insert(), rows[start : start + 5000])
+    engine.dispose()
+    return str(jobs[len(jobs) // 2]["id"])
 
 
-async def hammer(url: str, job_id: str, clients: int, requests: int) -> list[float]:
-    lat: list[float] = []
-    async with httpx.AsyncClient(base_url=url, timeout=60, limits=httpx.Limits(max_connections=clients)) as client:
+def wait_up(url: str, proc: subprocess.Popen[bytes], what: str, timeout: float = 120) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            if httpx.get(f"{url}/v1/health", timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            break
+        time.sleep(0.2)
+    raise RuntimeError(f"{what} did not come up")
 
-        async def one_client() -> None:
-            for _ in range(requests):
-                t0 = time.perf_counter()
-                r = await client.get(f"/v1/jobs/{job_id}")
-                lat.append(time.perf_counter() - t0)
-                assert r.status_code == 200
 
-        await asyncio.gather(*(one_client() for _ in range(clients)))
-    return lat
+@contextmanager
+def bare_app(db_url: str) -> Iterator[str]:
+    port = free_port()
+    env = {**os.environ, "BARE_DATABASE_URL": db_url, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, str(ROOT / "bench" / "bare_app.py"), "--port", str(port)], env=env)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_up(url, proc, "bench/bare_app.py")
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(30)
 
 
-def stitch_scaling(data: Path) -> dict[str, float]:
-    """The same stitching chunks on a local Ray with 1 and then 2 CPUs (tasks of 1 CPU each)."""
+def saturation(url: str, seconds: int, connections: int) -> dict[str, float]:
+    """wrk -t1 -c<connections> -d<seconds>s: requests/s, and the non-2xx responses and socket errors."""
+    out = subprocess.run(
+        ["wrk", "-t1", f"-c{connections}", f"-d{seconds}s", "--timeout", "10s", url],
+        capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
+    non2xx = re.search(r"Non-2xx or 3xx responses:\s+(\d+)", out)
+    sock = re.search(r"Socket errors: connect (\d+), read (\d+), write (\d+), timeout (\d+)", out)
+    errors = (int(non2xx.group(1)) if non2xx else 0) + (sum(map(int, sock.groups())) if sock else 0)
+    return {"requests_per_s": rps, "errors": errors}
+
+
+def paced(url: str, seconds: int, clients: int, rate: float) -> dict[str, float]:
+    """hey -z <seconds>s -c <clients> -q <rate>: latency percentiles (ms) and errors (non-200 or failed)."""
+    out = subprocess.run(
+        ["hey", "-z", f"{seconds}s", "-c", str(clients), "-q", str(rate), "-t", "20", url],
+        capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    pct = {int(p): float(v) * 1e3 for p, v in re.findall(r"(\d+)%+ in ([\d.]+) secs", out)}
+    codes = {int(c): int(n) for c, n in re.findall(r"\[(\d+)\]\s+(\d+) responses", out)}
+    errors_section = out.split("Error distribution:")[1] if "Error distribution:" in out else ""
+    failed = sum(int(n) for n in re.findall(r"\[(\d+)\]", errors_section))
+    ok = codes.get(200, 0)
+    return {
+        "p50_ms": pct.get(50, float("nan")),
+        "p99_ms": pct.get(99, float("nan")),
+        "requests": ok + sum(n for c, n in codes.items() if c != 200) + failed,
+        "errors": sum(n for c, n in codes.items() if c != 200) + failed,
+    }
+
+
+def table_query(url: str, runs: int, repeats: int = 7) -> dict[str, float]:
+    params = {"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"}
+    times = []
+    with httpx.Client(base_url=url, timeout=120) as client:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            r = client.get("/v1/results/table", params=params)
+            times.append((time.perf_counter() - t0) * 1e3)
+            assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
+    return {"median_ms": statistics.median(times), "min_ms": min(times), "repeats": repeats}
+
+
+def measure_http(url: str, job_id: str, args: argparse.Namespace) -> dict[str, dict[str, float]]:
+    target = f"{url}/v1/jobs/{job_id}"
+    assert httpx.get(target, timeout=10).status_code == 200
+    subprocess.run(["wrk", "-t1", "-c10", "-d2s", target], capture_output=True, check=True)  # warm-up
+    return {
+        "saturation": saturation(target, args.duration, args.connections),
+        "paced": paced(target, args.paced_duration, args.clients, args.rate),
+    }
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def stitch_scaling(data: Path) -> dict[str, float | bool | str]:
+    """The same stitching chunks on a local Ray with 1 and then 2 CPUs (tasks of 1 CPU each), after every worker
+    built its pool: wall time, the warm-up (pool build) time, and whether both runs wrote the same bytes."""
     import ray
 
     from scots_core.augment import chunk_ranges, train_models
@@ -89,75 +191,152 @@ def stitch_scaling(data: Path) -> dict[str, float]:
     spec = spec.model_copy(update={"threads": 1})
     ck = Path(tempfile.mkdtemp()) / "ck"
     dataset = data / "pointmaze-medium-stitch-v0.npz"
+    if not dataset.exists():  # generated once (OGBench's protocol, 1000 episodes) and kept in --data
+        print(f"{dataset} missing: generating it (1000 episodes)")
+        workers = str(len(os.sched_getaffinity(0)))
+        scots = str(Path(sys.executable).parent / "scots")
+        cmd = [scots, "generate", dataset.stem, "--out", str(data), "--episodes", "1000", "--workers", workers]
+        subprocess.run(cmd, check=True)
     train_models(load_npz(dataset), spec, ck)
-    out: dict[str, float] = {}
+    out: dict[str, float | bool | str] = {"dataset": dataset.name, "episodes": int(load_npz(dataset).num_episodes)}
+    digests: dict[int, list[str]] = {}
     for cpus in (1, 2):
         ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
         task = ray.remote(num_cpus=1, max_retries=0)(augment_stitch)
-        ray.get(task.remote(str(dataset), spec.model_dump(mode="json"), str(ck), 0, 1, str(ck / "warm.npy")))
+        # one warm-up task per worker, concurrently: each worker process embeds the pool and builds its index
+        # once (workers.tasks._pool) and keeps it for every later chunk of the job; the timed chunks then
+        # measure the stitching itself on 1 and on 2 workers
+        warm = [
+            task.remote(str(dataset), spec.model_dump(mode="json"), str(ck), 0, 1, str(ck / f"warm{i}.npy"))
+            for i in range(cpus)
+        ]
+        t_warm = time.perf_counter()
+        ray.get(warm)
+        out[f"workers_{cpus}_warmup_s"] = time.perf_counter() - t_warm
         t0 = time.perf_counter()
+        parts = [(first, count, ck / f"w{cpus}_p{first}.npy") for first, count in chunk_ranges(spec)]
         refs = [
-            task.remote(str(dataset), spec.model_dump(mode="json"), str(ck), first, count, str(ck / f"p{first}.npy"))
-            for first, count in chunk_ranges(spec)
+            task.remote(str(dataset), spec.model_dump(mode="json"), str(ck), first, count, str(path))
+            for first, count, path in parts
         ]
         ray.get(refs, timeout=3600)
         out[f"workers_{cpus}_s"] = time.perf_counter() - t0
+        digests[cpus] = [_digest(p) for _, _, p in parts if p.exists()]
         ray.shutdown()
-    out["speedup_2_over_1"] = out["workers_1_s"] / out["workers_2_s"]
+    out["speedup_2_over_1"] = float(out["workers_1_s"]) / float(out["workers_2_s"])
+    out["bit_identical"] = digests[1] == digests[2] and len(digests[1]) > 0
+    shutil.rmtree(ck.parent, ignore_errors=True)
     return out
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--runs", type=int, default=10_000)
-    parser.add_argument("--clients", type=int, default=100)
-    parser.add_argument("--requests", type=int, default=20)
-    parser.add_argument("--data", type=Path, default=Path("runs/data"))
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "service.json")
-    args = parser.parse_args()
-    data_dir = Path(tempfile.mkdtemp(prefix="scots-bench-"))
-    t0 = time.perf_counter()
-    job_id = seed_runs(data_dir, args.runs)
-    t_seed = time.perf_counter() - t0
+@contextmanager
+def database(kind: str, data_dir: Path) -> Iterator[str]:
+    if kind == "sqlite":
+        yield f"sqlite:///{data_dir / 'scots.db'}"
+        return
+    from service.localpg import start_local_postgres
 
-    with local_server(data_dir, TOKEN, extra_env={"SCOTS_START_DISPATCHER": "false"}) as server:
-        lat = np.array(asyncio.run(hammer(server.url, job_id, args.clients, args.requests)))
-        table_times = []
-        params = {"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"}
-        for _ in range(5):
-            t0 = time.perf_counter()
-            r = httpx.get(f"{server.url}/v1/results/table", params=params, timeout=120)
-            table_times.append(time.perf_counter() - t0)
-            assert r.status_code == 200 and sum(row["n"] for row in r.json()) == args.runs
-    scaling = stitch_scaling(args.data)
+    pg = start_local_postgres(durable=True)
+    try:
+        yield pg.create_database("bench")
+    finally:
+        pg.stop()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--database", choices=["sqlite", "postgresql"], default="sqlite")
+    parser.add_argument("--runs", type=int, default=10_000)
+    parser.add_argument("--duration", type=int, default=10, help="wrk seconds")
+    parser.add_argument("--connections", type=int, default=100, help="wrk connections")
+    parser.add_argument("--paced-duration", type=int, default=20, help="hey seconds")
+    parser.add_argument("--clients", type=int, default=100, help="hey clients")
+    parser.add_argument("--rate", type=float, default=2.0, help="hey requests/s per client")
+    parser.add_argument("--skip-ray", action="store_true", help="leave out the Ray stitching scaling")
+    parser.add_argument("--data", type=Path, default=ROOT / "runs" / "data")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args()
+    for tool in ("wrk", "hey"):
+        if shutil.which(tool) is None:
+            sys.exit(f"{tool} not found: apt-get install -y wrk hey")
+    out_path = args.out or ROOT / "bench" / "results" / (
+        "service.json" if args.database == "sqlite" else f"service_{args.database}.json"
+    )
+    data_dir = Path(tempfile.mkdtemp(prefix="scots-bench-"))
+    with database(args.database, data_dir) as db_url:
+        t0 = time.perf_counter()
+        job_id = seed_runs(db_url, args.runs)
+        t_seed = time.perf_counter() - t0
+        with bare_app(db_url.replace("+psycopg", "")) as url:
+            bare = measure_http(url, job_id, args)
+        with local_server(data_dir, TOKEN, extra_env={"SCOTS_DATABASE_URL": db_url}) as server:
+            assert httpx.get(f"{server.url}/v1/health").json()["dispatcher"] is True
+            service = measure_http(server.url, job_id, args)
+            table = table_query(server.url, args.runs)
+    shutil.rmtree(data_dir, ignore_errors=True)
+    print(json.dumps({"bare_app": bare, "service": service, "results_table_ms": table}))  # before the Ray part
+    scaling = None if args.skip_ray else stitch_scaling(args.data)
+    sat_ratio = service["saturation"]["requests_per_s"] / bare["saturation"]["requests_per_s"]
+    p99_ratio = service["paced"]["p99_ms"] / bare["paced"]["p99_ms"]
     result = {
-        "status_latency_ms": {
-            "p50": float(np.percentile(lat, 50) * 1e3),
-            "p99": float(np.percentile(lat, 99) * 1e3),
-            "requests": len(lat),
-            "clients": args.clients,
-        },
-        "results_table_s": {"runs": args.runs, "median": float(np.median(table_times)), "min": float(min(table_times))},
+        "database": args.database,
+        "cpus": sorted(os.sched_getaffinity(0)),
+        "runs": args.runs,
+        "metric_rows": args.runs * METRIC_STEPS,
         "seed_runs_s": t_seed,
+        "dispatcher": True,
+        "bare_app": bare,
+        "service": service,
+        "saturation_ratio": sat_ratio,
+        "paced_p99_ratio": p99_ratio,
+        "results_table_ms": table,
         "stitch_scaling": scaling,
+        "targets": TARGETS,
+        "met": {
+            "saturation": sat_ratio >= TARGETS["saturation_ratio_min"],
+            "paced_p99": p99_ratio <= TARGETS["paced_p99_ratio_max"] and service["paced"]["errors"] == 0,
+            "table": table["median_ms"] <= TARGETS["table_ms_max"],
+            "ray": None if scaling is None else float(scaling["speedup_2_over_1"]) >= TARGETS["ray_speedup_min"],
+        },
     }
-    t = Table(title="service benchmarks")
-    t.add_column("measure")
-    t.add_column("value", justify="right")
+    t = Table(title=f"service vs bare FastAPI app ({args.database}, dispatcher on, CPUs {result['cpus']})")
+    for col in ("measure", "service", "bare app", "ratio", "target"):
+        t.add_column(col, justify="left" if col == "measure" else "right")
+    s_sat, b_sat = service["saturation"], bare["saturation"]
     t.add_row(
-        f"GET /v1/jobs/{{id}} p50, {args.clients} concurrent clients", f"{result['status_latency_ms']['p50']:.1f} ms"
+        f"wrk -c{args.connections} GET /v1/jobs/{{id}} req/s",
+        f"{s_sat['requests_per_s']:.0f}",
+        f"{b_sat['requests_per_s']:.0f}",
+        f"{sat_ratio:.0%}",
+        ">= 50 %",
+    )
+    s_p, b_p = service["paced"], bare["paced"]
+    t.add_row(
+        f"hey -c{args.clients} -q{args.rate:g} p99 ms (errors)",
+        f"{s_p['p99_ms']:.1f} ({s_p['errors']})",
+        f"{b_p['p99_ms']:.1f} ({b_p['errors']})",
+        f"{p99_ratio:.2f}x",
+        "<= 2x, 0 errors",
     )
     t.add_row(
-        f"GET /v1/jobs/{{id}} p99, {args.clients} concurrent clients", f"{result['status_latency_ms']['p99']:.1f} ms"
+        f"results table, {args.runs} runs / {args.runs * METRIC_STEPS} metric rows (median ms)",
+        f"{table['median_ms']:.1f}",
+        "",
+        "",
+        "<= 50 ms",
     )
-    t.add_row(f"results table over {args.runs} runs (median of 5)", f"{result['results_table_s']['median']:.2f} s")
-    t.add_row("stitching, 4 chunks x 100 trajectories, 1 worker", f"{scaling['workers_1_s']:.1f} s")
-    t.add_row("stitching, same chunks, 2 workers", f"{scaling['workers_2_s']:.1f} s")
-    t.add_row("speed-up 2 over 1 worker", f"{scaling['speedup_2_over_1']:.2f}x")
+    if scaling is not None:
+        t.add_row(
+            "stitching 4 chunks, 1 -> 2 Ray workers (s)",
+            f"{scaling['workers_1_s']:.1f} -> {scaling['workers_2_s']:.1f}",
+            "",
+            f"{scaling['speedup_2_over_1']:.2f}x" + ("" if scaling["bit_identical"] else " (bytes differ!)"),
+            ">= 1.8x, bit-identical",
+        )
     Console().print(t)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out}")
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out_path}")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -15,9 +16,10 @@ from service import dashboard
 from service.api import artifacts, health, jobs
 from service.api import results as results_api
 from service.api.deps import require_read_token
-from service.db import make_engine, session_factory
+from service.db import make_engine, refresh_statistics, session_factory
 from service.migrate import upgrade_head
 from service.public import public_text
+from service.schemas import ERROR_RESPONSES
 from service.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -41,6 +43,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         upgrade_head(settings.db_url)  # once, before serving
         engine = make_engine(settings.db_url)
+        refresh_statistics(engine)
         app.state.settings = settings
         app.state.session_factory = session_factory(engine)
         app.state.token = settings.resolved_token()
@@ -50,6 +53,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
             app.state.dispatcher = Dispatcher(settings, app.state.session_factory)
             app.state.dispatcher.start()
+        # The process holds ~300k long-lived objects from its imports (torch, Ray, SQLAlchemy, pydantic): each
+        # full garbage collection would scan them all (~0.2 s on one core, a stall of every request in flight).
+        # Frozen, the collector only scans what requests allocate.
+        gc.collect()
+        gc.freeze()
         try:
             yield
         finally:
@@ -73,8 +81,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url="/docs" if public else None,
         redoc_url="/redoc" if public else None,
     )
-    for router in (health.router, jobs.router, artifacts.router, results_api.router):
-        app.include_router(router)
+    app.include_router(health.router)
+    for router in (jobs.router, artifacts.router, results_api.router):
+        app.include_router(router, responses=ERROR_RESPONSES)
     dashboard.mount(app)  # the web dashboard at / (static files calling the routes above)
     if not public:
 

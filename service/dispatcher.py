@@ -76,6 +76,7 @@ class Dispatcher:
         self.inflight_attempt: dict[int, int] = {}  # chunk id -> the attempt its task runs
         self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.has_lock = False
+        self._payloads: dict[int, dict[str, Any]] = {}  # chunk id -> payload, of the chunks waiting for CPUs
         self._succeeded: list[str] = []  # jobs whose SUCCEEDED commit is pending; their parts go after it
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -277,14 +278,22 @@ class Dispatcher:
         task is submitted: a task never runs for a lease the record does not hold."""
         with self.factory() as s:
             q = (
-                select(Chunk.id, Chunk.job_id, Chunk.stage, Chunk.chunk_index, Chunk.payload)
+                select(Chunk.id, Chunk.job_id, Chunk.stage, Chunk.chunk_index)
                 .join(Job, Job.id == Chunk.job_id)
                 .where(Chunk.status == ChunkStatus.PENDING, Job.status == JobStatus.RUNNING)
                 .order_by(Chunk.id)
             )
-            chunks = list(s.execute(q))
-        if not chunks:
+            pending = list(s.execute(q))
+            # a payload never changes: each is read (and its JSON parsed) once, not every tick it waits
+            self._payloads = {c.id: self._payloads[c.id] for c in pending if c.id in self._payloads}
+            missing = [c.id for c in pending if c.id not in self._payloads]
+            for start in range(0, len(missing), 500):
+                ids = missing[start : start + 500]
+                rows = s.execute(select(Chunk.id, Chunk.payload).where(Chunk.id.in_(ids)))
+                self._payloads |= {chunk_id: payload for chunk_id, payload in rows}
+        if not pending:
             return
+        chunks = [(c.id, c.job_id, c.stage, c.chunk_index, self._payloads[c.id]) for c in pending]
         total, largest = self.cluster_cpus()  # one cluster query per pass, not per chunk
         free = total - sum(self.inflight_cpus.values())
         failed: set[str] = set()

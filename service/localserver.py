@@ -48,12 +48,15 @@ class LocalServer:
 
 
 @contextmanager
-def local_server(data_dir: Path, token: str, extra_env: dict[str, str] | None = None) -> Iterator[LocalServer]:
+def local_server(
+    data_dir: Path, token: str, extra_env: dict[str, str] | None = None, log_name: str = "server.log"
+) -> Iterator[LocalServer]:
+    """A server on `data_dir`, logging to data_dir/`log_name` (two servers on one data dir need two names)."""
     data_dir.mkdir(parents=True, exist_ok=True)
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     env = {**os.environ, "SCOTS_DATA_DIR": str(data_dir), "SCOTS_TOKEN": token, "SCOTS_URL": url, **(extra_env or {})}
-    log_path = data_dir / "server.log"
+    log_path = data_dir / log_name
     with log_path.open("w") as log:
         proc = subprocess.Popen(
             [str(BIN / "scots"), "serve", "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT

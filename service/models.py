@@ -41,6 +41,8 @@ class ChunkStatus(enum.StrEnum):
 
 class Job(Base):
     __tablename__ = "jobs"
+    # the results table's per-run status and kind check, answered from the index alone
+    __table_args__ = (Index("ix_jobs_id_status_kind", "id", "status", "kind"),)
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True)
     kind: Mapped[str] = mapped_column(String(32), index=True)
@@ -95,7 +97,11 @@ class Metric(Base):
     """Append-only (key, step, value) rows."""
 
     __tablename__ = "metrics"
-    __table_args__ = (Index("ix_metrics_job_key", "job_id", "key"),)
+    __table_args__ = (
+        Index("ix_metrics_job_key", "job_id", "key"),
+        # the results table reads one key of every run, from this index alone
+        Index("ix_metrics_key_job_step", "key", "job_id", "step", "value"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
@@ -108,6 +114,8 @@ class Param(Base):
     """Write-once run parameters (flattened spec fields), what results tables group by."""
 
     __tablename__ = "params"
+    # the results table's group-by, filter and seed joins, answered from the index alone
+    __table_args__ = (Index("ix_params_key_job", "key", "job_id", "value"),)
 
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
     key: Mapped[str] = mapped_column(String(200), primary_key=True)

@@ -3,8 +3,9 @@
     generate (unless a dataset_id is given) -> augment -> train (agents x {original, augmented} x seeds)
     -> evaluate (one per train job, submitted as soon as its train job succeeds)
 
-HD's controller is by default the GCIQL trained on the original data with the same seed (SCoTS's setup),
-so HD's train jobs are submitted once that GCIQL train job has succeeded.
+HD's controller is by default the dataset's SCoTS controller (CRL on antmaze stitch, GCIQL elsewhere) trained
+on the original data with the same seed (SCoTS's setup), so HD's train jobs are submitted once that train job
+has succeeded; HD is evaluated with the SCoTS code's step budget for the dataset unless `hd_max_steps` is set.
 
 The phase is read off the children every tick (nothing else is stored), and every child is submitted with a
 key derived from the pipeline's idempotency key, so a restarted server or a repeated tick never creates a
@@ -19,6 +20,8 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from scots_core.config import _merge
+from scots_core.hyperparams import dataset_kind, hd_controller, hd_step_budget
 from service import repo, results
 from service.models import Job, JobStatus
 from service.schemas import AgentName, AugmentJob, ChildSpec, EvaluateJob, GenerateJob, PipelineJob, TrainJob
@@ -37,8 +40,7 @@ def _fail(session: Session, job: Job, children: list[Job], message: str) -> None
 def success_table(session: Session, pipeline_id: str) -> list[dict[str, Any]]:
     """A pipeline's result: evaluation success grouped by agent × augmented (mean, std, n over seeds)."""
     conditions = results.parse_filter(f"pipeline={pipeline_id}")
-    runs = results.load_runs(session, "evaluate", conditions, "eval/success")
-    return results.table(runs, ["agent", "augmented"], "eval/success", "last")
+    return results.table_rows(session, "evaluate", conditions, "eval/success", ["agent", "augmented"], "last")
 
 
 def advance(session: Session, job: Job, submit: Submit) -> str | None:
@@ -99,15 +101,21 @@ def advance(session: Session, job: Job, submit: Submit) -> str | None:
             controller_id=controller_id,
         )
 
+    kind = dataset_kind(f"{spec.dataset}.npz")
+    ctrl_agent = hd_controller(kind) if spec.hd_controller == "original" else spec.hd_controller.split("-")[0]
     for agent, data, seed in cells:
         controller_id = None
-        if agent == "hd" and spec.hd_controller == "gciql-original":
-            ctrl = child(f"train/gciql/original/s{seed}", train_body("gciql", "original", seed))
+        body = train_body(agent, data, seed)
+        if agent == "hd" and spec.hd_controller != "own":
+            ctrl = child(f"train/{ctrl_agent}/original/s{seed}", train_body(ctrl_agent, "original", seed))  # type: ignore[arg-type]
             if ctrl is None or ctrl.status != JobStatus.SUCCEEDED:
                 evaluations.append(None)  # HD waits for its controller
                 continue
             controller_id = str(ctrl.result["checkpoint_id"])  # type: ignore[index]
-        train = child(f"train/{agent}/{data}/s{seed}", train_body(agent, data, seed, controller_id))
+            # the HD config records (and tracks subgoals as) the controller it is given
+            over = _merge(spec.train_overrides.get("hd", {}), {"controller": {"agent": ctrl_agent}})
+            body = body.model_copy(update={"overrides": over, "controller_id": controller_id})
+        train = child(f"train/{agent}/{data}/s{seed}", body)
         if train is None:
             submitted.append(f"train {agent}/{data}/s{seed}")
             evaluations.append(None)
@@ -120,7 +128,7 @@ def advance(session: Session, job: Job, submit: Submit) -> str | None:
             episodes=spec.eval_episodes,
             tasks=spec.eval_tasks,
             seed=seed,
-            max_steps=spec.max_steps,
+            max_steps=(spec.hd_max_steps or hd_step_budget(kind)) if agent == "hd" else spec.max_steps,
             chunk_episodes=spec.chunk_episodes,
         )
         ev = child(f"evaluate/{agent}/{data}/s{seed}", ev_body)

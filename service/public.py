@@ -9,6 +9,7 @@ absolute path keeps only its file name. The full text stays in the server's log.
 from __future__ import annotations
 
 import re
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,16 @@ _FRAME = re.compile(r'^\s*File "[^"]*", line \d+')
 _ABS_PATH = re.compile(r"(?<![\w.:/~-])/(?:[^\s/'\"(),:;<>]+/)+[^\s/'\"(),:;<>]*")
 
 
+@lru_cache(maxsize=16)
+def _roots(data_dir: Path) -> tuple[str, ...]:
+    """The data dir's spellings to strip (resolved and as given), longest first, each ending in '/'."""
+    roots = {str(data_dir.resolve()), str(data_dir.absolute())}
+    return tuple(r.rstrip("/") + "/" for r in sorted(roots, key=len, reverse=True))
+
+
 def public_text(text: str, data_dir: Path | None = None) -> str:
+    if "/" not in text and "File " not in text and "Traceback" not in text:
+        return text  # no path, no frame: the common case of a status message
     kept = []
     in_frame = False
     for line in text.splitlines():
@@ -32,8 +42,8 @@ def public_text(text: str, data_dir: Path | None = None) -> str:
         kept.append(line)
     out = "\n".join(kept)
     if data_dir is not None:
-        for root in sorted({str(data_dir.resolve()), str(data_dir.absolute())}, key=len, reverse=True):
-            out = out.replace(root.rstrip("/") + "/", "")
+        for root in _roots(data_dir):
+            out = out.replace(root, "")
     return _ABS_PATH.sub(lambda m: "…/" + m.group(0).rstrip("/").rsplit("/", 1)[-1], out)
 
 

@@ -10,10 +10,11 @@ import base64
 import json
 import uuid
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import delete, func, or_, select, update
+from sqlalchemy import Engine, bindparam, delete, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -321,18 +322,121 @@ def lock_holder(session: Session, name: str) -> DispatcherLock | None:
     return session.get(DispatcherLock, name)
 
 
+def _add_progress(out: dict[str, dict[str, int]], stage: str, status: str, n: int) -> None:
+    entry = out.setdefault(stage, {"total": 0, "succeeded": 0, "running": 0, "pending": 0, "failed": 0})
+    entry["total"] += n
+    entry[status.lower()] += n
+
+
 def stage_progress(session: Session, job_id: str) -> dict[str, dict[str, int]]:
+    return stage_progress_of(session, [job_id]).get(job_id, {})
+
+
+def stage_progress_of(session: Session, job_ids: Sequence[str]) -> dict[str, dict[str, dict[str, int]]]:
+    """Chunk counts per stage and status of each job, in one query: job id -> stage -> counts."""
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    if not job_ids:
+        return out
     rows = session.execute(
-        select(Chunk.stage, Chunk.status, func.count())
-        .where(Chunk.job_id == job_id)
-        .group_by(Chunk.stage, Chunk.status)
+        select(Chunk.job_id, Chunk.stage, Chunk.status, func.count())
+        .where(Chunk.job_id.in_(list(job_ids)))
+        .group_by(Chunk.job_id, Chunk.stage, Chunk.status)
     )
-    out: dict[str, dict[str, int]] = {}
-    for stage, status, n in rows:
-        entry = out.setdefault(stage, {"total": 0, "succeeded": 0, "running": 0, "pending": 0, "failed": 0})
-        entry["total"] += n
-        entry[status.lower()] += n
+    for job_id, stage, status, n in rows:
+        _add_progress(out.setdefault(job_id, {}), stage, status, n)
     return out
+
+
+def children_ids_of(session: Session, parent_ids: Sequence[str]) -> dict[str, list[str]]:
+    """The child job ids of each parent (creation order), in one query."""
+    out: dict[str, list[str]] = {}
+    if not parent_ids:
+        return out
+    q = select(Job.parent_id, Job.id).where(Job.parent_id.in_(list(parent_ids))).order_by(Job.created_at, Job.id)
+    for parent, child in session.execute(q):
+        out.setdefault(str(parent), []).append(child)
+    return out
+
+
+JOB_COLUMNS = tuple(c for c in Job.__table__.c if c.name not in ("idempotency_key", "cancel_requested"))
+_STATUS_QUERY = (
+    select(*JOB_COLUMNS, Chunk.stage, Chunk.status.label("chunk_status"), func.count(Chunk.id).label("n"))
+    .select_from(Job.__table__.outerjoin(Chunk.__table__, Chunk.job_id == Job.id))
+    .where(Job.id == bindparam("job_id"))
+    .group_by(Job.id, Chunk.stage, Chunk.status)  # the other job columns depend on its primary key
+)
+_STATUS_SQL: dict[str, tuple[str, tuple[str, ...] | None]] = {}  # dialect -> (SQL, positional parameter names)
+
+
+@dataclass(frozen=True)
+class JobRow:
+    """The columns of a job that a status response shows."""
+
+    id: str
+    kind: str
+    status: str
+    spec: dict[str, Any]
+    config_hash: str
+    parent_id: str | None
+    message: str
+    result: dict[str, Any] | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+
+def _json_value(raw: Any) -> Any:
+    return json.loads(raw) if isinstance(raw, str | bytes) else raw
+
+
+def _datetime_value(raw: Any) -> datetime | None:
+    return datetime.fromisoformat(raw) if isinstance(raw, str) else raw
+
+
+def job_with_progress(engine: Engine, job_id: str) -> tuple[JobRow, dict[str, dict[str, int]]] | None:
+    """A job's row and its stage progress in one query, the status path's only round trip for a job that is
+    not a sweep or a pipeline; None if there is no such job.
+
+    The hot path of every poll: the statement is compiled once per dialect and run on a pooled driver
+    connection directly (SQLAlchemy's session, cache key, type processors and row objects cost 20x the query
+    itself on SQLite); JSON and time columns are decoded here from what the driver returns (text on SQLite,
+    Python values on PostgreSQL), as the ORM would decode them."""
+    dialect = engine.dialect
+    if dialect.name not in _STATUS_SQL:
+        compiled = _STATUS_QUERY.compile(dialect=dialect)
+        names = tuple(compiled.positiontup or ()) if compiled.positional else None
+        _STATUS_SQL[dialect.name] = (str(compiled), names)
+    sql, names = _STATUS_SQL[dialect.name]
+    params: Any = tuple(job_id for _ in names) if names is not None else {"job_id": job_id}
+    conn = engine.raw_connection()  # back to the pool (rolled back) on close
+    try:
+        cursor = conn.cursor()
+        cursor.execute(sql, params)
+        rows = cursor.fetchall()
+        cursor.close()
+    finally:
+        conn.close()
+    if not rows:
+        return None
+    first = rows[0]
+    job = JobRow(
+        id=first[0],
+        kind=first[1],
+        status=first[2],
+        spec=_json_value(first[3]),
+        config_hash=first[4],
+        parent_id=first[5],
+        message=first[6],
+        result=_json_value(first[7]),
+        created_at=_datetime_value(first[8]),  # type: ignore[arg-type]
+        started_at=_datetime_value(first[9]),
+        finished_at=_datetime_value(first[10]),
+    )
+    progress: dict[str, dict[str, int]] = {}
+    for r in rows:
+        if r[11] is not None:
+            _add_progress(progress, r[11], r[12], r[13])
+    return job, progress
 
 
 # --- artefacts, metrics, params, logs -------------------------------------------------------------------

@@ -10,8 +10,8 @@ from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy import and_, func, null, or_, select
+from sqlalchemy.orm import Session, aliased
 
 from service import repo
 from service.models import Job, JobStatus, Metric, Param
@@ -79,21 +79,6 @@ def _attach_metrics(session: Session, runs: list[dict], metric: str | None, rest
             by_id[jid]["metrics"].setdefault(mkey, []).append((step, mvalue))
 
 
-def load_runs(session: Session, kind: str | None, conditions: list[Condition], metric: str | None) -> list[dict]:
-    """Every succeeded run that matches: what a table aggregates."""
-    q = select(Job.id, Job.kind, Job.status).where(Job.status == JobStatus.SUCCEEDED)
-    if kind:
-        q = q.where(Job.kind == kind)
-    params = _params_of(session, None)
-    runs: list[dict[str, Any]] = [
-        {"id": jid, "kind": k, "status": st, "params": params.get(jid, {}), "metrics": {}}
-        for jid, k, st in session.execute(q)
-    ]
-    runs = [r for r in runs if _matches(r["params"], conditions)]
-    _attach_metrics(session, runs, metric, restrict=False)
-    return runs
-
-
 def page_runs(
     session: Session,
     kind: str | None,
@@ -146,33 +131,7 @@ def page_runs(
     return page, token
 
 
-def reduce_series(series: list[tuple[int, float]], how: Reduce) -> float:
-    if how == "last":
-        return max(series, key=lambda sv: sv[0])[1]
-    if how == "best":
-        return max(v for _, v in series)
-    return sum(v for _, v in series) / len(series)
-
-
-def _seed_of(params: dict[str, Any]) -> Any:
-    """The run's seed: `seed` itself, else the first `<stage>.seed` (e.g. `augment.seed`)."""
-    if "seed" in params:
-        return params["seed"]
-    for key in sorted(params):
-        if key == "seed" or key.endswith(".seed"):
-            return params[key]
-    return None
-
-
-def table(runs: list[dict], group_by: list[str], metric: str, how: Reduce) -> list[dict[str, Any]]:
-    """One row per group: the group's param values, mean, std (sample, ddof 1; 0 for one run), n, seeds."""
-    groups: dict[tuple, list[tuple[float, Any]]] = defaultdict(list)
-    for run in runs:
-        series = run["metrics"].get(metric)
-        if not series:
-            continue
-        key = tuple(json.dumps(run["params"].get(g), sort_keys=True) for g in group_by)
-        groups[key].append((reduce_series(series, how), _seed_of(run["params"])))
+def _aggregate(groups: dict[tuple, list[tuple[float, Any]]], group_by: list[str], metric: str) -> list[dict]:
     rows = []
     for key in sorted(groups):
         values = [v for v, _ in groups[key]]
@@ -191,6 +150,114 @@ def table(runs: list[dict], group_by: list[str], metric: str, how: Reduce) -> li
         )
         rows.append(row)
     return rows
+
+
+def _run_values(metric: str, how: Reduce, dialect: str) -> Any:
+    """(job_id, value): the value that represents each run, from the covering index on metrics(key, job_id,
+    step, value). `last` is the value at the highest step (the first written of equal steps), `best` the
+    largest, `mean` the mean."""
+    if how != "last":
+        agg = func.max(Metric.value) if how == "best" else func.avg(Metric.value)
+        return select(Metric.job_id, agg.label("value")).where(Metric.key == metric).group_by(Metric.job_id)
+    if dialect == "postgresql":  # one ordered pass: DISTINCT ON keeps each job's first row
+        return (
+            select(Metric.job_id, Metric.value)
+            .where(Metric.key == metric)
+            .distinct(Metric.job_id)
+            .order_by(Metric.job_id, Metric.step.desc(), Metric.id)
+        )
+    # elsewhere: each job's highest step, then the first row written at it
+    top = (
+        select(Metric.job_id, func.max(Metric.step).label("step"))
+        .where(Metric.key == metric)
+        .group_by(Metric.job_id)
+        .subquery()
+    )
+    first = (
+        select(func.min(Metric.id).label("id"))
+        .join(top, and_(Metric.job_id == top.c.job_id, Metric.step == top.c.step))
+        .where(Metric.key == metric)
+        .group_by(Metric.job_id)
+        .subquery()
+    )
+    return select(Metric.job_id, Metric.value).join(first, Metric.id == first.c.id)
+
+
+def _equal_texts(value: Any) -> list[str]:
+    """The stored JSON texts of every param value Python finds equal to `value` (1 == 1.0 == True)."""
+    texts = {json.dumps(value, sort_keys=True)}
+    if isinstance(value, bool | int | float) and math.isfinite(value):
+        texts.add(json.dumps(float(value)))
+        if float(value).is_integer():
+            texts.add(json.dumps(int(value)))
+            if value in (0, 1):
+                texts.add(json.dumps(bool(value)))
+    return sorted(texts)
+
+
+def table_rows(
+    session: Session,
+    kind: str | None,
+    conditions: list[Condition],
+    metric: str,
+    group_by: list[str],
+    how: Reduce = "last",
+) -> list[dict[str, Any]]:
+    """The ablation table: one row per group of `group_by` param values with the mean, std (sample, ddof 1; 0
+    for one run), n and seeds (the `seed` param, else the first `<stage>.seed` by key) of the succeeded runs'
+    `metric`, each run reduced by `how`; runs filtered by `conditions` (a missing param equals null).
+
+    One query, aggregated in SQL: the per-run values come from the covering index on metrics(key, job_id,
+    step, value), the group-by, filter and seed params from the index on params(key, job_id); Python receives
+    one row per group."""
+    values = _run_values(metric, how, session.get_bind().dialect.name).subquery()
+    # a run's seed: `seed`, else its first `<stage>.seed` by key; the few such keys are looked up first, so each
+    # is one indexed join and the seed the first of them the run has
+    like_seed = select(Param.key).distinct().where(or_(Param.key == "seed", Param.key.like("%.seed")))
+    seed_keys = sorted(
+        (k for k in session.scalars(like_seed) if k == "seed" or k.endswith(".seed")),  # LIKE ignores case
+        key=lambda k: (k != "seed", k),
+    )
+    q = select(values.c.value.label("v")).select_from(values.join(Job, Job.id == values.c.job_id))
+    q = q.where(Job.status == JobStatus.SUCCEEDED)
+    if kind:
+        q = q.where(Job.kind == kind)
+    joined: dict[str, Any] = {}
+    for i, key in enumerate(dict.fromkeys([*group_by, *(c.key for c in conditions), *seed_keys])):
+        p = aliased(Param, name=f"p{i}")
+        q = q.outerjoin(p, and_(p.job_id == values.c.job_id, p.key == key))
+        joined[key] = p.value
+    seeds = [joined[k] for k in seed_keys]
+    seed: Any = func.coalesce(*seeds) if len(seeds) > 1 else seeds[0] if seeds else null()
+    joined = {k: func.coalesce(v, "null") for k, v in joined.items()}  # a missing param is null
+    for c in conditions:
+        same = joined[c.key].in_(_equal_texts(c.value))
+        q = q.where(same if c.op == "=" else ~same)
+    gcols = [joined[g] for g in group_by]
+    v = values.c.value
+    # one pass: the std comes from the sum of squares (clamped at 0 against rounding)
+    sums = (func.avg(v), func.count(), func.sum(v * v), func.aggregate_strings(seed, ","))
+    final = q.with_only_columns(*gcols, *sums, maintain_column_froms=True).group_by(*gcols)
+    out = []
+    for row in session.execute(final):
+        *texts, mean_value, n, squares, seed_texts = tuple(row)
+        if not n:
+            continue  # no group by and no run: the aggregate's one row
+        entry: dict[str, Any] = {g: json.loads(t) for g, t in zip(group_by, texts, strict=True)}
+        seeds_of = json.loads(f"[{seed_texts}]") if seed_texts else []
+        mean_value, n = float(mean_value), int(n)
+        var = (float(squares) - n * mean_value * mean_value) / (n - 1) if n > 1 else 0.0
+        entry.update(
+            {
+                "metric": metric,
+                "mean": mean_value,
+                "std": math.sqrt(max(var, 0.0)),
+                "n": n,
+                "seeds": sorted(x for x in seeds_of if x is not None),
+            }
+        )
+        out.append((tuple(texts), entry))
+    return [entry for _, entry in sorted(out, key=lambda te: te[0])]
 
 
 def render(rows: list[dict[str, Any]], group_by: list[str], fmt: str, digits: int = 3) -> str:

@@ -150,14 +150,22 @@ class PipelineJob(_Spec):
     )
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1, description="Agent seeds")
     aug_only: bool = Field(True, description="Augmented runs train on augmented data only (SCoTS's default)")
-    hd_controller: Literal["gciql-original", "own"] = Field(
-        "gciql-original",
-        description="HD's low-level controller: the GCIQL trained on the original data with the same seed (as "
-        "SCoTS does; trained even when gciql is not in agents), or one trained on HD's own data",
+    hd_controller: Literal["original", "gciql-original", "crl-original", "own"] = Field(
+        "original",
+        description="HD's low-level controller, trained on the original data with the same seed (even when it is "
+        "not in agents): 'original' = the SCoTS release's choice for the dataset (CRL on antmaze stitch, GCIQL "
+        "elsewhere), 'gciql-original' / 'crl-original' = that agent; 'own' = the dataset's controller trained on "
+        "HD's own data",
     )
     eval_episodes: int = Field(10, gt=0, description="Evaluation episodes per task")
     eval_tasks: list[int] = Field(default_factory=lambda: [1, 2, 3, 4, 5], min_length=1, description="Task ids")
-    max_steps: int = Field(1000, gt=0, description="Evaluation step budget")
+    max_steps: int = Field(1000, gt=0, description="Evaluation step budget (OGBench: 1000)")
+    hd_max_steps: int | None = Field(
+        None,
+        gt=0,
+        description="HD's evaluation step budget; None = the SCoTS code's for the dataset (1000, or 2000 on giant "
+        "mazes, antmaze large and explore)",
+    )
     chunk_episodes: int = Field(25, gt=0, description="Evaluation episodes per chunk task")
     seed: int = Field(0, ge=0, description="Seed of generation and augmentation")
 
@@ -298,3 +306,26 @@ class ArtifactOut(BaseModel):
 class LogsOut(BaseModel):
     lines: list[dict[str, Any]]
     next_offset: int
+
+
+class ErrorOut(BaseModel):
+    """The body of every 4xx/5xx answer: a message (or, for a request that failed validation, FastAPI's list
+    of the fields at fault)."""
+
+    detail: str | list[Any]
+
+
+# what a 4xx answer of the API looks like, in the schema (a 422 from FastAPI's own request validation lists the
+# fields at fault; the service's own 422s say it in words)
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorOut, "description": text}
+    for code, text in (
+        (400, "A body that cannot be parsed (not JSON, not UTF-8)"),
+        (401, "Missing or wrong bearer token"),
+        (404, "No such job or artefact"),
+        (409, "Conflict: a different body under the same Idempotency-Key, or the job already ended"),
+        (410, "The artefact's file is gone"),
+        (413, "Upload over the size limits"),
+        (422, "A request, spec, filter or upload that is not valid"),
+    )
+}

@@ -22,6 +22,13 @@ def medium_env() -> MazeEnv:
 
 
 @pytest.fixture(scope="session")
+def ant_env() -> MazeEnv:
+    env = make_env("antmaze-medium-v0", max_episode_steps=120)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="session")
 def stitch_small(medium_env):
     """12 episodes of pointmaze-medium-stitch (OGBench protocol), generated once."""
     cfg = default_generate_config("pointmaze-medium-stitch-v0", episodes=12, seed=3)
@@ -38,3 +45,37 @@ def ray_session():
     ensure_ray(None, num_cpus=2)
     yield
     ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def postgres_cluster():
+    """A throwaway PostgreSQL cluster (Debian's `postgresql` binaries) for the whole session; skipped when the
+    binaries are not installed."""
+    from service.localpg import pg_bin_dir, start_local_postgres
+
+    if pg_bin_dir() is None:
+        pytest.skip("PostgreSQL not installed (initdb/pg_ctl not on PATH nor in /usr/lib/postgresql/*/bin)")
+    try:
+        import psycopg  # noqa: F401
+    except ImportError:
+        pytest.skip("psycopg not installed (pip install 'psycopg[binary]')")
+    pg = start_local_postgres()
+    yield pg
+    pg.stop()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_backend(request):
+    """Run the test on SQLite (the default) and on a fresh PostgreSQL database: `service_helpers.settings_for`
+    points the service at it."""
+    import service_helpers
+
+    if request.param == "sqlite":
+        yield "sqlite"
+        return
+    url = request.getfixturevalue("postgres_cluster").create_database()
+    service_helpers.DATABASE_URL = url
+    try:
+        yield url
+    finally:
+        service_helpers.DATABASE_URL = None

@@ -8,10 +8,14 @@ from service.settings import Settings
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+# the database of the service under test: None = SQLite in the data dir; set by conftest's `db_backend`
+DATABASE_URL: str | None = None
 
 
 def settings_for(tmp_path, **kw) -> Settings:
     base = dict(data_dir=tmp_path / "data", token=TOKEN, poll_seconds=0.1, task_cpus=0.5, start_dispatcher=False)
+    if DATABASE_URL is not None:
+        base["database_url"] = DATABASE_URL
     base.update(kw)
     return Settings(**base)
 

@@ -17,6 +17,9 @@ from service import repo, results
 from service.app import create_app
 from service.models import JobStatus
 
+# every test runs on SQLite and on PostgreSQL (skipped where PostgreSQL is not installed)
+pytestmark = pytest.mark.usefixtures("db_backend")
+
 GEN = {"spec": {"kind": "generate", "dataset": "pointmaze-medium-stitch-v0", "episodes": 4, "seed": 0}}
 
 
@@ -405,7 +408,7 @@ def test_responses_carry_no_server_paths_or_tracebacks(tmp_path):
             raise RuntimeError(f"boom in {data_dir}/secret/x.py")
 
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(repo, "get_job", broken)
+            mp.setattr(repo, "job_with_progress", broken)  # the status path's query
             r = c.get(f"/v1/jobs/{job.id}")
         assert r.status_code == 500 and r.json()["detail"].startswith("internal server error")
         assert "secret" not in r.text and "Traceback" not in r.text

@@ -13,6 +13,9 @@ from service.dispatcher import Dispatcher
 from service.models import JobStatus
 from service.schemas import SweepJob
 
+# every test runs on SQLite and on PostgreSQL (skipped where PostgreSQL is not installed)
+pytestmark = pytest.mark.usefixtures("db_backend")
+
 GEN = {"kind": "generate", "dataset": "pointmaze-medium-stitch-v0", "episodes": 4, "seed": 0}
 
 

@@ -19,6 +19,9 @@ from service.app import create_app
 from service.dispatcher import Dispatcher
 from service.models import Chunk, ChunkStatus, JobStatus
 
+# every test runs on SQLite and on PostgreSQL (skipped where PostgreSQL is not installed)
+pytestmark = pytest.mark.usefixtures("db_backend")
+
 GEN = {"kind": "generate", "dataset": "pointmaze-medium-stitch-v0", "episodes": 4, "seed": 0, "chunk_episodes": 2}
 
 

@@ -117,10 +117,16 @@ def get_artifact(artifact_id: str, session: SessionDep, settings: SettingsDep, v
     return out
 
 
-@router.get("/artifacts/{artifact_id}/download")
+@router.get(
+    "/artifacts/{artifact_id}/download",
+    response_class=FileResponse,
+    responses={200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}},
+)
 def download_artifact(artifact_id: str, session: SessionDep, settings: SettingsDep) -> FileResponse:
     art = _artifact(session, artifact_id)
     path = (settings.data_dir.resolve() / art.path).resolve()
     if not path.is_file() or settings.data_dir.resolve() not in path.parents:
         raise HTTPException(410, f"artifact {artifact_id}: its file is gone")
-    return FileResponse(path, filename=art.name, headers={"X-Content-SHA256": art.sha256})
+    return FileResponse(
+        path, filename=art.name, media_type="application/octet-stream", headers={"X-Content-SHA256": art.sha256}
+    )

@@ -13,7 +13,9 @@ from sqlalchemy.orm import Session
 from service.settings import Settings
 
 
-def get_settings_dep(request: Request) -> Settings:
+# The dependencies that do no I/O are `async def`: FastAPI runs a sync one in a worker thread, a hop per
+# dependency per request.
+async def get_settings_dep(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
 
@@ -36,19 +38,21 @@ def _token_matches(given: str, expected: str) -> bool:
     return secrets.compare_digest(raw, expected.encode("utf-8"))
 
 
-def require_token(request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
+async def require_token(
+    request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> None:
     expected: str = request.app.state.token
     if creds is None or not _token_matches(creds.credentials, expected):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong bearer token (Authorization header)")
 
 
-def require_read_token(
+async def require_read_token(
     request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 ) -> None:
     """Reads are open unless SCOTS_PUBLIC_READS is false; then they need the token too."""
     settings: Settings = request.app.state.settings
     if not settings.public_reads:
-        require_token(request, creds)
+        await require_token(request, creds)
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]

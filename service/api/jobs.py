@@ -9,19 +9,36 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
-from sqlalchemy.orm import Session
+from pydantic import BaseModel
+from sqlalchemy.orm import Session, sessionmaker
 
 from service import repo, submission
 from service.api.deps import AuthDep, SessionDep, SettingsDep, require_read_token
 from service.models import Job, JobStatus
 from service.public import public_json, public_text
 from service.schemas import ChunkOut, JobList, JobOut, JobRequest, LogsOut, StageProgress
+from service.settings import Settings
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(require_read_token)])
+PARENT_KINDS = ("sweep", "pipeline")  # the kinds whose status lists their child jobs
 
 
-def to_out(session: Session, job: Job, data_dir: Path) -> JobOut:
+def to_out(
+    session: Session | None,
+    job: Any,
+    data_dir: Path,
+    progress: dict[str, dict[str, int]] | None = None,
+    children: list[str] | None = None,
+) -> JobOut:
+    """`job`: a Job or a row with its columns; `progress` and `children` are read with `session` unless given."""
+    if progress is None:
+        assert session is not None
+        progress = repo.stage_progress(session, job.id)
+    if children is None:
+        assert session is not None
+        children = repo.children_ids_of(session, [job.id]).get(job.id, []) if job.kind in PARENT_KINDS else []
     return JobOut(
         id=job.id,
         kind=job.kind,
@@ -31,12 +48,17 @@ def to_out(session: Session, job: Job, data_dir: Path) -> JobOut:
         config_hash=job.config_hash,
         parent_id=job.parent_id,
         result=public_json(job.result, data_dir),
-        progress={k: StageProgress(**v) for k, v in repo.stage_progress(session, job.id).items()},
+        progress={k: StageProgress(**v) for k, v in progress.items()},
         created_at=job.created_at,
         started_at=job.started_at,
         finished_at=job.finished_at,
-        children=[c.id for c in repo.children_of(session, job.id)] if job.kind in ("sweep", "pipeline") else [],
+        children=children if job.kind in PARENT_KINDS else [],
     )
+
+
+def json_response(model: BaseModel, status_code: int = 200) -> Response:
+    """The model's JSON as it is: FastAPI would validate it against the response model a second time."""
+    return Response(model.model_dump_json(), status_code=status_code, media_type="application/json")
 
 
 @router.post("", response_model=JobOut, status_code=201)
@@ -98,7 +120,11 @@ def list_jobs(
         jobs, token = repo.list_jobs(session, kind, status_, sweep, params, sort.startswith("-"), limit, page_token)
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from exc
-    return JobList(jobs=[to_out(session, j, settings.data_dir) for j in jobs], next_page_token=token)
+    ids = [j.id for j in jobs]
+    progress = repo.stage_progress_of(session, ids)
+    children = repo.children_ids_of(session, [j.id for j in jobs if j.kind in PARENT_KINDS])
+    out = [to_out(session, j, settings.data_dir, progress.get(j.id, {}), children.get(j.id, [])) for j in jobs]
+    return JobList(jobs=out, next_page_token=token)
 
 
 def _job_or_404(session: Session, job_id: str) -> Job:
@@ -108,9 +134,29 @@ def _job_or_404(session: Session, job_id: str) -> Job:
     return job
 
 
+def read_job(factory: sessionmaker[Session], job_id: str, data_dir: Path) -> JobOut | None:
+    """The status path: one query on a pooled connection (plus one for the children of a sweep or pipeline)."""
+    engine = factory.kw["bind"]
+    found = repo.job_with_progress(engine, job_id)
+    if found is None:
+        return None
+    row, progress = found
+    children: list[str] = []
+    if row.kind in PARENT_KINDS:
+        with factory() as session:
+            children = repo.children_ids_of(session, [row.id]).get(row.id, [])
+    return to_out(None, row, data_dir, progress, children)
+
+
 @router.get("/{job_id}", response_model=JobOut)
-def get_job(job_id: str, session: SessionDep, settings: SettingsDep) -> JobOut:
-    return to_out(session, _job_or_404(session, job_id), settings.data_dir)
+async def get_job(job_id: str, request: Request) -> Response:
+    """A job's status, progress per stage, result and (for sweeps and pipelines) children. The polling path:
+    its database work runs in one worker thread, its response is serialised once."""
+    settings: Settings = request.app.state.settings
+    out = await run_in_threadpool(read_job, request.app.state.session_factory, job_id, settings.data_dir)
+    if out is None:
+        raise HTTPException(404, f"no job '{job_id}'")
+    return json_response(out)
 
 
 @router.get("/{job_id}/chunks", response_model=list[ChunkOut])
@@ -150,7 +196,11 @@ def cancel_job(job_id: str, session: SessionDep, settings: SettingsDep, _: AuthD
     return to_out(session, job, settings.data_dir)
 
 
-@router.get("/{job_id}/logs", response_model=LogsOut)
+@router.get(
+    "/{job_id}/logs",
+    response_model=LogsOut,
+    responses={200: {"content": {"application/x-ndjson": {"schema": {"type": "string"}}}}},
+)
 async def job_logs(
     job_id: str,
     request: Request,

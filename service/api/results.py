@@ -35,7 +35,18 @@ def list_results(
     return RunList(runs=runs, next_page_token=token)
 
 
-@router.get("/table")
+@router.get(
+    "/table",
+    responses={
+        200: {
+            "description": "One row per group: the group's param values, metric, mean, std, n and seeds",
+            "content": {
+                "application/json": {"schema": {"type": "array", "items": {"type": "object"}}},
+                **{media: {"schema": {"type": "string"}} for media in ("text/csv", "text/markdown", "text/x-latex")},
+            },
+        }
+    },
+)
 def results_table(
     session: SessionDep,
     metric: Annotated[str, Query(description="Metric key, e.g. data/coverage")],
@@ -47,10 +58,10 @@ def results_table(
 ) -> Response:
     keys = [g.strip() for g in group_by.split(",") if g.strip()]
     try:
-        runs = results.load_runs(session, kind, results.parse_filter(filter_), metric)
+        conditions = results.parse_filter(filter_)
     except ValueError as exc:
         raise HTTPException(422, f"filter: {exc}") from exc
-    rows = results.table(runs, keys, metric, reduce)
+    rows = results.table_rows(session, kind, conditions, metric, keys, reduce)
     if format_ == "json":
         return JSONResponse(rows)
     media = {"csv": "text/csv", "markdown": "text/markdown", "latex": "text/x-latex"}[format_]

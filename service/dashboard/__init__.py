@@ -15,6 +15,7 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from service.api.deps import require_read_token
+from service.schemas import ERROR_RESPONSES
 
 STATIC = Path(__file__).resolve().parent / "static"
 MAX_SPEC_BYTES = 1 << 20
@@ -44,5 +45,5 @@ async def spec_from_text(request: Request) -> dict[str, Any]:
 
 
 def mount(app: FastAPI) -> None:
-    app.include_router(router)
+    app.include_router(router, responses=ERROR_RESPONSES)
     app.mount("/dashboard/static", StaticFiles(directory=STATIC), name="dashboard-static")
