@@ -1,6 +1,9 @@
 """Markdown tables of the ant expert's figures and of every generated antmaze dataset (from bench/results/).
 
 .venv/bin/python bench/antmaze_report.py        # prints the tables docs/datasets.md shows
+.venv/bin/python bench/antmaze_report.py --augment bench/results/augment_cpu_antmaze_medium_stitch.json [...]
+                                                # the metrics table of augment manifests (original / unrefined /
+                                                # refined of the first; refined of the others)
 """
 
 from __future__ import annotations
@@ -77,7 +80,60 @@ def dataset_tables() -> str:
     return "\n".join(speed) + "\n\n" + "\n".join(metrics)
 
 
+AUGMENT_KEYS = [
+    ("trajectories × length", None),
+    ("coverage per trajectory (mean)", "data/coverage_per_traj_mean"),
+    ("cells travelled (median / p90)", ("data/cells_travelled_median", "data/cells_travelled_p90")),
+    ("BFS start → end (median / p90)", ("data/horizon_start_end_median", "data/horizon_start_end_p90")),
+    ("BFS max reach from start (median / p90)", ("data/horizon_max_reach_median", "data/horizon_max_reach_p90")),
+    ("evaluation tasks reachable within one trajectory", "data/tasks_reachable"),
+    ("xy step (mean / p95)", ("data/xy_step_mean", "data/xy_step_p95")),
+    ("replay xy error per step (mean / p95)", ("data/replay_xy_error_mean", "data/replay_xy_error_p95")),
+    ("replay whole-state error (mean / p95)", ("data/replay_error_mean", "data/replay_error_p95")),
+    ("junction xy error (mean / p95)", ("data/junction_xy_error_mean", "data/junction_xy_error_p95")),
+    ("junction whole-state error (mean)", "data/junction_error_mean"),
+    ("torso height (mean / min)", ("data/torso_height_mean", "data/torso_height_min")),
+    ("posture outside the data's range (rows)", "data/posture_outside_fraction"),
+    ("torso quaternion norm error (max)", "data/quaternion_norm_error_max"),
+    ("flipped (on its back)", "data/flipped_fraction"),
+    ("windows left stitched (no draw in the support)", "data/unrefined_window_fraction"),
+]
+
+
+def augment_table(paths: list[Path]) -> str:
+    """Columns: original, unrefined and refined of the first manifest, then the refined data of the others."""
+    runs = [(p, json.loads(p.read_text())) for p in paths]
+    cols = [("original", runs[0][1]["metrics"]["original"])]
+    cols.append(("stitched, unrefined", runs[0][1]["metrics"]["stitched (unrefined)"]))
+    cols += [(f"refined ({p.stem})", r["metrics"]["augmented"]) for p, r in runs]
+    lines = ["| metric | " + " | ".join(c for c, _ in cols) + " |", "|---|" + "---|" * len(cols)]
+    for label, key in AUGMENT_KEYS:
+        row = []
+        for _, m in cols:
+            if key is None:
+                row.append(f"{m['data/trajectories']:.0f} × {m['data/length_mean']:.0f}")
+            elif isinstance(key, tuple):
+                row.append(" / ".join(fmt(m[k]) for k in key if k in m) or "–")
+            else:
+                row.append(fmt(m[key]) if key in m else "–")
+        lines.append(f"| {label} | " + " | ".join(row) + " |")
+    timing = ["| stage | " + " | ".join(p.stem for p, _ in runs) + " |", "|---|" + "---|" * len(runs)]
+    stages = list(runs[0][1]["timings_s"])
+    for st in [*stages, "total"]:
+        vals = [r["timings_s"].get(st) if st != "total" else sum(r["timings_s"].values()) for _, r in runs]
+        timing.append(f"| {st} | " + " | ".join("–" if v is None else f"{v:.0f} s" for v in vals) + " |")
+    rss = [r.get("peak_rss_mib") for _, r in runs]
+    if any(v is not None for v in rss):
+        timing.append("| peak RSS | " + " | ".join("–" if v is None else f"{v / 1024:.1f} GiB" for v in rss) + " |")
+    return "\n".join(lines) + "\n\n" + "\n".join(timing)
+
+
 if __name__ == "__main__":
-    print(expert_table())
-    print()
-    print(dataset_tables())
+    import sys
+
+    if len(sys.argv) > 2 and sys.argv[1] == "--augment":
+        print(augment_table([Path(a) for a in sys.argv[2:]]))
+    else:
+        print(expert_table())
+        print()
+        print(dataset_tables())

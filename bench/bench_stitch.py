@@ -10,7 +10,9 @@ Both use the same pool and the same φ (the paper's 512-512-512 -> 32 MLP; weigh
 The baseline is timed on a subset of trajectories (it would take hours on all), so both are reported as
 segment steps per second. Usage:
     .venv/bin/python bench/bench_stitch.py [--pools 100000 300000 1000000] [--trajs 100 1000 5500]
-Data: the generated pointmaze-{medium,large}-stitch-v0 npz files in runs/data (make them with `scots generate`).
+    .venv/bin/python bench/bench_stitch.py --datasets antmaze-medium-stitch-v0 --pools 875000 \
+        --trajs 100 1000 --out bench/results/stitch_antmaze.json     # the antmaze pool: 5000 x 175 windows, 29-d
+Data: the generated npz files in runs/data (default pointmaze-{medium,large}-stitch-v0; `scots generate`).
 """
 
 from __future__ import annotations
@@ -74,13 +76,14 @@ def main() -> None:
     )
     parser.add_argument("--segments", type=int, default=40)
     parser.add_argument("--data", type=Path, default=Path("runs/data"))
+    parser.add_argument("--datasets", nargs="+", default=["pointmaze-medium-stitch-v0", "pointmaze-large-stitch-v0"])
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "stitch.json")
     args = parser.parse_args()
     torch.set_num_threads(2)
     torch.manual_seed(0)
 
-    source = concat([load_npz(args.data / f"pointmaze-{m}-stitch-v0.npz") for m in ("medium", "large")])
-    phi = MLP(2, (512, 512, 512), 32).eval()  # the paper's φ architecture
+    source = concat([load_npz(args.data / f"{name}.npz") for name in args.datasets])
+    phi = MLP(source.obs_dim, (512, 512, 512), 32).eval()  # the paper's φ architecture
     rows = []
     for pool_size in args.pools:
         cfg = StitchConfig(min_xy_displacement=0.0, max_pool=pool_size, segments=args.segments, chunk_trajectories=1000)
@@ -145,7 +148,12 @@ def main() -> None:
             f"{r['choice_agreement_with_baseline']:.3f}",
         )
     Console().print(table)
-    result = {"rows": rows, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "threads": 2}
+    result = {
+        "datasets": args.datasets,
+        "rows": rows,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "threads": 2,
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")

@@ -11,3 +11,4 @@ seeds: [0]
 eval_episodes: 1
 eval_tasks: [1, 3]
 max_steps: 50
+hd_max_steps: 50

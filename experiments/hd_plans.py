@@ -32,8 +32,8 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
+from scots_core.agents.checkpoint import load_trained
 from scots_core.agents.hd import HDConfig, HDPlanner
-from scots_core.agents.registry import load_trained
 from scots_core.datasets import Dataset, concat, load_npz
 from scots_core.envs import maze_geometry
 from scots_core.metrics import path_metrics

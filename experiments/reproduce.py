@@ -2,14 +2,21 @@
 
     python experiments/reproduce.py --profile cpu --datasets medium large --agents hd hiql gciql crl \
         --seeds 0 1 2 --out runs/repro
+    python experiments/reproduce.py --datasets antmaze-medium-stitch-v0 --data original scots scots-norefine \
+        --agents hiql --seeds 0 --out runs/repro-ant
 
-Every cell (dataset, data, agent, seed) is a checkpoint directory `OUT/<dataset>/<data>/<agent>-s<seed>` with
-its `eval-<env>.json`; a cell already done is skipped, so the table can be built over several sessions
-(e.g. `--datasets medium --seeds 0` now, the rest later) and re-printed with `--table-only`.
-Per dataset: generate it with OGBench's protocol if missing, augment it once (SCoTS, `--augment-profile`,
-seed 0), then train each agent on the original data and on the augmented data only (SCoTS's aug_only),
-and evaluate each on OGBench's 5 tasks. HD's low-level controller is the GCIQL trained on the original
-data with the same seed (as the SCoTS scripts do), so `gciql` is trained first whenever `hd` is asked for.
+`--datasets` takes OGBench dataset names, or `medium`/`large`/`giant` for pointmaze-<size>-stitch-v0.
+Every cell (dataset, data, agent, seed) is a checkpoint directory `OUT/<key>/<data>/<agent>-s<seed>` with
+its `eval-<env>.json` (key = the short name, or the dataset name); a cell already done is skipped, so the
+table can be built over several sessions (e.g. `--seeds 0` now, the rest later) and re-printed with
+`--table-only`. Per dataset: generate it with OGBench's protocol if missing, augment it once (SCoTS,
+`--augment-profile`, seed 0), then train each agent on the original data and on the augmented data only
+(SCoTS's aug_only), and evaluate each on OGBench's 5 tasks. `scots-norefine` is the refinement ablation: the
+same stitched trajectories (the scots run's φ and inverse dynamics, reused) left unrefined.
+HD's low-level controller is trained on the original data with the same seed, as the SCoTS scripts do: GCIQL
+on pointmaze and antmaze explore, CRL on antmaze stitch (`scots_core.hyperparams.hd_controller`); HD is
+evaluated with the SCoTS code's step budget (`hd_step_budget`: 1000, or 2000 on giant, antmaze large and
+explore), every other agent with OGBench's 1000 unless `--max-steps` is given.
 """
 
 from __future__ import annotations
@@ -24,14 +31,17 @@ from typing import Any
 import numpy as np
 
 from scots_core.agents import agent_config, save_checkpoint, train
-from scots_core.agents.registry import load_trained
+from scots_core.agents.checkpoint import load_trained
 from scots_core.augment import augment
 from scots_core.config import augment_spec, config_hash
 from scots_core.datasets import load_npz
+from scots_core.envs import parse_dataset_name
 from scots_core.evaluate import evaluate_checkpoint, write_report
 from scots_core.generate import default_generate_config, generate_dataset
+from scots_core.hyperparams import hd_controller, hd_step_budget
 
-# success rates (%) the paper and OGBench report for these cells (the SCoTS paper's main table and OGBench's paper)
+# success rates (%) the papers report: the SCoTS paper's main table (HD), its GCRL table and rebuttal (HIQL/CRL
+# + SCoTS, the refinement ablation) and OGBench's paper (the GCRL agents on the original data)
 PAPER: dict[tuple[str, str, str], str] = {
     ("medium", "original", "hd"): "24±3",
     ("medium", "scots", "hd"): "100±0",
@@ -47,25 +57,74 @@ PAPER: dict[tuple[str, str, str], str] = {
     ("large", "original", "qrl"): "84±15",
     ("medium", "original", "gcbc"): "23±18",
     ("large", "original", "gcbc"): "7±5",
+    ("antmaze-medium-stitch-v0", "original", "hiql"): "94±1",
+    ("antmaze-medium-stitch-v0", "original", "gciql"): "29±6",
+    ("antmaze-medium-stitch-v0", "original", "crl"): "53±6",
+    ("antmaze-medium-stitch-v0", "original", "qrl"): "59±7",
+    ("antmaze-medium-stitch-v0", "original", "gcbc"): "45±11",
+    ("antmaze-large-stitch-v0", "original", "hd"): "36±2",
+    ("antmaze-large-stitch-v0", "scots", "hd"): "93±1",
+    ("antmaze-large-stitch-v0", "scots-norefine", "hd"): "85±3",
+    ("antmaze-large-stitch-v0", "original", "hiql"): "67±5",
+    ("antmaze-large-stitch-v0", "scots", "hiql"): "91±2",
+    ("antmaze-large-stitch-v0", "scots-norefine", "hiql"): "52±2",
+    ("antmaze-large-stitch-v0", "original", "gciql"): "7±2",
+    ("antmaze-large-stitch-v0", "original", "crl"): "11±2",
+    ("antmaze-giant-stitch-v0", "original", "hd"): "0±0",
+    ("antmaze-giant-stitch-v0", "scots", "hd"): "87±2",
+    ("antmaze-giant-stitch-v0", "original", "hiql"): "2±2",
+    ("antmaze-giant-stitch-v0", "scots", "hiql"): "55±5",
+    ("antmaze-giant-stitch-v0", "scots-norefine", "hiql"): "11±2",
+    ("antmaze-giant-stitch-v0", "original", "crl"): "0±0",
+    ("antmaze-giant-stitch-v0", "scots", "crl"): "2",
+    ("antmaze-medium-explore-v0", "original", "hiql"): "37±10",
+    ("antmaze-medium-explore-v0", "original", "gciql"): "13±2",
+    ("antmaze-medium-explore-v0", "original", "crl"): "3±2",
+    ("antmaze-large-explore-v0", "original", "hd"): "13",
+    ("antmaze-large-explore-v0", "scots", "hd"): "98±1",
+    ("antmaze-large-explore-v0", "original", "hiql"): "4±5",
+    ("antmaze-large-explore-v0", "scots", "hiql"): "77",
+    ("antmaze-large-explore-v0", "original", "gciql"): "0±0",
+    ("antmaze-large-explore-v0", "original", "crl"): "0±0",
+    ("antmaze-large-explore-v0", "scots", "crl"): "19",
 }
+SHORT = {"medium", "large", "giant"}  # pointmaze-<size>-stitch-v0, the layout of the first reproduction
+VARIANTS = ("original", "scots", "scots-norefine")
+
+
+def dataset_name(key: str) -> str:
+    return f"pointmaze-{key}-stitch-v0" if key in SHORT else key
 
 
 def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def dataset_files(maze: str, data_dir: Path, aug_dir: Path, augment_profile: str) -> dict[str, Path]:
-    name = f"pointmaze-{maze}-stitch-v0"
+def dataset_files(
+    key: str, data_dir: Path, aug_root: Path, augment_profile: str, variants: list[str]
+) -> dict[str, Path]:
+    """The original file (generated if missing) and each asked-for augmented variant (augmented if missing)."""
+    name = dataset_name(key)
     original = data_dir / f"{name}.npz"
     if not original.exists():
         log(f"generating {name} (OGBench protocol)")
-        generate_dataset(default_generate_config(name), data_dir)
-    augmented = aug_dir / f"{name}-augmented.npz"
-    if not augmented.exists():
-        log(f"augmenting {name} with the {augment_profile} profile")
-        spec = augment_spec(augment_profile, 0, dataset=original.name)  # type: ignore[arg-type]
-        augment(original, aug_dir, spec)
-    return {"original": original, "scots": augmented}
+        generate_dataset(default_generate_config(name), data_dir, workers=2)
+    files = {"original": original}
+    aug_dir = aug_root / "augmented"
+    if "scots" in variants or "scots-norefine" in variants:
+        files["scots"] = aug_dir / f"{name}-augmented.npz"
+        if not files["scots"].exists():
+            log(f"augmenting {name} with the {augment_profile} profile")
+            augment(original, aug_dir, augment_spec(augment_profile, 0, dataset=original.name))  # type: ignore[arg-type]
+    if "scots-norefine" in variants:
+        nr_dir = aug_root / "augmented-norefine"
+        files["scots-norefine"] = nr_dir / f"{name}-augmented.npz"
+        if not files["scots-norefine"].exists():
+            log(f"stitching {name} without refinement (the scots run's φ and inverse dynamics)")
+            spec = augment_spec(augment_profile, 0, {"refine": {"enabled": False}}, original.name)  # type: ignore[arg-type]
+            ck = {k: aug_dir / "checkpoints" / f"{k}.pt" for k in ("phi", "invdyn", "stitcher")}
+            augment(original, nr_dir, spec, checkpoints=ck)
+    return files
 
 
 def run_cell(
@@ -75,11 +134,11 @@ def run_cell(
     if out.exists():
         return json.loads(out.read_text())
     if not (ck / "agent.pt").exists():
-        over = (
-            {"threads": args.threads}
-            if agent != "hd"
-            else {"threads": args.threads, "controller": {"threads": args.threads}}
-        )
+        over: dict[str, Any] = {"threads": args.threads}
+        if agent == "hd":
+            over["controller"] = {"threads": args.threads}
+            if controller is not None:  # the controller's agent, so the HD config records what drives it
+                over["controller"]["agent"] = json.loads((controller / "config.json").read_text())["agent"]
         cfg = agent_config(agent, args.profile, data, over)
         ctrl = load_trained(controller).agent if controller is not None else None
         log(f"train {ck} ({config_hash(cfg)[:10]})")
@@ -88,25 +147,29 @@ def run_cell(
         meta["controller"] = str(controller) if controller else None
         save_checkpoint(ck, trained, meta)
         log(f"  trained in {trained.seconds:.0f} s")
+    kind = parse_dataset_name(dataset_name(ck.parent.parent.name))
+    budget = args.max_steps or (hd_step_budget(kind) if agent == "hd" else 1000)
     summary, results = evaluate_checkpoint(
-        ck, env, args.episodes, seed=1000 + seed, max_steps=args.max_steps, workers=args.workers
+        ck, env, args.episodes, seed=1000 + seed, max_steps=budget, workers=args.workers
     )
     write_report(summary, results, out, ck / f"eval-{env}.png", f"{ck.parent.name}/{ck.name} on {env}", env)
-    log(f"  {ck.name}: success {summary['success']:.3f} ({summary['seconds']:.0f} s eval)")
+    log(f"  {ck.name}: success {summary['success']:.3f} ({summary['seconds']:.0f} s eval, {budget} steps)")
     return summary
 
 
-def table(out: Path, mazes: list[str], agents: list[str]) -> str:
+def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, ...] = ("original", "scots")) -> str:
+    head = " | ".join(f"{v} (ours)" for v in variants)
+    paper_head = " | ".join(f"{v} (paper)" for v in variants)
     lines = [
-        "| dataset | agent | original (ours) | SCoTS (ours) | seeds | original (paper) | SCoTS (paper) |",
-        "|---|---|---|---|---|---|---|",
+        f"| dataset | agent | {head} | seeds | {paper_head} |",
+        "|---|---|" + "---|" * (2 * len(variants) + 1),
     ]
     cells: dict[str, Any] = {}
     for maze in mazes:
         for agent in agents:
             row = []
             counts = []
-            for data in ("original", "scots"):
+            for data in variants:
                 per_seed = {
                     f.parent.name.rsplit("-", 1)[1]: 100 * json.loads(f.read_text())["success"]
                     for f in sorted((out / maze / data).glob(f"{agent}-s*/eval-*.json"))
@@ -119,9 +182,10 @@ def table(out: Path, mazes: list[str], agents: list[str]) -> str:
                     row.append(f"{np.mean(vals):.0f}±{std:.0f}")
                 else:
                     row.append("–")
-            n = str(counts[0]) if counts[0] == counts[1] else f"{counts[0]}/{counts[1]}"
-            paper = [PAPER.get((maze, d, agent), "–") for d in ("original", "scots")]
-            lines.append(f"| pointmaze-{maze}-stitch | {agent} | {row[0]} | {row[1]} | {n} | {paper[0]} | {paper[1]} |")
+            n = str(counts[0]) if len(set(counts)) == 1 else "/".join(map(str, counts))
+            paper = [PAPER.get((maze, d, agent), "–") for d in variants]
+            name = dataset_name(maze).removesuffix("-v0")
+            lines.append(f"| {name} | {agent} | {' | '.join(row)} | {n} | {' | '.join(paper)} |")
     (out / "table.json").write_text(json.dumps(cells, indent=2))
     text = "\n".join(lines)
     (out / "table.md").write_text(text + "\n")
@@ -132,33 +196,40 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"], help="agent profile")
     p.add_argument("--augment-profile", default="cpu", choices=["smoke", "cpu", "paper"])
-    p.add_argument("--datasets", nargs="+", default=["medium", "large"], choices=["medium", "large", "giant"])
+    p.add_argument(
+        "--datasets", nargs="+", default=["medium", "large"], help="OGBench dataset names, or medium/large/giant"
+    )
     p.add_argument("--agents", nargs="+", default=["hd", "hiql", "gciql", "crl"])
-    p.add_argument("--data", nargs="+", default=["original", "scots"], choices=["original", "scots"])
+    p.add_argument("--data", nargs="+", default=["original", "scots"], choices=list(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task (OGBench: 50)")
-    p.add_argument("--max-steps", type=int, default=1000, help="evaluation step budget")
+    p.add_argument(
+        "--max-steps", type=int, default=None, help="evaluation step budget (default: 1000; HD: the SCoTS budget)"
+    )
     p.add_argument("--workers", type=int, default=2, help="evaluation worker processes")
     p.add_argument("--threads", type=int, default=2, help="torch threads per training")
     p.add_argument("--out", type=Path, default=Path("runs/repro"))
     p.add_argument("--data-dir", type=Path, default=Path("runs/data"))
     p.add_argument("--table-only", action="store_true", help="only print the table of what is done")
     args = p.parse_args(argv)
+    for key in args.datasets:
+        parse_dataset_name(dataset_name(key))  # fail on an unknown name before any work
     if not args.table_only:
-        order = [a for a in ("gciql", "gcbc", "hiql", "crl", "qrl", "hd") if a in args.agents]
-        for maze in args.datasets:
-            env = f"pointmaze-{maze}-v0"
-            files = dataset_files(maze, args.data_dir, args.out / maze / "augmented", args.augment_profile)
+        for key in args.datasets:
+            kind = parse_dataset_name(dataset_name(key))
+            ctrl_agent = hd_controller(kind)
+            order = [a for a in ("gciql", "gcbc", "hiql", "crl", "qrl", "hd") if a in args.agents]
+            files = dataset_files(key, args.data_dir, args.out / key, args.augment_profile, args.data)
             for seed in args.seeds:
                 for data in args.data:
                     for agent in order:
-                        controller = args.out / maze / "original" / f"gciql-s{seed}" if agent == "hd" else None
+                        controller = args.out / key / "original" / f"{ctrl_agent}-s{seed}" if agent == "hd" else None
                         if controller is not None and not (controller / "agent.pt").exists():
-                            run_cell(controller, "gciql", files["original"], env, args, seed, None)
-                        run_cell(
-                            args.out / maze / data / f"{agent}-s{seed}", agent, files[data], env, args, seed, controller
-                        )
-    print(table(args.out, args.datasets, args.agents))
+                            run_cell(controller, ctrl_agent, files["original"], kind.env_id, args, seed, None)
+                        ck = args.out / key / data / f"{agent}-s{seed}"
+                        run_cell(ck, agent, files[data], kind.env_id, args, seed, controller)
+    variants = tuple(v for v in VARIANTS if v in args.data or v in ("original", "scots"))
+    print(table(args.out, args.datasets, args.agents, variants))
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ dynamics of the first checkpoints folder, and adds it to the comparison.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import shutil
 from pathlib import Path
@@ -43,34 +44,46 @@ from rich.console import Console
 from rich.table import Table
 
 from scots_core.checkpoints import load_invdyn, load_stitcher, save_stitcher
-from scots_core.config import augment_spec, parse_overrides
+from scots_core.config import ANT_TORSO_QUATERNION, augment_spec, parse_overrides
 from scots_core.datasets import Dataset, Normalizer, load_npz
-from scots_core.diffusion import StitcherModel, train_stitcher
+from scots_core.diffusion import StartFrame, StitcherModel, offset_bounds, train_stitcher
 from scots_core.envs import make_env
 from scots_core.invdyn import label_actions
+from scots_core.refine import unit_quaternions
 
 
 def bridge_stats(
-    model: StitcherModel, invdyn_dir: Path, real: np.ndarray, env_name: str, bf16: bool = False
+    model: StitcherModel,
+    invdyn_dir: Path,
+    real: np.ndarray,
+    env_name: str,
+    bf16: bool = False,
+    quaternion: tuple[int, ...] = (),
 ) -> dict[str, float]:
     inv, inv_norm = load_invdyn(invdyn_dir / "invdyn.pt")
     windows = model.sample(real[:, 0], real[:, -1], np.random.default_rng(1), bf16)
+    if quaternion:  # as refine.unit_quaternion does (antmaze)
+        unit_quaternions(windows[:, 1:-1], quaternion)
     steps = np.linalg.norm(np.diff(windows[..., :2], axis=1), axis=2)
     actions = label_actions(inv, inv_norm, windows)
     env = make_env(env_name)
     try:
         b, h, _ = windows.shape
         err = np.empty((b, h - 1))
+        err_xy = np.empty((b, h - 1))
         for i in range(b):
             for t in range(h - 1):
                 qpos, qvel = env.state_from_observation(windows[i, t])
-                err[i, t] = np.linalg.norm(env.replay(qpos, qvel, actions[i, t]) - windows[i, t + 1])
+                diff = env.replay(qpos, qvel, actions[i, t]) - windows[i, t + 1]
+                err[i, t], err_xy[i, t] = np.linalg.norm(diff), np.linalg.norm(diff[:2])
     finally:
         env.close()
     return {
         "replay_mean": float(err.mean()),
         "replay_first": float(err[:, 0].mean()),
         "replay_last": float(err[:, -1].mean()),
+        "replay_xy_mean": float(err_xy.mean()),
+        "replay_xy_first": float(err_xy[:, 0].mean()),
         "step_first": float(steps[:, 0].mean()),
         "step_interior": float(steps[:, 1:-1].mean()),
         "step_last": float(steps[:, -1].mean()),
@@ -119,6 +132,11 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of --train variants")
     p.add_argument("--work", type=Path, default=Path("runs/stitcher-variants"))
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--clip-offsets",
+        action="store_true",
+        help="also sample with stitcher.clip_offsets (fitted on DATASET if needed)",
+    )
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -138,14 +156,22 @@ def main() -> None:
         real_step = float(np.linalg.norm(np.diff(real[..., :2], axis=1), axis=2).mean())
         settings = [(saved.cfg.sample_steps, saved.cfg.temperature, False)]
         settings += [parse_sampler(a) for a in args.sampler]
-        for steps, temp, bf16 in dict.fromkeys(settings):
-            cfg = saved.cfg.model_copy(update={"sample_steps": steps, "temperature": temp})
-            model = StitcherModel(saved.ema, saved.normalizer, cfg, saved.bounds, saved.frame_scale)
-            stats = bridge_stats(model, ck, real, name, bf16)
+        offsets = saved.offset_bounds
+        if args.clip_offsets and offsets is None and saved.frame_scale is not None:  # fitted here, as training does
+            probe = np.random.default_rng(5).choice(ds.window_starts(h), 20_000)
+            g = torch.from_numpy(saved.normalizer.normalize(ds.observations[probe[:, None] + np.arange(h)]))
+            offsets = offset_bounds(StartFrame(torch.from_numpy(saved.frame_scale)).encode(g)[0])
+        clips = [saved.cfg.clip_offsets] + ([True] if args.clip_offsets and not saved.cfg.clip_offsets else [])
+        for (steps, temp, bf16), clip_off in itertools.product(dict.fromkeys(settings), clips):
+            update = {"sample_steps": steps, "temperature": temp, "clip_offsets": clip_off}
+            cfg = saved.cfg.model_copy(update=update)
+            model = StitcherModel(saved.ema, saved.normalizer, cfg, saved.bounds, saved.frame_scale, None, offsets)
+            quaternion = ANT_TORSO_QUATERNION if ds.obs_dim == 29 else ()  # antmaze: refine.unit_quaternion
+            stats = bridge_stats(model, ck, real, name, bf16, quaternion)
             rows.append(
                 {"checkpoints": str(ck), "frame": cfg.frame, "train_steps": cfg.steps}
                 | {"mask_strategy": cfg.mask_strategy, "train_min_xy_displacement": cfg.min_xy_displacement, **stats}
-                | {"sample_steps": steps, "temperature": temp, "bf16": bf16}
+                | {"sample_steps": steps, "temperature": temp, "bf16": bf16, "clip_offsets": clip_off}
             )
 
     moving = f", moving >= {args.min_xy_displacement:g}" if args.min_xy_displacement > 0 else ""
@@ -159,7 +185,10 @@ def main() -> None:
         "DDIM",
         "temp",
         "bf16",
+        "offsets",
         "replay mean",
+        "xy mean",
+        "xy first",
         "first",
         "last",
         "step 1st",
@@ -177,7 +206,11 @@ def main() -> None:
             str(r["sample_steps"]),
             f"{r['temperature']:g}",
             "on" if r["bf16"] else "off",
-            *(f"{r[k]:.4f}" for k in ("replay_mean", "replay_first", "replay_last")),
+            "on" if r["clip_offsets"] else "off",
+            *(
+                f"{r[k]:.4f}"
+                for k in ("replay_mean", "replay_xy_mean", "replay_xy_first", "replay_first", "replay_last")
+            ),
             *(f"{r[k]:.3f}" for k in ("step_first", "step_interior", "step_last")),
         )
     Console(width=170).print(table)

@@ -187,11 +187,19 @@ def stitch_part(
     return compose(pool, res.windows)
 
 
-def refine_part(stitched: np.ndarray, models: Models, spec: AugmentSpec, first: int) -> np.ndarray:
+def refine_part(
+    stitched: np.ndarray, models: Models, spec: AugmentSpec, first: int, stats: dict[str, int] | None = None
+) -> np.ndarray:
+    """Refined trajectories; `stats` (if given) accumulates the window counts of `refine_trajectories`."""
     torch.set_num_threads(spec.threads)
     if not spec.refine.enabled:
         return stitched
-    return refine_trajectories(models.stitcher, stitched, spec.refine, spec.seed, first)
+    part: dict[str, int] = {}
+    out = refine_trajectories(models.stitcher, stitched, spec.refine, spec.seed, first, part)
+    if stats is not None:
+        for k, v in part.items():
+            stats[k] = stats.get(k, 0) + v
+    return out
 
 
 def chunk_ranges(spec: AugmentSpec) -> list[tuple[int, int]]:
@@ -213,7 +221,7 @@ def junction_error(dataset: Dataset, env: MazeEnv, segments: int, horizon: int, 
     term[1::2] = True
     sub = Dataset(observations=dataset.observations[pairs], actions=dataset.actions[pairs], terminals=term)
     err = replay_error(sub, env, samples=samples)
-    return {k.replace("data/replay_error", "data/junction_error"): v for k, v in err.items() if "transitions" not in k}
+    return {k.replace("data/replay_", "data/junction_"): v for k, v in err.items() if "transitions" not in k}
 
 
 def finalize(
@@ -226,8 +234,11 @@ def finalize(
     spec: AugmentSpec,
     out_dir: Path,
     metrics_cfg: MetricsConfig | None = None,
+    refine_stats: dict[str, int] | None = None,
 ) -> dict[str, Any]:
-    """Write the augmented train/val npz, the plot and the metrics into `out_dir`; returns the metrics."""
+    """Write the augmented train/val npz, the plot and the metrics into `out_dir`; returns the metrics.
+    `refine_stats` (window counts of the refinement, where the caller kept them) adds the fractions of windows
+    redrawn (a first draw left the support) and rescued (a redraw landed inside it)."""
     n_train = spec.stitch.num_train
     aug_train = to_dataset(refined[:n_train], models.invdyn, models.invdyn_norm)
     aug_val = to_dataset(refined[n_train:], models.invdyn, models.invdyn_norm) if spec.stitch.num_val else aug_train
@@ -239,9 +250,9 @@ def finalize(
     env = make_env(env_id)
     try:
         metrics = {
-            "original": dataset_metrics(original, env, mcfg),
-            "stitched (unrefined)": dataset_metrics(raw_stitch, env, mcfg),
-            "augmented": dataset_metrics(aug_train, env, mcfg),
+            "original": dataset_metrics(original, env, mcfg, reference=original),
+            "stitched (unrefined)": dataset_metrics(raw_stitch, env, mcfg, reference=original),
+            "augmented": dataset_metrics(aug_train, env, mcfg, reference=original),
         }
         for key, ds in (("stitched (unrefined)", raw_stitch), ("augmented", aug_train)):
             metrics[key].update(junction_error(ds, env, segments_for(spec.stitch, h), h, mcfg.replay_samples))
@@ -250,6 +261,12 @@ def finalize(
         inner = np.arange(refined.shape[1]) % (h - 1) != 0
         same = (refined[:, inner] == stitched[:, inner]).reshape(len(refined), n_win, h - 2, -1).all(axis=(2, 3))
         metrics["augmented"]["data/unrefined_window_fraction"] = float(same.mean())
+        if refine_stats and refine_stats.get("windows"):
+            n = refine_stats["windows"]
+            metrics["augmented"]["data/redrawn_window_fraction"] = refine_stats["redrawn"] / n
+            metrics["augmented"]["data/rescued_window_fraction"] = (
+                refine_stats["redrawn"] - refine_stats["left_stitched"]
+            ) / n
         plot_trajectories(
             {"original": original, "augmented (SCoTS)": aug_train}, env.geometry, out_dir / f"{name}-augmented.png"
         )
@@ -338,6 +355,7 @@ def augment(
         pool, index = make_pool(original, models, spec)
         timings["pool"] = time.perf_counter() - t0
         stitched, refined = [], []
+        refine_stats: dict[str, int] = {}
         timings["stitch"] = timings["refine"] = 0.0
         total = spec.stitch.num_train + spec.stitch.num_val
         parts = chunk_ranges(spec)  # all stitching first (seconds), then all refinement (minutes)
@@ -349,7 +367,7 @@ def augment(
         report("refine", 0, total)
         for (first, count), part in zip(parts, stitched, strict=True):
             t0 = time.perf_counter()
-            refined.append(refine_part(part, models, spec, first))
+            refined.append(refine_part(part, models, spec, first, refine_stats))
             timings["refine"] += time.perf_counter() - t0
             report("refine", first + count, total)
         t0 = time.perf_counter()
@@ -363,6 +381,7 @@ def augment(
             spec,
             stage_dir,
             metrics_cfg,
+            refine_stats,
         )
         timings["finalize"] = time.perf_counter() - t0
         extra = {"pool": {"windows": pool.size, "candidates": pool.candidates_total}}

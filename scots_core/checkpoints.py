@@ -63,12 +63,16 @@ def stitcher_state(model: StitcherModel, obs_dim: int) -> dict[str, Any]:
         "obs_dim": obs_dim,
         "bounds": None if model.bounds is None else [b.tolist() for b in model.bounds],
         "frame_scale": None if model.frame_scale is None else model.frame_scale.tolist(),
+        "offset_bounds": None if model.offset_bounds is None else model.offset_bounds.tolist(),
         "support": None
         if model.support is None
         else {
             "origin": model.support.origin.tolist(),
             "resolution": model.support.resolution,
             "occupied": torch.from_numpy(model.support.occupied.astype(np.uint8)),
+            "box_dims": list(model.support.box_dims),
+            "box_lo": None if model.support.box_lo is None else model.support.box_lo.tolist(),
+            "box_hi": None if model.support.box_hi is None else model.support.box_hi.tolist(),
         },
     }
 
@@ -85,10 +89,17 @@ def stitcher_from_state(ck: dict[str, Any], device: DeviceLike = None) -> Stitch
         None
         if sup is None
         else XYSupport(
-            np.asarray(sup["origin"], np.float64), float(sup["resolution"]), sup["occupied"].cpu().numpy() > 0
+            np.asarray(sup["origin"], np.float64),
+            float(sup["resolution"]),
+            sup["occupied"].cpu().numpy() > 0,
+            tuple(int(d) for d in sup.get("box_dims") or ()),
+            None if sup.get("box_lo") is None else np.asarray(sup["box_lo"], np.float64),
+            None if sup.get("box_hi") is None else np.asarray(sup["box_hi"], np.float64),
         )
     )
-    return StitcherModel(dit.eval(), Normalizer.from_dict(ck["norm"]), cfg, bounds, scale, support)  # type: ignore[arg-type]
+    offsets = None if ck.get("offset_bounds") is None else np.asarray(ck["offset_bounds"], np.float32)
+    norm = Normalizer.from_dict(ck["norm"])
+    return StitcherModel(dit.eval(), norm, cfg, bounds, scale, support, offsets)  # type: ignore[arg-type]
 
 
 def save_stitcher(path: Path, model: StitcherModel, obs_dim: int) -> None:

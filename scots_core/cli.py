@@ -211,7 +211,7 @@ def train(
     """Train an agent (or the HD planner) on one or more datasets; writes DIR/agent.pt + config.json."""
     from scots_core.agents import agent_config, save_checkpoint
     from scots_core.agents import train as train_agent
-    from scots_core.agents.registry import load_trained
+    from scots_core.agents.checkpoint import load_trained
     from scots_core.config import config_hash, parse_overrides
 
     try:

@@ -13,7 +13,7 @@ import json
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 Profile = Literal["smoke", "cpu", "paper"]
 
@@ -72,6 +72,12 @@ class StitcherConfig(_Frozen):
     clip_denoised: bool = Field(
         False, description="Clamp x̂0 to the training data's box while sampling (needed by briefly trained models)"
     )
+    clip_offsets: bool = Field(
+        False,
+        description="Start frame with clip_denoised: also clamp x̂0 at window position k to the range the training "
+        "windows span k steps after their first state and H-1-k steps before their last (per dimension), so a "
+        "briefly trained model cannot leap away from either fixed endpoint",
+    )
     frame: Literal["global", "start"] = Field(
         "global",
         description="Coordinates the diffusion runs in: 'global' = the dataset-normalised states (the paper); "
@@ -90,6 +96,14 @@ class StitcherConfig(_Frozen):
         ge=0,
         description="Side (maze units) of the xy grid squares recording where the training states lie, saved "
         "with the model for refine.resample_invalid; 0 = none",
+    )
+    support_dims: tuple[int, ...] = Field(
+        (),
+        description="State dims besides xy whose training range is part of that support (antmaze: torso height 2 "
+        "and the 8 joint angles 7-14); () = xy only",
+    )
+    support_quantile: float = Field(
+        0.0, ge=0, lt=0.5, description="The support range of support_dims is the data's [q, 1 - q] quantiles"
     )
     log_every: int = Field(1000, gt=0, description="Steps between logged metric rows")
 
@@ -131,6 +145,17 @@ class RefineConfig(_Frozen):
         "square no training state visits (inside a wall, across a corner); a window still outside then keeps its "
         "stitched states. 0 = off (the paper). Needs a stitcher trained with support_resolution > 0",
     )
+    clamp_to_support: bool = Field(
+        False,
+        description="Clamp the stitcher's support_dims of every generated state into the support's range before "
+        "the support check (antmaze: the joint angles into the ranges the data shows, i.e. the joint limits, "
+        "which a briefly trained denoiser overshoots), so only the xy support can send a window back for a redraw",
+    )
+    unit_quaternion: tuple[int, ...] = Field(
+        (),
+        description="Four state dims holding a unit quaternion, renormalised in every refined state before the "
+        "support check (antmaze: 3-6, the torso orientation; the denoiser does not keep |q| = 1); () = none",
+    )
     bf16: bool = Field(
         False,
         description="Run the denoiser's matmuls in bfloat16 (torch autocast) while sampling; the DDIM update and "
@@ -138,6 +163,13 @@ class RefineConfig(_Frozen):
         "bridge replay error (docs/benchmarks.md, docs/results/refinement-error.md). Meant for the start frame with "
         "clip_denoised: unclamped, the bf16 rounding of ε is amplified ~150x in x̂0 near t = 1. False = float32",
     )
+
+    @field_validator("unit_quaternion")
+    @classmethod
+    def _four_dims(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if v and (len(v) != 4 or min(v) < 0):
+            raise ValueError(f"unit_quaternion needs 4 non-negative dims (or none), got {list(v)}")
+        return v
 
 
 class AugmentSpec(_Frozen):
@@ -205,6 +237,38 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
+# What the profiles change on antmaze (29-d ant states: qpos 15 = xy, torso height, torso quaternion, 8 joint
+# angles; qvel 14), on top of the profile. paper: the release's 1M stitcher steps on antmaze (§5), nothing else.
+ANT_TORSO_QUATERNION = (3, 4, 5, 6)
+ANT_POSTURE_DIMS = (2, *range(7, 15))  # torso height and the 8 joint angles
+_FAMILY_PROFILES: dict[tuple[str, str], dict[str, dict[str, Any]]] = {
+    ("antmaze", "paper"): {"stitcher": {"steps": 1_000_000}},
+    ("antmaze", "cpu"): {
+        # a denoised state is only an ant state when its torso quaternion has norm 1; the briefly trained
+        # stitcher's interiors are off by a few % (docs/results/antmaze-augment.md)
+        # clamp the torso height and joint angles into the data's range (the joint limits): generated joint angles
+        # overshoot it in 70 % of windows of the 12000-step stitcher; redrawing those left 71 % of the windows
+        # stitched (docs/results/antmaze-augment.md)
+        "refine": {"unit_quaternion": ANT_TORSO_QUATERNION, "clamp_to_support": True},
+        # the support: the xy grid plus the torso height and joint angles' range in the data (min / max);
+        # clamp each position to the displacement range data windows show that many steps from either endpoint:
+        # bridging real windows, the first step shrinks 0.65 -> 0.33 (data 0.16), its xy replay error 0.59 -> 0.28
+        # (bench/results/stitcher_bridge_antmaze_medium.json)
+        # 29-d windows need more steps than 2-d ones: bridging real windows, xy replay error per step 0.136 after
+        # 4000 steps, 0.082 after 12000 (the paper trains 1M on antmaze)
+        "stitcher": {
+            "steps": 12_000,
+            "support_dims": ANT_POSTURE_DIMS,
+            "clip_offsets": True,
+        },
+    },
+    ("antmaze", "smoke"): {
+        "refine": {"unit_quaternion": ANT_TORSO_QUATERNION, "clamp_to_support": True},
+        "stitcher": {"support_dims": ANT_POSTURE_DIMS, "clip_offsets": True},
+    },
+}
+
+
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in over.items():
@@ -233,15 +297,18 @@ def augment_spec(
     overrides: dict[str, Any] | None = None,
     dataset: str | None = None,
 ) -> AugmentSpec:
-    """Resolve the dataset's own defaults (γ, N; `scots_core.hyperparams`), then the profile, then overrides."""
+    """Resolve the dataset's own defaults (γ, N; `scots_core.hyperparams`), then the profile, then what the profile
+    changes on that dataset's family (antmaze), then overrides."""
     if profile not in _PROFILES:
         raise ValueError(f"unknown profile '{profile}' (expected one of {sorted(_PROFILES)})")
     from scots_core.hyperparams import augment_defaults, dataset_kind
 
     values: dict[str, Any] = {"profile": profile, "seed": seed}
-    if dataset is not None:
-        values = _merge(values, augment_defaults(dataset_kind(dataset)))
+    kind = dataset_kind(dataset) if dataset is not None else None
+    values = _merge(values, augment_defaults(kind))
     values = _merge(values, _PROFILES[profile])
+    if kind is not None:
+        values = _merge(values, _FAMILY_PROFILES.get((kind.family, profile), {}))
     values = _merge(values, overrides or {})
     return AugmentSpec.model_validate(values)
 

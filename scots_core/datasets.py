@@ -229,26 +229,43 @@ def concat(datasets: Sequence[Dataset]) -> Dataset:
 
 @dataclass(frozen=True, eq=False)
 class XYSupport:
-    """Where a dataset's states lie in xy: a grid of `resolution`-unit squares, True where >= 1 state falls.
+    """Where a dataset's states lie: in xy, a grid of `resolution`-unit squares, True where >= 1 state falls;
+    optionally also a per-dimension range of further state dimensions (`box_dims`, e.g. the ant's torso height
+    and joint angles), [lo, hi] = the data's `q`, 1 - `q` quantiles.
 
     Real pointmaze/antmaze states never enter a wall, so a generated state in an empty square (inside a wall,
-    or across a corner no trajectory ever cut) is one the simulator cannot hold."""
+    or across a corner no trajectory ever cut) is one the simulator cannot hold; an ant state whose torso height
+    or a joint angle leaves the range the data ever showed is a posture the data never had."""
 
     origin: np.ndarray  # [2] xy of the grid's lower corner
     resolution: float
     occupied: np.ndarray  # [nx, ny] bool
+    box_dims: tuple[int, ...] = ()
+    box_lo: np.ndarray | None = None  # [len(box_dims)]
+    box_hi: np.ndarray | None = None
 
     @classmethod
-    def fit(cls, xy: np.ndarray, resolution: float) -> XYSupport:
+    def fit(
+        cls, states: np.ndarray, resolution: float, box_dims: tuple[int, ...] = (), quantile: float = 0.0
+    ) -> XYSupport:
+        """From states [N, D >= 2] (xy first); `box_dims` and `quantile` as in the class docstring."""
         if resolution <= 0:
             raise ValueError(f"support resolution must be > 0, got {resolution}")
-        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        states = np.asarray(states, np.float64)
+        xy = states[..., :2].reshape(-1, 2)
         origin = xy.min(0) - resolution
         shape = np.floor((xy.max(0) + resolution - origin) / resolution).astype(np.int64) + 1
         occupied = np.zeros(tuple(shape), dtype=bool)
         ij = np.floor((xy - origin) / resolution).astype(np.int64)
         occupied[ij[:, 0], ij[:, 1]] = True
-        return cls(origin=origin, resolution=float(resolution), occupied=occupied)
+        if not box_dims:
+            return cls(origin=origin, resolution=float(resolution), occupied=occupied)
+        flat = states.reshape(-1, states.shape[-1])
+        if max(box_dims) >= flat.shape[1]:
+            raise ValueError(f"support box dims {box_dims} do not fit {flat.shape[1]}-d states")
+        cols = flat[:, list(box_dims)]
+        lo, hi = np.quantile(cols, [quantile, 1.0 - quantile], axis=0)
+        return cls(origin, float(resolution), occupied, tuple(int(d) for d in box_dims), lo, hi)
 
     def contains(self, xy: np.ndarray) -> np.ndarray:
         """[..., 2] -> [...] bool: the point's square holds a dataset state (False off the grid)."""
@@ -257,6 +274,15 @@ class XYSupport:
         on_grid = ((ij >= 0) & (ij < shape)).all(-1)
         ij = np.clip(ij, 0, shape - 1)
         return on_grid & self.occupied[ij[..., 0], ij[..., 1]]
+
+    def contains_states(self, states: np.ndarray) -> np.ndarray:
+        """[..., D] -> [...] bool: inside the xy support and, with a box, inside the box in every box dim."""
+        ok = self.contains(states[..., :2])
+        if self.box_dims and self.box_lo is not None and self.box_hi is not None:
+            cols = np.asarray(states)[..., list(self.box_dims)]
+            tol = 1e-6 * (1.0 + np.maximum(np.abs(self.box_lo), np.abs(self.box_hi)))  # float32 states
+            ok &= ((cols >= self.box_lo - tol) & (cols <= self.box_hi + tol)).all(-1)
+        return ok
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ import torch
 from scots_core.config import StitcherConfig
 from scots_core.datasets import Dataset, Normalizer, XYSupport
 from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
-from scots_core.nets import DiT1D
+from scots_core.nets import DiT1D, polyak_, retain_freed_memory
 from scots_core.training import TrainLog
 
 BETA0, BETA1, T_MIN = 0.1, 20.0, 1e-3
@@ -73,6 +73,13 @@ class StartFrame:
         """Scale = root-mean-square first-to-last displacement per dimension of sample windows [B, H, D]."""
         disp = windows[:, -1] - windows[:, 0]
         return StartFrame(disp.pow(2).mean(0).sqrt().clamp_min(1e-6))
+
+
+def offset_bounds(r: torch.Tensor) -> np.ndarray:
+    """[4, H, D] from start-frame windows r [B, H, D]: per position, the range of r_k (the displacement from
+    the first state) and of r_k - r_H-1 (from the last); `StitcherConfig.clip_offsets`."""
+    to_end = r - r[:, -1:]
+    return torch.stack([r.amin(0), r.amax(0), to_end.amin(0), to_end.amax(0)]).numpy()
 
 
 def diffusion_loss(
@@ -137,6 +144,25 @@ class StitcherModel:
     bounds: tuple[np.ndarray, np.ndarray] | None = None  # per-dim (min, max) of the training data, model frame
     frame_scale: np.ndarray | None = None  # the start frame's scale [D]; None = global frame
     support: XYSupport | None = None  # where the training states lie in xy (for refine.resample_invalid)
+    offset_bounds: np.ndarray | None = None  # [4, H, D] start frame: r_k and r_k - r_H-1 (lo, hi); clip_offsets
+
+    def clip_box(self, end: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The x̂0 clamp for windows ending at `end` [B, D] (model frame): the global box, intersected per
+        position with the offset boxes when `clip_offsets` is on ([B, H, D]); None without clip_denoised."""
+        if not self.cfg.clip_denoised or self.bounds is None:
+            return None
+        dev = end.device
+        lo, hi = to_tensor(self.bounds[0], dev), to_tensor(self.bounds[1], dev)
+        if not self.cfg.clip_offsets or self.offset_bounds is None:
+            return lo, hi
+        ob = to_tensor(self.offset_bounds, dev)
+        k_lo = torch.maximum(ob[0][None], end[:, None] + ob[2][None])
+        k_hi = torch.minimum(ob[1][None], end[:, None] + ob[3][None])
+        # endpoints further apart than any training window's: meet half-way between the two boxes
+        empty = k_lo > k_hi
+        mid = (k_lo + k_hi) / 2
+        k_lo, k_hi = torch.where(empty, mid, k_lo), torch.where(empty, mid, k_hi)
+        return torch.clamp(k_lo, lo, hi), torch.clamp(k_hi, lo, hi)  # inside the global box too
 
     def sample(self, first: np.ndarray, last: np.ndarray, rng: np.random.Generator, bf16: bool = False) -> np.ndarray:
         """Raw-unit windows [B, H, D] bridging raw `first` -> `last` [B, D]; endpoints exact."""
@@ -151,18 +177,15 @@ class StitcherModel:
         dev = module_device(self.ema)
         f = to_tensor(self.normalizer.normalize(first), dev)
         g = to_tensor(self.normalizer.normalize(last), dev)
-        clip = None
-        if self.cfg.clip_denoised and self.bounds is not None:
-            clip = (to_tensor(self.bounds[0], dev), to_tensor(self.bounds[1], dev))
         h, steps, temp = self.cfg.horizon, self.cfg.sample_steps, self.cfg.temperature
         eps = to_tensor(noise, dev)
         if self.frame_scale is None:
-            x = ddim_inpaint(self.ema, f, g, h, steps, temp, eps, clip, bf16=bf16)
+            x = ddim_inpaint(self.ema, f, g, h, steps, temp, eps, self.clip_box(g), bf16=bf16)
         else:
             frame = StartFrame(to_tensor(self.frame_scale, dev))
             cond = torch.cat([f, g], dim=-1)
             start, end = torch.zeros_like(f), (g - f) / frame.scale
-            r = ddim_inpaint(self.ema, start, end, h, steps, temp, eps, clip, cond, bf16)
+            r = ddim_inpaint(self.ema, start, end, h, steps, temp, eps, self.clip_box(end), cond, bf16)
             x = frame.decode(r, f)
         out = self.normalizer.unnormalize(to_numpy(x))
         out[:, 0], out[:, -1] = first, last  # exact in raw units (no normalise round trip)
@@ -196,6 +219,7 @@ def train_stitcher(
     Windows, times and noise are drawn on the CPU and moved to `device`; the frame scale and the bounds are
     computed on the CPU copy of the data, so they are the same on every device."""
     dev = resolve_device(device)
+    retain_freed_memory()
     torch.manual_seed(seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xD1F]))
     span = (cfg.horizon - 1) * stride + 1
@@ -220,7 +244,7 @@ def train_stitcher(
     ema = copy.deepcopy(model).requires_grad_(False).eval()
     obs_dev, offsets_dev = obs.to(dev), offsets.to(dev)
     frame_dev = None if frame is None else StartFrame(frame.scale.to(dev))
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1))
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
     model.train()
@@ -239,15 +263,19 @@ def train_stitcher(
         loss.backward()
         opt.step()
         sched.step()
-        with torch.no_grad():
-            for p, ep in zip(model.parameters(), ema.parameters(), strict=True):
-                ep.lerp_(p, 1 - cfg.ema)
+        polyak_(model.parameters(), ema.parameters(), 1 - cfg.ema)
         if log.due(step):
             log.add(step, {f"{prefix}/loss": float(loss.detach()), f"{prefix}/lr": float(sched.get_last_lr()[0])})
-    support = XYSupport.fit(dataset.observations[:, :2], cfg.support_resolution) if cfg.support_resolution else None
+    support = (
+        XYSupport.fit(dataset.observations, cfg.support_resolution, cfg.support_dims, cfg.support_quantile)
+        if cfg.support_resolution
+        else None
+    )
     if frame is None:
         bounds = (obs.min(0).values.numpy(), obs.max(0).values.numpy())
         return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds, support=support), log.rows)
     r, _ = frame.encode(probe_windows)
     bounds = (r.amin((0, 1)).numpy(), r.amax((0, 1)).numpy())
-    return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds, frame.scale.numpy(), support), log.rows)
+    offsets_box = offset_bounds(r) if cfg.clip_offsets else None
+    model = StitcherModel(ema, normalizer, cfg, bounds, frame.scale.numpy(), support, offsets_box)
+    return StitcherResult(model, log.rows)

@@ -77,6 +77,23 @@ def hd_high_horizon(kind: DatasetName | None) -> int:
     return GIANT_HD_SUBGOALS if long_horizon(kind) else 21
 
 
+def hd_controller(kind: DatasetName | None) -> str:
+    """HD's low-level controller: CRL on antmaze stitch sets, GCIQL elsewhere (the SCoTS release)."""
+    if kind is not None and kind.robot == "ant" and kind.dataset_type == "stitch":
+        return "crl"
+    return "gciql"
+
+
+def hd_step_budget(kind: DatasetName | None) -> int:
+    """HD's evaluation step budget in the SCoTS code (not OGBench's 1000): 1000 on medium/large pointmaze
+    stitch and antmaze-medium-stitch, 2000 on giant mazes, antmaze large/giant stitch and both explore sets."""
+    if kind is None:
+        return 1000
+    if kind.maze == "giant" or (kind.robot == "ant" and (kind.dataset_type == "explore" or kind.maze == "large")):
+        return 2000
+    return 1000
+
+
 def agent_defaults(agent: str, kind: DatasetName | None) -> dict[str, object]:
     """The dataset's defaults for one agent's config (empty for an unknown dataset)."""
     if kind is None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from scots_core.config import ANT_POSTURE_DIMS
 from scots_core.datasets import Dataset
 from scots_core.envs import MazeEnv
 from scots_core.mazes import MazeGeometry
@@ -66,8 +67,11 @@ def replay_error(dataset: Dataset, env: MazeEnv, samples: int = 20000, seed: int
             sim[n] = env.replay(qpos[n], qvel[n], actions[n])
     finally:
         np.random.set_state(state)
-    err = np.linalg.norm(sim - dataset.observations[rows + 1], axis=1)
+    diff = sim - dataset.observations[rows + 1]
+    err = np.linalg.norm(diff, axis=1)
     out = _stats("data/replay_error", err)
+    if dataset.obs_dim > 2:  # the xy part alone (a pointmaze state is only xy)
+        out.update(_stats("data/replay_xy_error", np.linalg.norm(diff[:, :2], axis=1)))
     out["data/replay_transitions"] = float(len(rows))
     return out
 
@@ -158,11 +162,15 @@ def shape_stats(dataset: Dataset) -> dict[str, float]:
 ANT_OBS_DIM = 29  # qpos 15 (xy, torso z, torso quaternion w x y z, 8 joints) + qvel 14
 
 
-def ant_posture(dataset: Dataset) -> dict[str, float]:
-    """Antmaze only: torso height (m) and how often the ant lies on its back.
+def ant_posture(dataset: Dataset, reference: Dataset | None = None) -> dict[str, float]:
+    """Antmaze only: torso height (m), how often the ant lies on its back, how far the torso quaternion is from
+    unit norm, and (given the `reference` data) how often a state leaves the reference's range.
 
     The torso's up axis has world z-component 1 - 2 (qx² + qy²) for the unit quaternion (w, x, y, z);
-    below 0 the ant is upside down, a state its walking expert cannot leave."""
+    below 0 the ant is upside down, a state its walking expert cannot leave. `posture_outside_fraction`: rows
+    whose torso height or one of the 8 joint angles (qpos 7-14) lies outside the reference's [min, max].
+    OGBench's own episode starts are off unit norm by up to ~0.2 (its reset perturbs every qpos entry, the
+    quaternion's too; MuJoCo renormalises it in the first step)."""
     obs = dataset.observations
     z = obs[:, 2]
     qx, qy = obs[:, 4], obs[:, 5]
@@ -170,13 +178,23 @@ def ant_posture(dataset: Dataset) -> dict[str, float]:
     out = _stats("data/torso_height", z)
     out["data/torso_height_min"] = float(z.min())
     out["data/flipped_fraction"] = float(np.mean(up_z < 0.0))
+    out["data/quaternion_norm_error_max"] = float(np.abs(np.linalg.norm(obs[:, 3:7], axis=1) - 1.0).max())
+    if reference is not None:
+        dims = list(ANT_POSTURE_DIMS)
+        lo, hi = reference.observations[:, dims].min(0), reference.observations[:, dims].max(0)
+        cols = obs[:, dims]
+        out["data/posture_outside_fraction"] = float(np.mean(((cols < lo) | (cols > hi)).any(axis=1)))
     return out
 
 
 def dataset_metrics(
-    dataset: Dataset, env: MazeEnv, cfg: MetricsConfig | None = None, replay: bool = True
+    dataset: Dataset,
+    env: MazeEnv,
+    cfg: MetricsConfig | None = None,
+    replay: bool = True,
+    reference: Dataset | None = None,
 ) -> dict[str, float]:
-    """All metrics above, one flat dict."""
+    """All metrics above, one flat dict; `reference` (the original data) for the antmaze support check."""
     cfg = cfg or MetricsConfig()
     geo = env.geometry
     cells = trajectory_cells(dataset, geo)
@@ -185,7 +203,7 @@ def dataset_metrics(
     out.update(horizons(dataset, geo, cells))
     out.update(task_reachability(dataset, geo, cells))
     if getattr(env, "robot", "point") == "ant" and dataset.obs_dim == ANT_OBS_DIM:
-        out.update(ant_posture(dataset))
+        out.update(ant_posture(dataset, reference))
     if replay:
         out.update(replay_error(dataset, env, cfg.replay_samples, cfg.seed))
     return out

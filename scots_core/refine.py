@@ -6,8 +6,11 @@ states between them. Only the kNN-chosen endpoints survive from the original dat
 given their endpoints, so they are batched across trajectories and positions. Trajectory i's sampling noise
 comes from SeedSequence([seed, i]) alone.
 
-With `resample_invalid` = R > 0, a window with a state outside the stitcher's xy support (a square of the grid
-no training state visits: inside a wall, across a corner) is redrawn with fresh noise, attempt a drawing from
+With `unit_quaternion` (antmaze), the torso quaternion of every generated state is renormalised first; with
+`clamp_to_support`, its support dims (antmaze: torso height, joint angles) are clamped into the support's range.
+With `resample_invalid` = R > 0, a window with a state outside the stitcher's support (an xy square of the grid
+no training state visits: inside a wall, across a corner; on antmaze also a torso height or joint angle outside
+the data's range) is redrawn with fresh noise, attempt a drawing from
 SeedSequence([seed, i, a]), up to R times; a window still outside keeps its stitched states (real data, so
 valid, with the stitch's junction jump). Each window's fate depends on its own draws only, so chunking does not
 change the output.
@@ -29,6 +32,14 @@ def _noise(seed: int, traj: int, attempt: int, shape: tuple[int, int, int]) -> n
     return np.random.default_rng(np.random.SeedSequence(key)).standard_normal(shape).astype(np.float32)
 
 
+def unit_quaternions(states: np.ndarray, dims: tuple[int, ...]) -> np.ndarray:
+    """`states` [..., D] with the quaternion in `dims` scaled to unit norm (in place; returned)."""
+    if dims:
+        q = states[..., list(dims)]
+        states[..., list(dims)] = q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-8)
+    return states
+
+
 def _sample(
     stitcher: StitcherModel, firsts: np.ndarray, lasts: np.ndarray, noise: np.ndarray, cfg: RefineConfig
 ) -> np.ndarray:
@@ -37,6 +48,13 @@ def _sample(
     for s in range(0, len(noise), batch):
         e = min(s + batch, len(noise))
         out[s:e] = stitcher.sample_with_noise(firsts[s:e], lasts[s:e], noise[s:e], cfg.bf16)
+    if cfg.unit_quaternion:  # the interior only: the endpoints are data states, kept bit for bit
+        unit_quaternions(out[:, 1:-1], cfg.unit_quaternion)
+    sup = stitcher.support
+    if cfg.clamp_to_support and sup is not None and sup.box_dims and sup.box_lo is not None:
+        dims = list(sup.box_dims)
+        inner = out[:, 1:-1]
+        inner[..., dims] = np.clip(inner[..., dims], sup.box_lo, sup.box_hi).astype(np.float32)
     return out
 
 
@@ -69,7 +87,7 @@ def refine_trajectories(
     out = _sample(stitcher, firsts, lasts, noise, cfg)
     redrawn = left = 0
     if cfg.resample_invalid and support is not None:
-        bad = np.flatnonzero(~support.contains(out[:, 1:-1, :2]).all(axis=1))
+        bad = np.flatnonzero(~support.contains_states(out[:, 1:-1]).all(axis=1))
         redrawn = len(bad)
         for attempt in range(1, cfg.resample_invalid + 1):
             if len(bad) == 0:
@@ -78,7 +96,7 @@ def refine_trajectories(
             fresh = {int(t): _noise(seed, first + int(t), attempt, (n_win, h, d)) for t in trajs}
             draw = np.stack([fresh[int(w // n_win)][w % n_win] for w in bad])
             out[bad] = _sample(stitcher, firsts[bad], lasts[bad], draw, cfg)
-            bad = bad[~support.contains(out[bad, 1:-1, :2]).all(axis=1)]
+            bad = bad[~support.contains_states(out[bad, 1:-1]).all(axis=1)]
         for w in bad:  # still outside: keep the stitched states of that window
             t, n = divmod(int(w), n_win)
             out[w] = trajectories[t, bounds[n] : bounds[n + 1] + 1]

@@ -33,13 +33,6 @@ def sha(path) -> str:
 
 
 @pytest.fixture(scope="module")
-def ant_env():
-    env = make_env("antmaze-medium-v0", max_episode_steps=60)
-    yield env
-    env.close()
-
-
-@pytest.fixture(scope="module")
 def ant_small(ant_env):
     cfg = default_generate_config("antmaze-medium-stitch-v0", episodes=4, episode_length=60, seed=1)
     return cfg, generate_episodes(cfg, "train", 0, 4, env=ant_env)

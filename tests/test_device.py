@@ -10,7 +10,7 @@ import torch
 from scots_core import device as device_mod
 from scots_core.agents import agent_config, save_checkpoint
 from scots_core.agents import train as train_agent
-from scots_core.agents.registry import load_trained
+from scots_core.agents.checkpoint import load_trained
 from scots_core.checkpoints import (
     load_embedding,
     load_invdyn,

@@ -232,7 +232,8 @@ def agent_train(
 ) -> dict[str, Any]:
     """Train an agent on the concatenated datasets; write its checkpoint directory (staged, then renamed)."""
     from scots_core.agents import save_checkpoint, train
-    from scots_core.agents.registry import config_model, load_trained
+    from scots_core.agents.checkpoint import load_trained
+    from scots_core.agents.registry import config_model
     from scots_core.config import config_hash
 
     resolved = config_model(cfg)

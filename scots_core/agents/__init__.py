@@ -7,18 +7,11 @@ checkpoint directory that `scots evaluate` reads.
 
 from __future__ import annotations
 
+from scots_core.agents.checkpoint import load_policy, save_checkpoint
 from scots_core.agents.common import AgentConfig, GCAgent, GoalSampler, train_agent
-from scots_core.agents.registry import (
-    AGENTS,
-    AgentPolicy,
-    AnyAgentConfig,
-    Policy,
-    agent_config,
-    dataset_kind,
-    load_policy,
-    save_checkpoint,
-    train,
-)
+from scots_core.agents.policy import AgentPolicy, Policy
+from scots_core.agents.registry import AGENTS, AnyAgentConfig, agent_config, dataset_kind
+from scots_core.agents.trained import train
 
 __all__ = [
     "AGENTS",

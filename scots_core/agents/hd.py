@@ -11,21 +11,22 @@ high horizon is lowered to what fits and the resolved config records it.
 Planning, at step 0 and every `replan_every` steps: sample H_h subgoals from the current xy to the goal
 xy, then one 26-state segment between each consecutive pair (one batch), and join the segments without
 their duplicate joints: (H_h - 1)·25 + 1 dense xy points.
-Execution: the controller (GCIQL for pointmaze) is given the current observation with its xy replaced by
-plan[p]; the pointer p starts at `pointer_step` (10) and advances by it, clamped to the plan's end,
-whenever ||xy - plan[p]|| <= `goal_tol`.
+Execution: the controller (GCIQL for pointmaze and antmaze explore, CRL for antmaze stitch) is given the current
+observation with its xy replaced by plan[p]; the pointer p starts at `pointer_step` (10 with GCIQL, 5 with CRL)
+and advances by it, clamped to the plan's end, whenever ||xy - plan[p]|| <= `goal_tol` (1.0 GCIQL, 3.0 CRL).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from scots_core.agents.common import GCAgent
+from scots_core.agents.crl import CRLConfig
 from scots_core.agents.gciql import GCIQLConfig
 from scots_core.config import StitcherConfig
 from scots_core.datasets import Dataset, Normalizer
@@ -34,6 +35,12 @@ from scots_core.diffusion import StitcherModel, train_stitcher
 
 # planners never refine, so they keep no xy support grid (StitcherConfig.support_resolution)
 LEVEL_DEFAULTS: dict[str, Any] = {"steps": 1_000_000, "batch_size": 64, "support_resolution": 0.0}
+# the SCoTS release's controller settings (low_horizon, goal_tol) per controller agent
+CONTROLLER_TRACKING: dict[str, dict[str, float]] = {
+    "gciql": {"pointer_step": 10, "goal_tol": 1.0},
+    "crl": {"pointer_step": 5, "goal_tol": 3.0},
+}
+ControllerConfig = Annotated[GCIQLConfig | CRLConfig, Field(discriminator="agent")]
 
 
 class HDConfig(BaseModel):
@@ -50,9 +57,10 @@ class HDConfig(BaseModel):
     subgoal_stride: int = Field(25, gt=0, description="Dense steps between consecutive high-level subgoals")
     replan_every: int = Field(50, gt=0, description="Env steps between plans")
     pointer_step: int = Field(10, gt=0, description="Subgoal pointer start and advance (low_horizon; 5 for CRL)")
-    goal_tol: float = Field(1.0, gt=0, description="Pointer advances when xy is this close to the subgoal")
-    controller: GCIQLConfig = Field(
-        default_factory=GCIQLConfig, description="Low-level controller, trained when none is given"
+    goal_tol: float = Field(1.0, gt=0, description="Pointer advances when xy is this close to the subgoal (3 for CRL)")
+    controller: ControllerConfig = Field(
+        default_factory=GCIQLConfig,
+        description="Low-level controller (GCIQL, or CRL on antmaze stitch), trained when none is given",
     )
     threads: int = Field(2, gt=0, description="torch threads while training")
 
