@@ -33,6 +33,15 @@ def fmt(v: float) -> str:
     return f"{v:.2e}" if abs(v) < 1e-3 else f"{v:.3g}"
 
 
+def cell(m: dict[str, float], key: str | tuple[str, ...] | None) -> str:
+    """One table cell of metrics `m`: the shape (key None), "a / b" for a tuple of keys, or one value."""
+    if key is None:
+        return f"{m['data/trajectories']:.0f} × {m['data/length_mean']:.0f}"
+    if isinstance(key, tuple):
+        return " / ".join(fmt(m[k]) for k in key if k in m)
+    return fmt(m[key]) if key in m else "–"
+
+
 def expert_table() -> str:
     path = RESULTS / "expert_ant.json"
     if not path.is_file():
@@ -67,15 +76,7 @@ def dataset_tables() -> str:
     head = "| metric | " + " | ".join(r["dataset"].removeprefix("antmaze-").removesuffix("-v0") for r in runs) + " |"
     metrics = [head, "|---|" + "---|" * len(runs)]
     for label, key in KEYS:
-        row = []
-        for r in runs:
-            m = r["metrics"]
-            if key is None:
-                row.append(f"{m['data/trajectories']:.0f} × {m['data/length_mean']:.0f}")
-            elif isinstance(key, tuple):
-                row.append(" / ".join(fmt(m[k]) for k in key if k in m))
-            else:
-                row.append(fmt(m[key]) if key in m else "–")
+        row = [cell(r["metrics"], key) for r in runs]
         metrics.append(f"| {label} | " + " | ".join(row) + " |")
     return "\n".join(speed) + "\n\n" + "\n".join(metrics)
 
@@ -108,14 +109,7 @@ def augment_table(paths: list[Path]) -> str:
     cols += [(f"refined ({p.stem})", r["metrics"]["augmented"]) for p, r in runs]
     lines = ["| metric | " + " | ".join(c for c, _ in cols) + " |", "|---|" + "---|" * len(cols)]
     for label, key in AUGMENT_KEYS:
-        row = []
-        for _, m in cols:
-            if key is None:
-                row.append(f"{m['data/trajectories']:.0f} × {m['data/length_mean']:.0f}")
-            elif isinstance(key, tuple):
-                row.append(" / ".join(fmt(m[k]) for k in key if k in m) or "–")
-            else:
-                row.append(fmt(m[key]) if key in m else "–")
+        row = [cell(m, key) or "–" for _, m in cols]
         lines.append(f"| {label} | " + " | ".join(row) + " |")
     timing = ["| stage | " + " | ".join(p.stem for p, _ in runs) + " |", "|---|" + "---|" * len(runs)]
     stages = list(runs[0][1]["timings_s"])
