@@ -48,12 +48,12 @@ def seed_runs(db_url: str, runs: int) -> str:
     from service import repo
     from service.db import make_engine, session_factory
     from service.migrate import upgrade_head
-    from service.models import Job, JobStatus, Metric, Param, utcnow
+    from service.models import Job, JobStatus, Metric, MetricSummary, Param, utcnow
 
     upgrade_head(db_url)
     engine = make_engine(db_url)
     rng = np.random.default_rng(0)
-    jobs, params, metrics = [], [], []
+    jobs, params, metrics, summaries = [], [], [], []
     for i in range(runs):
         beta, seed = [0, 1, 2, 4, 8][i % 5], i // 5
         jid = repo.new_id()
@@ -68,10 +68,20 @@ def seed_runs(db_url: str, runs: int) -> str:
         )  # fmt: skip
         for key, value in {"augment.stitch.beta": beta, "augment.seed": seed, "profile": "cpu"}.items():
             params.append(dict(job_id=jid, key=key, value=json.dumps(value)))
-        metrics += [dict(job_id=jid, key="data/coverage", step=s, value=float(rng.random())) for s in range(5)]
-        metrics += [dict(job_id=jid, key="data/size", step=0, value=1000.0), dict(job_id=jid, key="s", step=0, value=1)]
+        rows = [("data/coverage", s, float(rng.random())) for s in range(5)] + [("data/size", 0, 1000.0), ("s", 0, 1.0)]
+        metrics += [dict(job_id=jid, key=k, step=s, value=v) for k, s, v in rows]
+        for key in dict.fromkeys(k for k, _, _ in rows):  # what repo.append_metrics keeps per (job, key)
+            series = [(s, v) for k, s, v in rows if k == key]
+            top = max(s for s, _ in series)
+            values = [v for _, v in series]
+            summaries.append(
+                dict(
+                    key=key, job_id=jid, last_step=top, last_value=next(v for s, v in series if s == top),
+                    best=max(values), total=sum(values), count=len(values),
+                )
+            )  # fmt: skip
     with session_factory(engine).begin() as s:
-        for model, rows in ((Job, jobs), (Param, params), (Metric, metrics)):
+        for model, rows in ((Job, jobs), (Param, params), (Metric, metrics), (MetricSummary, summaries)):
             for start in range(0, len(rows), 5000):
                 s.execute(model.__table__.insert(), rows[start : start + 5000])
     engine.dispose()

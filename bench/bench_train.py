@@ -40,6 +40,7 @@ ROOT = Path(__file__).resolve().parent.parent
 AGENTS = ("gcbc", "gciql", "hiql", "crl", "qrl")
 MODELS = (*AGENTS, "phi", "stitcher", "hd_high", "hd_low")
 SIZES = ("cpu", "paper")
+DTYPES = ("float32", "bfloat16")
 
 # OGBench's JAX agents (impls/ at the commit SCoTS pins), measured on this project's 2-core machine with the
 # same sizes, back to back, nothing else running (issue 18). No JAX is installed here: quoted, not re-measured.
@@ -147,12 +148,11 @@ def _train(spec: dict[str, Any], total: int, log_every: int, on_log: Any) -> Non
         cfg = augment_spec(size).embed.model_copy(update={"steps": total, "log_every": log_every})  # type: ignore[arg-type]
         train_embedding(data, cfg, 0, on_log, **({"bf16": True} if spec["bf16"] else {}))
     else:
-        if spec["bf16"]:
-            raise SystemExit("no bf16 switch for the stitcher's training")
         from scots_core.datasets import Normalizer
         from scots_core.diffusion import train_stitcher
 
-        cfg = _stitcher_cfg(model, size).model_copy(update={"steps": total, "log_every": log_every})
+        update = {"steps": total, "log_every": log_every, "bf16": bool(spec["bf16"])}
+        cfg = _stitcher_cfg(model, size).model_copy(update=update)
         stride = 25 if model == "hd_high" else 1
         train_stitcher(data, Normalizer.fit(data.observations), cfg, 0, on_log, stride=stride)
 
@@ -390,9 +390,9 @@ def _fmt(x: Any, digits: int = 1) -> str:
 def markdown(result: dict[str, Any]) -> str:
     """The results file as a markdown table (steps/s, best round; '–' where not measured)."""
     lines = [
-        "| model | size | before f32 | f32 | after/before | bf16 | bf16/before | f32 2 threads | pair f32 (each) "
-        "| % of 1-thread peak f32 / bf16 | JAX |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| model | size | before f32 | f32 | after/before | bf16 | bf16/before | f32 2 threads | bf16 2 threads "
+        "| pair f32 (each) | pair bf16 (each) | % of 1-thread peak f32 / bf16 | JAX |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         before, f32, bf = r.get("baseline_float32") or {}, r["float32"], r.get("bfloat16") or {}
@@ -400,13 +400,14 @@ def markdown(result: dict[str, Any]) -> str:
         def ratio(a: dict[str, Any], b: dict[str, Any]) -> str:
             return f"{a['best'] / b['best']:.2f}×" if "best" in a and "best" in b else "–"
 
-        pair = r.get("float32_pair")
-        pair_txt = " / ".join(_fmt(x) for x in pair) if pair else "–"
+        pairs = [r.get(f"{dt}_pair") for dt in DTYPES]
+        pair_txt = [" / ".join(_fmt(x) for x in pair) if pair else "–" for pair in pairs]
         frac = " / ".join(f"{100 * x['fraction_of_peak']:.0f} %" if "fraction_of_peak" in x else "–" for x in (f32, bf))
         jax = r.get("jax_reference")
         jax_txt = "–" if not jax else (f"{jax[0]:g}" if jax[0] == jax[1] else f"{jax[0]:g}–{jax[1]:g}")
         cells = [r["model"], r["size"], _fmt(before or None), _fmt(f32), ratio(f32, before), _fmt(bf or None)]
-        cells += [ratio(bf, before), _fmt(r.get("float32_2threads")), pair_txt, frac, jax_txt]
+        cells += [ratio(bf, before), _fmt(r.get("float32_2threads")), _fmt(r.get("bfloat16_2threads")), *pair_txt]
+        cells += [frac, jax_txt]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -466,6 +467,8 @@ def main(argv: list[str] | None = None) -> None:
                     jobs["bfloat16"] = (ROOT, [{**spec, "bf16": True}])
                 if not args.quick and len(cores) > 1:
                     jobs["float32_2threads"] = (ROOT, [{**spec, "threads": 2, "cpu": None}])
+                    if not args.no_bf16:
+                        jobs["bfloat16_2threads"] = (ROOT, [{**spec, "threads": 2, "cpu": None, "bf16": True}])
                 if not args.no_pair:
                     for dt in ("float32",) + (() if args.no_bf16 else ("bfloat16",)):
                         pair = [{**spec, "bf16": dt == "bfloat16", "cpu": cores[i % len(cores)]} for i in range(2)]
@@ -486,7 +489,7 @@ def main(argv: list[str] | None = None) -> None:
 
     title = f"training steps/s (best of {args.repeats} x {args.rounds} rounds; 1 thread unless noted)"
     table = Table(title=title)
-    columns = ["model", "size", "before f32", "f32", "after/before", "bf16", "f32 2 threads"]
+    columns = ["model", "size", "before f32", "f32", "after/before", "bf16", "f32 2 threads", "bf16 2 threads"]
     columns += ["pair f32 (each)", "pair bf16 (each)", "pair/solo f32", "% of peak f32/bf16", "JAX", "best/JAX"]
     for col in columns:
         table.add_column(col, justify="right")
@@ -506,7 +509,9 @@ def main(argv: list[str] | None = None) -> None:
         jax, vs_jax = r["jax_reference"], "–"
         if jax is not None:
             best = max(
-                x["best"] for x in (f32, r.get("bfloat16") or {}, r.get("float32_2threads") or {}) if "best" in x
+                x["best"]
+                for x in (f32, *(r.get(k) or {} for k in ("bfloat16", "float32_2threads", "bfloat16_2threads")))
+                if "best" in x
             )
             vs_jax = f"{best / jax[1]:.2f}–{best / jax[0]:.2f}" if jax[0] != jax[1] else f"{best / jax[0]:.2f}"
         table.add_row(
@@ -517,6 +522,7 @@ def main(argv: list[str] | None = None) -> None:
             gain,
             _fmt(r.get("bfloat16")),
             _fmt(r.get("float32_2threads")),
+            _fmt(r.get("bfloat16_2threads")),
             pair_txt["float32"],
             pair_txt["bfloat16"],
             eff,

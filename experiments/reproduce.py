@@ -127,19 +127,34 @@ def dataset_files(
     return files
 
 
+def _without_threads(config: Any) -> Any:
+    """A resolved config without its `threads` fields (how many cores trained it does not change the cell)."""
+    if isinstance(config, dict):
+        return {k: _without_threads(v) for k, v in config.items() if k != "threads"}
+    return config
+
+
 def run_cell(
     ck: Path, agent: str, data: Path, env: str, args: argparse.Namespace, seed: int, controller: Path | None
 ) -> dict[str, Any]:
     out = ck / f"eval-{env}.json"
+    over: dict[str, Any] = {"threads": args.threads}
+    if agent == "hd":
+        over["controller"] = {"threads": args.threads}
+        if controller is not None:  # the controller's agent, so the HD config records what drives it
+            over["controller"]["agent"] = json.loads((controller / "config.json").read_text())["agent"]
+    cfg = agent_config(agent, args.profile, data, over)
+    if (ck / "config.json").exists():  # resuming: a cell trained with another config is not this cell
+        saved = json.loads((ck / "config.json").read_text())["config"]
+        if _without_threads(saved) != _without_threads(cfg.model_dump(mode="json")):
+            raise SystemExit(
+                f"{ck} was trained with another config than `--profile {args.profile}` resolves to now"
+                f" ({config_hash(type(cfg).model_validate(saved))[:10]} vs {config_hash(cfg)[:10]}):"
+                " move it away or use another --out"
+            )
     if out.exists():
         return json.loads(out.read_text())
     if not (ck / "agent.pt").exists():
-        over: dict[str, Any] = {"threads": args.threads}
-        if agent == "hd":
-            over["controller"] = {"threads": args.threads}
-            if controller is not None:  # the controller's agent, so the HD config records what drives it
-                over["controller"]["agent"] = json.loads((controller / "config.json").read_text())["agent"]
-        cfg = agent_config(agent, args.profile, data, over)
         ctrl = load_trained(controller).agent if controller is not None else None
         log(f"train {ck} ({config_hash(cfg)[:10]})")
         trained = train(cfg, [load_npz(data)], seed, controller=ctrl)

@@ -78,6 +78,11 @@ class StitcherConfig(_Frozen):
         "windows span k steps after their first state and H-1-k steps before their last (per dimension), so a "
         "briefly trained model cannot leap away from either fixed endpoint",
     )
+    bf16: bool = Field(
+        False,
+        description="bfloat16 autocast for the denoiser's matmuls while training (GPUs, AVX512-BF16/AMX CPUs; "
+        "float32 loss, weights and optimiser state)",
+    )
     frame: Literal["global", "start"] = Field(
         "global",
         description="Coordinates the diffusion runs in: 'global' = the dataset-normalised states (the paper); "

@@ -258,7 +258,8 @@ def train_stitcher(
             x0, cond = frame_dev.encode(x0)
         t = to_tensor(rng.uniform(T_MIN, 1.0, size=cfg.batch_size).astype(np.float32), dev)
         eps = to_tensor(rng.standard_normal(tuple(x0.shape)).astype(np.float32), dev)
-        loss = diffusion_loss(model, x0, t, eps, cond)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            loss = diffusion_loss(model, x0, t, eps, cond)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

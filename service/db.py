@@ -62,7 +62,7 @@ def refresh_statistics(engine: Engine) -> None:
             conn.exec_driver_sql("PRAGMA analysis_limit=1000")
             conn.exec_driver_sql("ANALYZE")
         elif engine.dialect.name == "postgresql":
-            conn.exec_driver_sql("ANALYZE jobs, params, metrics")
+            conn.exec_driver_sql("ANALYZE jobs, params, metrics, metric_summaries")
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:

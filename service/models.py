@@ -110,6 +110,23 @@ class Metric(Base):
     value: Mapped[float] = mapped_column(Float)
 
 
+class MetricSummary(Base):
+    """One row per (job, metric key), kept by `repo.append_metrics` in the same transaction as the metric rows:
+    what the results table reduces each run to (`last`: the value at the highest step, the first written of
+    equal steps; `best`: the largest; `mean`: total / count), so the table reads one row per run."""
+
+    __tablename__ = "metric_summaries"
+    __table_args__ = (Index("ix_metric_summaries_job", "job_id"),)
+
+    key: Mapped[str] = mapped_column(String(200), primary_key=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    last_step: Mapped[int] = mapped_column(Integer)
+    last_value: Mapped[float] = mapped_column(Float)
+    best: Mapped[float] = mapped_column(Float)
+    total: Mapped[float] = mapped_column(Float)
+    count: Mapped[int] = mapped_column(Integer)
+
+
 class Param(Base):
     """Write-once run parameters (flattened spec fields), what results tables group by."""
 

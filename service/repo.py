@@ -28,6 +28,7 @@ from service.models import (
     JobStatus,
     LogLine,
     Metric,
+    MetricSummary,
     Param,
     utcnow,
 )
@@ -452,7 +453,26 @@ def add_artifact(
 
 
 def append_metrics(session: Session, job_id: str, rows: Iterable[tuple[str, int, float]]) -> None:
-    session.add_all(Metric(job_id=job_id, key=k, step=int(s), value=float(v)) for k, s, v in rows)
+    """Append metric rows and keep the job's per-key summaries (`MetricSummary`) in the same transaction.
+    Metrics are written by the dispatcher (one per database, under its lock), so a summary has one writer."""
+    rows = [(k, int(s), float(v)) for k, s, v in rows]
+    if not rows:
+        return
+    session.add_all(Metric(job_id=job_id, key=k, step=s, value=v) for k, s, v in rows)
+    keys = sorted({k for k, _, _ in rows})
+    found = session.scalars(select(MetricSummary).where(MetricSummary.job_id == job_id, MetricSummary.key.in_(keys)))
+    summaries = {m.key: m for m in found}
+    for key, step, value in rows:  # in write order: `last` is the first value written at the highest step
+        m = summaries.get(key)
+        if m is None:
+            m = MetricSummary(key=key, job_id=job_id, last_step=step, last_value=value, best=value, total=0.0, count=0)
+            session.add(m)
+            summaries[key] = m
+        elif step > m.last_step:
+            m.last_step, m.last_value = step, value
+        m.best = max(m.best, value)
+        m.total += value
+        m.count += 1
 
 
 def write_params(session: Session, job_id: str, params: dict[str, Any]) -> None:

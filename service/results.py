@@ -14,7 +14,7 @@ from sqlalchemy import and_, func, null, or_, select
 from sqlalchemy.orm import Session, aliased
 
 from service import repo
-from service.models import Job, JobStatus, Metric, Param
+from service.models import Job, JobStatus, Metric, MetricSummary, Param
 
 Reduce = Literal["last", "best", "mean"]
 
@@ -152,35 +152,15 @@ def _aggregate(groups: dict[tuple, list[tuple[float, Any]]], group_by: list[str]
     return rows
 
 
-def _run_values(metric: str, how: Reduce, dialect: str) -> Any:
-    """(job_id, value): the value that represents each run, from the covering index on metrics(key, job_id,
-    step, value). `last` is the value at the highest step (the first written of equal steps), `best` the
-    largest, `mean` the mean."""
-    if how != "last":
-        agg = func.max(Metric.value) if how == "best" else func.avg(Metric.value)
-        return select(Metric.job_id, agg.label("value")).where(Metric.key == metric).group_by(Metric.job_id)
-    if dialect == "postgresql":  # one ordered pass: DISTINCT ON keeps each job's first row
-        return (
-            select(Metric.job_id, Metric.value)
-            .where(Metric.key == metric)
-            .distinct(Metric.job_id)
-            .order_by(Metric.job_id, Metric.step.desc(), Metric.id)
-        )
-    # elsewhere: each job's highest step, then the first row written at it
-    top = (
-        select(Metric.job_id, func.max(Metric.step).label("step"))
-        .where(Metric.key == metric)
-        .group_by(Metric.job_id)
-        .subquery()
-    )
-    first = (
-        select(func.min(Metric.id).label("id"))
-        .join(top, and_(Metric.job_id == top.c.job_id, Metric.step == top.c.step))
-        .where(Metric.key == metric)
-        .group_by(Metric.job_id)
-        .subquery()
-    )
-    return select(Metric.job_id, Metric.value).join(first, Metric.id == first.c.id)
+def _run_values(metric: str, how: Reduce) -> Any:
+    """(job_id, value): the value that represents each run, one `metric_summaries` row per run. `last` is the
+    value at the highest step (the first written of equal steps), `best` the largest, `mean` the mean."""
+    value = {
+        "last": MetricSummary.last_value,
+        "best": MetricSummary.best,
+        "mean": MetricSummary.total / MetricSummary.count,
+    }[how]
+    return select(MetricSummary.job_id, value.label("value")).where(MetricSummary.key == metric)
 
 
 def _equal_texts(value: Any) -> list[str]:
@@ -207,10 +187,9 @@ def table_rows(
     for one run), n and seeds (the `seed` param, else the first `<stage>.seed` by key) of the succeeded runs'
     `metric`, each run reduced by `how`; runs filtered by `conditions` (a missing param equals null).
 
-    One query, aggregated in SQL: the per-run values come from the covering index on metrics(key, job_id,
-    step, value), the group-by, filter and seed params from the index on params(key, job_id); Python receives
-    one row per group."""
-    values = _run_values(metric, how, session.get_bind().dialect.name).subquery()
+    One query, aggregated in SQL: the per-run values are one `metric_summaries` row per run, the group-by,
+    filter and seed params come from the index on params(key, job_id); Python receives one row per group."""
+    values = _run_values(metric, how).subquery()
     # a run's seed: `seed`, else its first `<stage>.seed` by key; the few such keys are looked up first, so each
     # is one indexed join and the seed the first of them the run has
     like_seed = select(Param.key).distinct().where(or_(Param.key == "seed", Param.key.like("%.seed")))

@@ -103,7 +103,9 @@ def test_the_results_table_in_sql_matches_its_python_definition(tmp_path):
                 steps = [rng.randrange(4) for _ in range(rng.randrange(0, 5))]  # repeated steps: ties
                 series = [(step, rng.random()) for step in steps]
                 repo.write_params(s, job.id, params)
-                repo.append_metrics(s, job.id, [("m", st, v) for st, v in series] + [("other", 0, 9.0)])
+                cut = rng.randrange(len(series) + 1)  # the summaries are kept across appends
+                repo.append_metrics(s, job.id, [("m", st, v) for st, v in series[:cut]] + [("other", 0, 9.0)])
+                repo.append_metrics(s, job.id, [("m", st, v) for st, v in series[cut:]])
                 status = JobStatus.SUCCEEDED if i % 11 else JobStatus.FAILED
                 repo.transition(s, job.id, [JobStatus.PENDING], status)
                 if status == JobStatus.SUCCEEDED and job.kind == "augment":

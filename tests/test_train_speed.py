@@ -19,9 +19,9 @@ import torch.nn.functional as F
 from scots_core.agents import GoalSampler, agent_config, train_agent
 from scots_core.agents.common import GaussianActor, awr_loss, ddpg_bc_loss, expectile_loss
 from scots_core.agents.registry import build_agent
-from scots_core.config import EmbedConfig
-from scots_core.datasets import Dataset
-from scots_core.diffusion import diffusion_loss
+from scots_core.config import EmbedConfig, StitcherConfig
+from scots_core.datasets import Dataset, Normalizer
+from scots_core.diffusion import diffusion_loss, train_stitcher
 from scots_core.embedding import train_embedding
 from scots_core.nets import MLP, DiT1D, EnsembleMLP, polyak_, retain_freed_memory
 
@@ -295,6 +295,22 @@ def test_phi_bf16_losses_track_float32_over_a_short_run():
     runs = {bf16: train_embedding(_walk(), cfg, 0, bf16=bf16).history for bf16 in (False, True)}
     for (_, f32), (_, bf) in zip(runs[False], runs[True], strict=True):
         assert bf["embed/loss"] == pytest.approx(f32["embed/loss"], rel=BF16_RTOL, abs=BF16_ATOL)
+
+
+@pytest.mark.parametrize("frame", ["global", "start"])
+def test_stitcher_bf16_losses_track_float32_over_a_short_run(frame):
+    """The same windows, times and noise (one seed) through the float32 and the bf16 denoiser: the logged
+    diffusion losses stay within the agents' tolerance."""
+    data = _walk()
+    cfg = StitcherConfig(horizon=6, d_model=32, depth=2, heads=2, steps=60, batch_size=32, log_every=20, frame=frame)
+    runs = {
+        bf16: train_stitcher(data, Normalizer.fit(data.observations), cfg.model_copy(update={"bf16": bf16}), 0).history
+        for bf16 in (False, True)
+    }
+    assert [s for s, _ in runs[True]] == [s for s, _ in runs[False]] == [20, 40, 60]
+    for (_, f32), (_, bf) in zip(runs[False], runs[True], strict=True):
+        assert bf["stitcher/loss"] == pytest.approx(f32["stitcher/loss"], rel=BF16_RTOL, abs=BF16_ATOL)
+        assert bf["stitcher/loss"] != f32["stitcher/loss"]  # the switch reached the matmuls
 
 
 def test_fused_adamw_follows_the_reference_adamw_on_the_stitcher():

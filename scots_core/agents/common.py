@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -216,6 +217,12 @@ class TrainResult:
     seconds: float
 
 
+def native_cpu_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX), where `bf16` pays."""
+    probes = (getattr(torch.cpu, "_is_avx512_bf16_supported", None), getattr(torch.cpu, "_is_amx_tile_supported", None))
+    return any(bool(f()) for f in probes if f is not None)
+
+
 def train_agent(
     agent: GCAgent,
     sampler: GoalSampler,
@@ -229,6 +236,13 @@ def train_agent(
     The agent is moved to `device` (`scots_core.device`) and stays there; batches are drawn on the CPU.
     Adam is the fused implementation (the same update as the per-parameter loop, to float rounding)."""
     dev = resolve_device(device)
+    if cfg.bf16 and dev.type == "cpu" and not native_cpu_bf16():
+        warnings.warn(
+            "bf16=true on a CPU without AVX512-BF16 or AMX: bfloat16 matmuls are emulated and slower than float32;"
+            " set bf16=false for this machine",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     torch.set_num_threads(cfg.threads)
     retain_freed_memory()
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xA6E]))
