@@ -15,6 +15,7 @@ import json
 import tempfile
 from pathlib import Path
 
+from benchio import save
 from rich.console import Console
 from rich.table import Table
 
@@ -87,9 +88,7 @@ def main() -> None:
             f"{r['speedup']:.2f}x",
         )
     Console().print(table)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rows, indent=2))
-    print(f"wrote {args.out}")
+    save(args.out, rows)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import os
 import platform
 import resource
@@ -21,6 +20,7 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from benchio import save
 from rich.console import Console
 from rich.table import Table
 
@@ -98,9 +98,7 @@ def main() -> None:
     Console().print(table)
     print(f"byte-identical across runs: {result['byte_identical_across_runs']}; speedup {result['speedup']}")
     print(f"metrics {t_geo:.1f} s without replay, {t_all:.1f} s with 20k replays; file {size_mb:.1f} MiB")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out}")
+    save(args.out, result)
 
 
 if __name__ == "__main__":

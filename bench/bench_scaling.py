@@ -12,11 +12,11 @@ KNN index; stitching and refinement are timed end to end. Prints a table, writes
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import torch
+from benchio import save
 from rich.console import Console
 from rich.table import Table
 
@@ -118,9 +118,7 @@ def main() -> None:
             f"{secs * 1000:.1f} ms" if secs < 1 else f"{secs:.2f} s",
         )
     Console().print(table)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rows, indent=2))
-    print(f"wrote {args.out}")
+    save(args.out, rows)
 
 
 if __name__ == "__main__":

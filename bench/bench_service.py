@@ -31,6 +31,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from benchio import save
 from rich.console import Console
 from rich.table import Table
 
@@ -344,9 +345,7 @@ def main() -> None:
             ">= 1.8x, bit-identical",
         )
     Console().print(t)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out_path}")
+    save(out_path, result)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ Data: the generated npz files in runs/data (default pointmaze-{medium,large}-sti
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 import torch
+from benchio import save
 from rich.console import Console
 from rich.table import Table
 
@@ -154,9 +154,7 @@ def main() -> None:
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "threads": 2,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out}")
+    save(args.out, result)
 
 
 if __name__ == "__main__":

@@ -36,6 +36,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchio import commit, save
+
 ROOT = Path(__file__).resolve().parent.parent
 AGENTS = ("gcbc", "gciql", "hiql", "crl", "qrl")
 MODELS = (*AGENTS, "phi", "stitcher", "hd_high", "hd_low")
@@ -289,11 +291,7 @@ def profile_table(args: argparse.Namespace, cpu: int, out: Path) -> None:
         cells = [f"{1e3 * r['seconds'][g]:.1f} ({100 * r['seconds'][g] / wall:.0f} %)" for g in groups]
         table.add_row(r["model"], r["size"], f"{1e3 * wall:.1f}", *cells)
     Console(width=220).print(table)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
-    meta = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit.strip(), "command": " ".join(sys.argv)}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({**meta, "rows": rows}, indent=2))
-    print(f"wrote {out}")
+    save(out, {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows})
 
 
 def matmul_peak(dtype_name: str, n: int = 2048, reps: int = 8, threads: int | None = None) -> float:
@@ -532,10 +530,9 @@ def main(argv: list[str] | None = None) -> None:
         )
     Console(width=200).print(table)
     print(f"single-thread matmul peak: {peak['float32']:.0f} GFLOP/s float32, {peak['bfloat16']:.0f} bfloat16")
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
     result = {
         "started": started,
-        "commit": commit.strip(),
+        "commit": commit(),
         "baseline": None if rev is None and args.baseline_dir is None else str(args.baseline_dir or rev),
         "command": " ".join(sys.argv),
         "cores": cores,
@@ -543,9 +540,7 @@ def main(argv: list[str] | None = None) -> None:
         "jax_reference_provenance": "issue 18: OGBench's JAX agents on this machine kind, same sizes, quoted",
         "rows": rows,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out}")
+    save(args.out, result)
 
 
 if __name__ == "__main__":

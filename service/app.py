@@ -63,7 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             if app.state.dispatcher is not None:
                 app.state.dispatcher.stop()
-                if not settings.ray_address:  # we started this Ray: do not leave its processes behind
+                if app.state.dispatcher.owns_ray:  # this server connected Ray: leave no processes behind
                     import ray
 
                     ray.shutdown()

@@ -80,10 +80,13 @@ class Dispatcher:
         self._succeeded: list[str] = []  # jobs whose SUCCEEDED commit is pending; their parts go after it
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.owns_ray = False
 
     # --- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
-        ensure_ray(self.settings.ray_address, self.settings.ray_num_cpus)
+        # whether this dispatcher connected Ray (and its server shuts Ray down), or found it initialised by the
+        # process that embeds the app (a notebook, the test suite), which keeps it
+        self.owns_ray = ensure_ray(self.settings.ray_address, self.settings.ray_num_cpus)
         self._thread = threading.Thread(target=self._run, name="scots-dispatcher", daemon=True)
         self._thread.start()
 

@@ -55,7 +55,9 @@ def local_server(
     data_dir.mkdir(parents=True, exist_ok=True)
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "SCOTS_DATA_DIR": str(data_dir), "SCOTS_TOKEN": token, "SCOTS_URL": url, **(extra_env or {})}
+    # a Ray driver in this process exports RAY_ADDRESS: the server starts its own local Ray unless told otherwise
+    inherited = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    env = {**inherited, "SCOTS_DATA_DIR": str(data_dir), "SCOTS_TOKEN": token, "SCOTS_URL": url, **(extra_env or {})}
     log_path = data_dir / log_name
     with log_path.open("w") as log:
         proc = subprocess.Popen(

@@ -101,6 +101,24 @@ def test_antmaze_generate_job_matches_the_local_run(served, tmp_path):
     assert sneaky.status_code == 422 and "expert" in sneaky.text  # no client path reaches the file system
 
 
+def _parent_pid(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as fh:  # "pid (comm) state ppid ...": comm may hold spaces
+        return int(fh.read().rsplit(")", 1)[1].split()[1])
+
+
+def _descends_from_this_process(pid: int) -> bool:
+    """Whether `pid` is in this test process's tree (its local Ray's workers are), not another test run's."""
+    me = os.getpid()
+    try:
+        while pid > 1:
+            pid = _parent_pid(pid)
+            if pid == me:
+                return True
+    except (OSError, ValueError, IndexError):
+        return False
+    return False
+
+
 def _kill_a_running_task(timeout=60.0) -> int:
     t0 = time.time()
     while time.time() - t0 < timeout:
@@ -112,7 +130,8 @@ def _kill_a_running_task(timeout=60.0) -> int:
                     cmd = fh.read().replace(b"\0", b" ").decode(errors="replace")
             except OSError:
                 continue
-            if cmd.startswith("ray::run_task"):  # a Ray worker while it executes a chunk
+            # a Ray worker of this process's cluster while it executes a chunk
+            if cmd.startswith("ray::run_task") and _descends_from_this_process(int(entry.name)):
                 os.kill(int(entry.name), signal.SIGKILL)
                 return int(entry.name)
         time.sleep(0.05)

@@ -32,13 +32,14 @@ run_task_on_node.__name__ = "run_task"  # the worker's process title while busy:
 _remote_run_task = ray.remote(max_retries=0)(run_task_on_node)
 
 
-def ensure_ray(address: str | None, num_cpus: float | None = None) -> None:
-    """Join `address` (a cluster) or start a local Ray once per process.
+def ensure_ray(address: str | None, num_cpus: float | None = None) -> bool:
+    """Join `address` (a cluster) or start a local Ray once per process; True when this call connected (so
+    its caller owns the connection and shuts it down), False when Ray was already initialised by someone else.
 
     ray.init installs its own SIGTERM handler, which would stop uvicorn from shutting down cleanly: the
     handlers in place before the call are put back."""
     if ray.is_initialized():
-        return
+        return False
     device_name()  # a bad $SCOTS_DEVICE fails here, at start-up, not at the first submission
     # the workers resolve their device from the same variable (on a joined cluster they do not inherit ours)
     device_env = {DEVICE_ENV: os.environ[DEVICE_ENV]} if os.environ.get(DEVICE_ENV) else {}
@@ -56,6 +57,7 @@ def ensure_ray(address: str | None, num_cpus: float | None = None) -> None:
     for sig, handler in saved.items():
         signal.signal(sig, handler)
     log.info("ray: %s", ray.cluster_resources())
+    return True
 
 
 TASK_GPUS_ENV = "SCOTS_TASK_GPUS"

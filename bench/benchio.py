@@ -1,0 +1,30 @@
+"""The tail every benchmark shares: write its result to bench/results/ as indented JSON and say where.
+
+A dict result is stamped with the commit, the command and the date it was measured, unless it carries them
+already. Imported by the scripts in this folder (run as `python bench/NAME.py`, so this folder is on sys.path)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def commit() -> str:
+    """The short commit of the tree the benchmark ran from ('' outside a git checkout)."""
+    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    return out.stdout.strip()
+
+
+def save(out: Path, result: Any) -> None:
+    if isinstance(result, dict):
+        stamp = {"commit": commit(), "command": " ".join(sys.argv), "date": time.strftime("%Y-%m-%d")}
+        result = {**{k: v for k, v in stamp.items() if k not in result}, **result}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out}")
