@@ -30,13 +30,12 @@ from typing import Any
 
 import numpy as np
 
-from scots_core.agents import agent_config, save_checkpoint, train
-from scots_core.agents.checkpoint import load_trained
+from scots_core.agents import agent_config
 from scots_core.augment import augment
 from scots_core.config import augment_spec, config_hash
-from scots_core.datasets import load_npz
 from scots_core.envs import parse_dataset_name
-from scots_core.evaluate import evaluate_checkpoint, write_report
+from scots_core.evaluate import evaluate_checkpoint
+from scots_core.experiment import eval_seed, train_checkpoint, write_eval
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.hyperparams import hd_controller, hd_step_budget
 
@@ -155,19 +154,15 @@ def run_cell(
     if out.exists():
         return json.loads(out.read_text())
     if not (ck / "agent.pt").exists():
-        ctrl = load_trained(controller).agent if controller is not None else None
         log(f"train {ck} ({config_hash(cfg)[:10]})")
-        trained = train(cfg, [load_npz(data)], seed, controller=ctrl)
-        meta = {"datasets": [str(data)], "seed": seed, "profile": args.profile, "train_seconds": trained.seconds}
-        meta["controller"] = str(controller) if controller else None
-        save_checkpoint(ck, trained, meta)
+        trained = train_checkpoint(cfg, [data], seed, ck, controller)
         log(f"  trained in {trained.seconds:.0f} s")
     kind = parse_dataset_name(dataset_name(ck.parent.parent.name))
     budget = args.max_steps or (hd_step_budget(kind) if agent == "hd" else 1000)
     summary, results = evaluate_checkpoint(
-        ck, env, args.episodes, seed=1000 + seed, max_steps=budget, workers=args.workers
+        ck, env, args.episodes, seed=eval_seed(seed), max_steps=budget, workers=args.workers
     )
-    write_report(summary, results, out, ck / f"eval-{env}.png", f"{ck.parent.name}/{ck.name} on {env}", env)
+    write_eval(summary, results, out, ck / f"eval-{env}.png", f"{ck.parent.name}/{ck.name} on {env}")
     log(f"  {ck.name}: success {summary['success']:.3f} ({summary['seconds']:.0f} s eval, {budget} steps)")
     return summary
 

@@ -209,10 +209,10 @@ def train(
     device: DeviceOption = None,
 ) -> None:
     """Train an agent (or the HD planner) on one or more datasets; writes DIR/agent.pt + config.json."""
-    from scots_core.agents import agent_config, save_checkpoint
-    from scots_core.agents import train as train_agent
+    from scots_core.agents import agent_config
     from scots_core.agents.checkpoint import load_trained
     from scots_core.config import config_hash, parse_overrides
+    from scots_core.experiment import train_checkpoint
 
     try:
         cfg = agent_config(agent, profile, dataset[0], parse_overrides(set_ or []))  # type: ignore[arg-type]
@@ -230,14 +230,12 @@ def train(
         _fail(str(exc))
     if len({(d.obs_dim, d.act_dim) for d in datasets}) > 1:
         _fail("--dataset: the datasets have different observation/action sizes")
-    ctrl = None
     if controller is not None:
         try:
-            ctrl = load_trained(controller, dev).agent
+            if load_trained(controller, "cpu").agent is None:
+                _fail("--controller must be a GCRL agent checkpoint, not hd")
         except FileNotFoundError as exc:
             _fail(f"--controller: {exc}")
-        if ctrl is None:
-            _fail("--controller must be a GCRL agent checkpoint, not hd")
     console.print(f"{agent}: profile {profile}, config hash {config_hash(cfg)[:12]}, device {dev}")
     with stage_bars() as progress:
         total = cfg.steps if hasattr(cfg, "steps") else 0
@@ -246,16 +244,7 @@ def train(
             if total:
                 progress(agent, step, total)
 
-        trained = train_agent(cfg, datasets, seed, on_log, controller=ctrl, device=dev)
-    meta = {
-        "datasets": [str(p) for p in dataset],
-        "seed": seed,
-        "profile": profile,
-        "config_hash": config_hash(trained.cfg),
-        "train_seconds": trained.seconds,
-        "device": str(dev),
-    }
-    save_checkpoint(out, trained, meta)
+        trained = train_checkpoint(cfg, dataset, seed, out, controller, on_log, dev, loaded=datasets)
     last = trained.history[-1][1] if trained.history else {}
     console.print({k: round(v, 4) for k, v in last.items()})
     console.print(f"trained in {trained.seconds:.1f} s; wrote {out}/agent.pt")
@@ -270,7 +259,10 @@ def evaluate(
     env: Annotated[str, typer.Option("--env", help="Env id, e.g. pointmaze-medium-v0 or antmaze-large-v0")],
     episodes: Annotated[int, typer.Option(help="Episodes per task")] = 50,
     tasks: Annotated[str, typer.Option(help="Task ids: 1-5, 2, 1,3")] = "1-5",
-    seed: Annotated[int, typer.Option(help="Seed of env resets and planner noise")] = 0,
+    seed: Annotated[
+        int | None,
+        typer.Option(help="Seed of env resets and planner noise (default: 1000 + the checkpoint's training seed)"),
+    ] = None,
     max_steps: Annotated[int, typer.Option(help="Step budget per episode (OGBench: 1000)")] = 1000,
     workers: Annotated[int, typer.Option(help="Parallel worker processes, one env each")] = 1,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write JSON here (default DIR/eval-ENV.json)")] = None,
@@ -279,7 +271,8 @@ def evaluate(
 ) -> None:
     """MuJoCo success rate on OGBench's evaluation tasks; prints JSON (per task and overall) + a PNG."""
     from scots_core.envs import maze_geometry
-    from scots_core.evaluate import ORACLE, evaluate_checkpoint, parse_tasks, write_report
+    from scots_core.evaluate import ORACLE, evaluate_checkpoint, parse_tasks
+    from scots_core.experiment import eval_seed, write_eval
 
     try:
         task_ids = parse_tasks(tasks)
@@ -291,6 +284,8 @@ def evaluate(
         _fail(f"{checkpoint} is not a checkpoint directory (no agent.pt)")
     if episodes < 1 or max_steps < 1 or workers < 1:
         _fail("--episodes, --max-steps and --workers must be >= 1")
+    if seed is None:  # the cell's evaluation seed, as the reproduction and the service's pipeline use it
+        seed = 0 if oracle else eval_seed(json.loads((checkpoint / "config.json").read_text()).get("seed", 0))
     dev = _resolve_device(device)
     with stage_bars() as progress:
         summary, results = evaluate_checkpoint(
@@ -308,7 +303,7 @@ def evaluate(
     base = Path(".") if oracle else checkpoint
     json_out = json_out or base / f"eval-{env}.json"
     plot = plot or base / f"eval-{env}.png"
-    write_report(summary, results, json_out, plot, f"{checkpoint.name} on {env}", env)
+    write_eval(summary, results, json_out, plot, f"{checkpoint.name} on {env}")
     print(json.dumps(summary, indent=2))
     err_console.print(f"json: {json_out}\nplot: {plot}")
 

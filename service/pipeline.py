@@ -21,6 +21,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from scots_core.config import _merge
+from scots_core.experiment import eval_seed
 from scots_core.hyperparams import dataset_kind, hd_controller, hd_step_budget
 from service import repo, results
 from service.models import Job, JobStatus
@@ -127,7 +128,7 @@ def advance(session: Session, job: Job, submit: Submit) -> str | None:
             checkpoint_id=str(train.result["checkpoint_id"]),  # type: ignore[index]
             episodes=spec.eval_episodes,
             tasks=spec.eval_tasks,
-            seed=seed,
+            seed=eval_seed(seed),  # the cell's evaluation seed, as `scots evaluate` and the reproduction use
             max_steps=(spec.hd_max_steps or hd_step_budget(kind)) if agent == "hd" else spec.max_steps,
             chunk_episodes=spec.chunk_episodes,
         )

@@ -20,7 +20,7 @@ def served(tmp_path):
         yield c
 
 
-def test_smoke_pipeline_runs_every_phase_and_returns_the_table(served):
+def test_smoke_pipeline_runs_every_phase_and_returns_the_table(served, tmp_path):
     from pathlib import Path
 
     spec = yaml.safe_load((Path(__file__).parent.parent / "examples" / "smoke-pipeline.yaml").read_text())
@@ -59,6 +59,40 @@ def test_smoke_pipeline_runs_every_phase_and_returns_the_table(served):
     # resubmitting the same pipeline returns it, without new children
     again = served.post("/v1/jobs", json={"spec": spec}, headers=AUTH)
     assert again.status_code == 200 and again.json()["id"] == job["id"]
+    _same_cell_through_the_cli(served, done, spec, tmp_path)
+
+
+def _same_cell_through_the_cli(served, done, spec, tmp_path):
+    """One experiment path: the pipeline's GCIQL cell on the original data, re-run with `scots train` and
+    `scots evaluate` (defaults: the cell's evaluation seed) on the same dataset file, gives eval.json's bytes."""
+    from typer.testing import CliRunner
+
+    from scots_core.cli import app
+
+    jobs = [served.get(f"/v1/jobs/{c}").json() for c in done["children"]]
+    original = next(j for j in jobs if j["kind"] == "generate")["result"]["dataset_id"]
+    trains = [j for j in jobs if j["kind"] == "train" and j["spec"]["agent"] == "gciql"]
+    train = next(j for j in trains if j["spec"]["dataset_ids"] == [original])
+    checkpoint = train["result"]["checkpoint_id"]
+    ev = next(j for j in jobs if j["kind"] == "evaluate" and j["spec"]["checkpoint_id"] == checkpoint)
+    dataset = served.get(f"/v1/artifacts/{train['spec']['dataset_ids'][0]}").json()
+    data = tmp_path / "cli" / dataset["name"]
+    data.parent.mkdir()
+    data.write_bytes(served.get(f"/v1/artifacts/{dataset['id']}/download").content)
+    ck = tmp_path / "cli" / "ck"
+    runner = CliRunner()
+    args = ["train", "gciql", "--dataset", str(data), "--out", str(ck), "--profile", "smoke", "--seed", "0"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    tasks = ",".join(str(t) for t in spec["eval_tasks"])
+    args = ["evaluate", str(ck), "--env", "pointmaze-medium-v0", "--episodes", str(spec["eval_episodes"])]
+    res = runner.invoke(app, [*args, "--tasks", tasks, "--max-steps", str(spec["max_steps"])])
+    assert res.exit_code == 0, res.output
+    arts = {a["kind"]: a for a in served.get("/v1/artifacts", params={"job_id": ev["id"]}).json()}
+    service_bytes = served.get(f"/v1/artifacts/{arts['eval']['id']}/download").content
+    assert json.loads(service_bytes)["seed"] == 1000  # eval_seed(0)
+    assert (ck / "eval-pointmaze-medium-v0.json").read_bytes() == service_bytes
+    assert (ck / "eval-pointmaze-medium-v0.run.json").is_file()  # how the CLI ran it, beside the record
 
 
 def test_train_and_evaluate_jobs_reject_bad_references(served):

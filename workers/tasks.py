@@ -231,23 +231,13 @@ def agent_train(
     cfg: dict[str, Any], datasets: list[str], seed: int, out_dir: str, controller: str | None = None
 ) -> dict[str, Any]:
     """Train an agent on the concatenated datasets; write its checkpoint directory (staged, then renamed)."""
-    from scots_core.agents import save_checkpoint, train
-    from scots_core.agents.checkpoint import load_trained
     from scots_core.agents.registry import config_model
-    from scots_core.config import config_hash
+    from scots_core.experiment import train_checkpoint
 
-    resolved = config_model(cfg)
-    ctrl = load_trained(Path(controller).parent).agent if controller else None
-    trained = train(resolved, [load_npz(p) for p in datasets], seed, controller=ctrl)
     out = Path(out_dir)
     stage = _staging(out, "agent_train")
-    meta = {
-        "datasets": datasets,
-        "seed": seed,
-        "config_hash": config_hash(trained.cfg),
-        "train_seconds": trained.seconds,
-    }
-    save_checkpoint(stage, trained, meta)
+    ctrl = Path(controller).parent if controller else None  # the controller's agent.pt -> its checkpoint dir
+    trained = train_checkpoint(config_model(cfg), [Path(p) for p in datasets], seed, stage, ctrl)
     files = [_file_entry(p) for p in _publish(stage, out, ["agent.pt", "config.json", "train_metrics.json"])]
     return {
         "files": files,
@@ -295,15 +285,19 @@ def evaluate_chunk(
     return {"episodes": [asdict(r) for r in results], "seconds": time.perf_counter() - t0, "files": []}
 
 
-def evaluate_summarize(parts: list[list[dict[str, Any]]], env: str, title: str, out_dir: str) -> dict[str, Any]:
-    """Per-task and overall success from the chunks' episodes; eval.json + eval.png."""
-    from scots_core.evaluate import EpisodeResult, summarize, write_report
+def evaluate_summarize(
+    parts: list[list[dict[str, Any]]], env: str, title: str, out_dir: str, seed: int, max_steps: int
+) -> dict[str, Any]:
+    """Per-task and overall success from the chunks' episodes; eval.json (the cell's record,
+    `scots_core.experiment.eval_record`) + eval.png."""
+    from scots_core.evaluate import EpisodeResult
+    from scots_core.experiment import eval_record, write_eval
 
-    results = sorted((EpisodeResult(**e) for part in parts for e in part), key=lambda r: (r.task_id, r.index))
-    summary = {**summarize(results), "env": env}
+    results = [EpisodeResult(**e) for part in parts for e in part]
+    summary = eval_record(results, env, seed, max_steps)
     out = Path(out_dir)
     stage = _staging(out, "evaluate_summarize")
-    write_report(summary, results, stage / "eval.json", stage / "eval.png", title, env)
+    write_eval(summary, results, stage / "eval.json", stage / "eval.png", title)
     files = [_file_entry(p) for p in _publish(stage, out, ["eval.json", "eval.png"])]
     return {"files": files, "summary": summary}
 

@@ -43,6 +43,8 @@ def plan_evaluate(
                 env=spec["env"],
                 title=f"{(ck.meta or {}).get('agent', 'agent')} {ck.job_id}",
                 out_dir=str(job_dir(data_dir, job.id) / "out"),
+                seed=int(spec["seed"]),
+                max_steps=int(spec["max_steps"]),
             )
         ]
     return None

@@ -1,0 +1,109 @@
+"""One cell of an experiment table: train an agent on datasets, then evaluate it, the same way wherever it runs.
+
+`scots train` + `scots evaluate`, `experiments/reproduce.py` and the service's `train` and `evaluate` jobs
+(alone or as a pipeline's children) all go through the functions here, so a cell (agent, datasets, profile,
+seed, evaluation settings) gives the same `eval-ENV.json` bytes whichever way it was run:
+
+- `train_checkpoint`: train and write the checkpoint directory with one kind of metadata (`checkpoint_meta`).
+- `eval_seed`: the evaluation seed of a cell trained with seed s is `EVAL_SEED_OFFSET + s`, so evaluation
+  episodes never reuse the training seed's streams.
+- `eval_record`: what `eval-ENV.json` holds — the success per task and overall, the episodes, and the settings
+  that decide them (env, seed, step budget). How it was run (wall time, worker processes, device) is left
+  out of it and written beside it (`run_record`, `eval-ENV.run.json`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from scots_core.agents.checkpoint import load_trained, save_checkpoint
+from scots_core.agents.registry import AnyAgentConfig
+from scots_core.agents.trained import Trained, train
+from scots_core.config import config_hash
+from scots_core.datasets import Dataset, load_npz
+from scots_core.device import DeviceLike
+from scots_core.evaluate import EpisodeResult, summarize, write_report
+
+EVAL_SEED_OFFSET = 1000
+# the fields of an evaluation summary that describe how it was run, not what it measured
+RUN_FIELDS = ("workers", "device", "seconds", "episodes_per_s", "checkpoint")
+
+
+def eval_seed(train_seed: int) -> int:
+    """The evaluation seed of the cell trained with `train_seed`."""
+    return EVAL_SEED_OFFSET + int(train_seed)
+
+
+def checkpoint_meta(
+    cfg: AnyAgentConfig, datasets: Sequence[Path], seed: int, trained: Trained, controller: Path | None = None
+) -> dict[str, Any]:
+    """What a checkpoint's config.json records beside the resolved config: the dataset file names (not their
+    location), the seed, the config hash, the training time and, for HD driven by a trained controller, that
+    controller's agent, config hash and seed."""
+    meta: dict[str, Any] = {
+        "datasets": [Path(p).name for p in datasets],
+        "seed": int(seed),
+        "config_hash": config_hash(cfg),
+        "train_seconds": trained.seconds,
+    }
+    if controller is not None:
+        saved = json.loads((Path(controller) / "config.json").read_text())
+        meta["controller"] = {k: saved.get(k) for k in ("agent", "config_hash", "seed")}
+    return meta
+
+
+def train_checkpoint(
+    cfg: AnyAgentConfig,
+    datasets: Sequence[Path],
+    seed: int,
+    out: Path,
+    controller: Path | None = None,
+    on_log: Callable[[int, dict[str, float]], None] | None = None,
+    device: DeviceLike = None,
+    loaded: Sequence[Dataset] | None = None,
+) -> Trained:
+    """Train `cfg` on the concatenated `datasets` (npz paths; `loaded`: the same files already read) with `seed`
+    (HD: driven by the GCRL checkpoint directory `controller`, else its own controller) and write the
+    checkpoint directory `out`."""
+    ctrl = None
+    if controller is not None:
+        ctrl = load_trained(controller, device).agent
+        if ctrl is None:
+            raise ValueError(f"{controller} is an HD checkpoint, not a GCRL agent to drive HD")
+    data = list(loaded) if loaded is not None else [load_npz(p) for p in datasets]
+    trained = train(cfg, data, seed, on_log, controller=ctrl, device=device)
+    save_checkpoint(out, trained, checkpoint_meta(trained.cfg, datasets, seed, trained, controller))
+    return trained
+
+
+def eval_record(results: Sequence[EpisodeResult], env: str, seed: int, max_steps: int) -> dict[str, Any]:
+    """The summary `eval-ENV.json` holds (see the module docstring), from episodes in any order."""
+    ordered = sorted(results, key=lambda r: (r.task_id, r.index))
+    return {**summarize(ordered), "env": env, "seed": int(seed), "max_steps": int(max_steps)}
+
+
+def run_record(summary: dict[str, Any]) -> dict[str, Any]:
+    return {k: summary[k] for k in RUN_FIELDS if k in summary}
+
+
+def write_eval(
+    summary: dict[str, Any],
+    results: Sequence[EpisodeResult],
+    json_path: Path,
+    png_path: Path,
+    title: str,
+) -> None:
+    """eval-ENV.json (the cell's record), eval-ENV.png and, when the summary says how it was run,
+    eval-ENV.run.json beside them."""
+    record = eval_record(results, summary["env"], summary["seed"], summary["max_steps"])
+    write_report(record, sorted(results, key=lambda r: (r.task_id, r.index)), json_path, png_path, title, record["env"])
+    run = run_record(summary)
+    if run:
+        run_path = json_path.with_name(f"{json_path.stem}.run.json")
+        tmp = run_path.with_name(f".{run_path.name}.tmp")
+        tmp.write_text(json.dumps(run, indent=2))
+        os.replace(tmp, run_path)
