@@ -446,7 +446,9 @@ def main(argv: list[str] | None = None) -> None:
         profile_table(args, cores[0], out)
         return
     peak = {"float32": matmul_peak("float32", threads=1), "bfloat16": matmul_peak("bfloat16", threads=1)}
-    default_steps = {"cpu": 10 if args.quick else 30, "paper": 6 if args.quick else 10}
+    # rounds of a few seconds: 30-step rounds at cpu size (under 1 s) put the bf16/float32 ratio anywhere in
+    # 0.8-1.5x between runs (bench/results/train.json vs train_cpu_long_rounds.json)
+    default_steps = {"cpu": 10 if args.quick else 150, "paper": 6 if args.quick else 10}
     rows: list[dict[str, Any]] = []
     started = time.strftime("%Y-%m-%d %H:%M:%S")
     rev = None if args.no_baseline else args.baseline
@@ -454,8 +456,8 @@ def main(argv: list[str] | None = None) -> None:
         for size in args.sizes:
             for model in args.models:
                 steps = args.steps or default_steps[size]
-                if model in ("stitcher", "hd_high", "hd_low") and size == "paper":
-                    steps = max(2, steps // 2)
+                if model in ("stitcher", "hd_high", "hd_low"):  # 5-10x slower steps than the agents
+                    steps = max(2, steps // (2 if size == "paper" else 4))
                 spec = {"model": model, "size": size, "steps": steps, "rounds": args.rounds, "threads": 1}
                 spec.update(cpu=cores[0], bf16=False)
                 jobs: dict[str, tuple[Path, list[dict[str, Any]]]] = {"float32": (ROOT, [{**spec, "flops": True}])}
