@@ -49,12 +49,12 @@ def seed_runs(db_url: str, runs: int) -> str:
     from service import repo
     from service.db import make_engine, session_factory
     from service.migrate import upgrade_head
-    from service.models import Job, JobStatus, Metric, MetricSummary, Param, utcnow
+    from service.models import Job, JobStatus, Param, utcnow
 
     upgrade_head(db_url)
     engine = make_engine(db_url)
     rng = np.random.default_rng(0)
-    jobs, params, metrics, summaries = [], [], [], []
+    jobs, params, metrics = [], [], {}
     for i in range(runs):
         beta, seed = [0, 1, 2, 4, 8][i % 5], i // 5
         jid = repo.new_id()
@@ -69,22 +69,14 @@ def seed_runs(db_url: str, runs: int) -> str:
         )  # fmt: skip
         for key, value in {"augment.stitch.beta": beta, "augment.seed": seed, "profile": "cpu"}.items():
             params.append(dict(job_id=jid, key=key, value=json.dumps(value)))
-        rows = [("data/coverage", s, float(rng.random())) for s in range(5)] + [("data/size", 0, 1000.0), ("s", 0, 1.0)]
-        metrics += [dict(job_id=jid, key=k, step=s, value=v) for k, s, v in rows]
-        for key in dict.fromkeys(k for k, _, _ in rows):  # what repo.append_metrics keeps per (job, key)
-            series = [(s, v) for k, s, v in rows if k == key]
-            top = max(s for s, _ in series)
-            values = [v for _, v in series]
-            summaries.append(
-                dict(
-                    key=key, job_id=jid, last_step=top, last_value=next(v for s, v in series if s == top),
-                    best=max(values), total=sum(values), count=len(values),
-                )
-            )  # fmt: skip
+        coverage = [("data/coverage", s, float(rng.random())) for s in range(5)]
+        metrics[jid] = [*coverage, ("data/size", 0, 1000.0), ("s", 0, 1.0)]
     with session_factory(engine).begin() as s:
-        for model, rows in ((Job, jobs), (Param, params), (Metric, metrics), (MetricSummary, summaries)):
+        for model, rows in ((Job, jobs), (Param, params)):
             for start in range(0, len(rows), 5000):
                 s.execute(model.__table__.insert(), rows[start : start + 5000])
+        for jid, rows in metrics.items():  # the service's own write path: metric rows and their summaries
+            repo.append_metrics(s, jid, rows)
     engine.dispose()
     return str(jobs[len(jobs) // 2]["id"])
 

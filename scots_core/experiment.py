@@ -9,7 +9,7 @@ seed, evaluation settings) gives the same `eval-ENV.json` bytes whichever way it
   episodes never reuse the training seed's streams.
 - `eval_record`: what `eval-ENV.json` holds — the success per task and overall, the episodes, and the settings
   that decide them (env, seed, step budget). How it was run (wall time, worker processes, device) is left
-  out of it and written beside it (`run_record`, `eval-ENV.run.json`).
+  out of it and written beside it (`eval-ENV.run.json`).
 """
 
 from __future__ import annotations
@@ -81,13 +81,9 @@ def train_checkpoint(
 
 
 def eval_record(results: Sequence[EpisodeResult], env: str, seed: int, max_steps: int) -> dict[str, Any]:
-    """The summary `eval-ENV.json` holds (see the module docstring), from episodes in any order."""
-    ordered = sorted(results, key=lambda r: (r.task_id, r.index))
-    return {**summarize(ordered), "env": env, "seed": int(seed), "max_steps": int(max_steps)}
-
-
-def run_record(summary: dict[str, Any]) -> dict[str, Any]:
-    return {k: summary[k] for k in RUN_FIELDS if k in summary}
+    """The summary `eval-ENV.json` holds (see the module docstring), from episodes in any order; the same keys,
+    in the same order, as `evaluate_checkpoint`'s summary without its `RUN_FIELDS`."""
+    return {**summarize(results), "env": env, "seed": int(seed), "max_steps": int(max_steps)}
 
 
 def write_eval(
@@ -97,11 +93,11 @@ def write_eval(
     png_path: Path,
     title: str,
 ) -> None:
-    """eval-ENV.json (the cell's record), eval-ENV.png and, when the summary says how it was run,
-    eval-ENV.run.json beside them."""
-    record = eval_record(results, summary["env"], summary["seed"], summary["max_steps"])
+    """eval-ENV.json (the summary without its `RUN_FIELDS`: the cell's record), eval-ENV.png and, when the
+    summary says how it was run, those fields in eval-ENV.run.json beside them."""
+    record = {k: v for k, v in summary.items() if k not in RUN_FIELDS}
     write_report(record, sorted(results, key=lambda r: (r.task_id, r.index)), json_path, png_path, title, record["env"])
-    run = run_record(summary)
+    run = {k: summary[k] for k in RUN_FIELDS if k in summary}
     if run:
         run_path = json_path.with_name(f"{json_path.stem}.run.json")
         tmp = run_path.with_name(f".{run_path.name}.tmp")
