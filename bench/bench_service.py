@@ -204,7 +204,7 @@ def stitch_scaling(data: Path) -> dict[str, float | bool | str]:
     out: dict[str, float | bool | str] = {"dataset": dataset.name, "episodes": int(load_npz(dataset).num_episodes)}
     digests: dict[int, list[str]] = {}
     for cpus in (1, 2):
-        ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+        ray.init(address="local", num_cpus=cpus, include_dashboard=False, log_to_driver=False)
         task = ray.remote(num_cpus=1, max_retries=0)(augment_stitch)
         # one warm-up task per worker, concurrently: each worker process embeds the pool and builds its index
         # once (workers.tasks._pool) and keeps it for every later chunk of the job; the timed chunks then

@@ -49,7 +49,15 @@ def ensure_ray(address: str | None, num_cpus: float | None = None) -> bool:
         extra: dict[str, Any] = {"runtime_env": {"env_vars": device_env}} if device_env else {}
         ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, **extra)
     else:
-        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "ignore_reinit_error": True}
+        # address="local": a new Ray of our own. Without it ray.init joins the cluster named in
+        # /tmp/ray/ray_current_cluster (left by `ray start` or ray.cluster_utils.Cluster), which
+        # rejects num_cpus; an unset address means "start a local Ray" in our settings.
+        kwargs: dict[str, Any] = {
+            "address": "local",
+            "include_dashboard": False,
+            "log_to_driver": False,
+            "ignore_reinit_error": True,
+        }
         if num_cpus is not None:
             kwargs["num_cpus"] = num_cpus
         kwargs["runtime_env"] = {"env_vars": {"MUJOCO_GL": "egl", **device_env}}
