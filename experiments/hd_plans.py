@@ -55,26 +55,31 @@ def data_windows(paths: list[str], length: int, n: int, seed: int) -> np.ndarray
     return ds.windows(length, starts=pick)[..., :2]
 
 
-def judge(ck: Path, env: str, plans_per_task: int, lookahead: int, seed: int) -> dict[str, Any]:
-    trained = load_trained(ck)
+def judge(ck: Path, env: str, plans_per_task: int, lookahead: int, seed: int, plan_samples: int = 1) -> dict[str, Any]:
+    trained = load_trained(ck, planning={"plan_samples": plan_samples} if plan_samples > 1 else None)
     if trained.hd is None:
         raise SystemExit(f"{ck}: not an HD checkpoint")
     assert isinstance(trained.cfg, HDConfig)
     planner = HDPlanner(*trained.hd, trained.cfg)
+    n = trained.cfg.plan_samples
     geo = maze_geometry(env)
     rng = np.random.default_rng(seed)
     all_plans, per_task = [], {}
     with torch.inference_mode():
         for task in geo.tasks:
-            s = np.repeat(geo.ij_to_xy(np.array(task.init_ij))[None], plans_per_task, 0)
-            g = np.repeat(geo.ij_to_xy(np.array(task.goal_ij))[None], plans_per_task, 0)
+            s = np.repeat(geo.ij_to_xy(np.array(task.init_ij))[None], plans_per_task * n, 0)
+            g = np.repeat(geo.ij_to_xy(np.array(task.goal_ij))[None], plans_per_task * n, 0)
             plans = planner.plan_batch(s, g, rng)
+            if n > 1:  # what the planner follows: the best of each group of n draws
+                groups = plans.reshape(plans_per_task, n, *plans.shape[1:])
+                plans = np.stack([grp[planner.best(grp)] for grp in groups])
             all_plans.append(plans)
             per_task[str(task.task_id)] = path_metrics(plans, geo, lookahead)
     plans = np.concatenate(all_plans)
     config = json.loads((ck / "config.json").read_text())
     windows = data_windows(config["datasets"], plans.shape[1], len(plans), seed)
     out: dict[str, Any] = {
+        "plan_samples": n,
         "plan_length": int(plans.shape[1]),
         "high_horizon": trained.cfg.high.horizon,
         "plans": path_metrics(plans, geo, lookahead),
@@ -99,12 +104,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--plans", type=int, default=16, help="plans per task")
     p.add_argument("--lookahead", type=int, default=50, help="dense points executed before a replan")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plan-samples", type=int, default=1, help="judge the best of N draws per plan (HD's plan_samples)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    results = {str(ck): judge(ck, args.env, args.plans, args.lookahead, args.seed) for ck in args.checkpoints}
-    table = Table(title=f"HD plans on {args.env}: {args.plans} per task x 5 tasks, from start to goal cell centre")
+    results = {}
+    for ck in args.checkpoints:
+        results[str(ck)] = judge(ck, args.env, args.plans, args.lookahead, args.seed, args.plan_samples)
+    best = f", each the best of {args.plan_samples} draws" if args.plan_samples > 1 else ""
+    title = f"HD plans on {args.env}: {args.plans} per task x 5 tasks{best}, from start to goal cell centre"
+    table = Table(title=title)
     for col in (
         "checkpoint",
         "success",
@@ -153,7 +163,13 @@ def main(argv: list[str] | None = None) -> None:
     Console(width=200).print(per_task)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        meta = {"env": args.env, "plans_per_task": args.plans, "lookahead": args.lookahead, "seed": args.seed}
+        meta = {
+            "env": args.env,
+            "plans_per_task": args.plans,
+            "plan_samples": args.plan_samples,
+            "lookahead": args.lookahead,
+            "seed": args.seed,
+        }
         args.out.write_text(json.dumps({"meta": meta, "checkpoints": results}, indent=2) + "\n")
 
 

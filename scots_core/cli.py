@@ -265,11 +265,17 @@ def evaluate(
     ] = None,
     max_steps: Annotated[int, typer.Option(help="Step budget per episode (OGBench: 1000)")] = 1000,
     workers: Annotated[int, typer.Option(help="Parallel worker processes, one env each")] = 1,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="hd only: a planning setting, e.g. plan_samples=8 (repeatable)"),
+    ] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write JSON here (default DIR/eval-ENV.json)")] = None,
     plot: Annotated[Path | None, typer.Option(help="Rollout PNG (default DIR/eval-ENV.png)")] = None,
     device: DeviceOption = None,
 ) -> None:
     """MuJoCo success rate on OGBench's evaluation tasks; prints JSON (per task and overall) + a PNG."""
+    from scots_core.agents.checkpoint import load_trained
+    from scots_core.config import parse_overrides
     from scots_core.envs import maze_geometry
     from scots_core.evaluate import ORACLE, evaluate_checkpoint, parse_tasks
     from scots_core.experiment import eval_seed, write_eval
@@ -277,11 +283,19 @@ def evaluate(
     try:
         task_ids = parse_tasks(tasks)
         maze_geometry(env)
+        planning = parse_overrides(set_ or [])
     except (ValueError, UnknownNameError) as exc:
         _fail(str(exc))
     oracle = str(checkpoint) == ORACLE
     if not oracle and not (checkpoint / "agent.pt").is_file():
         _fail(f"{checkpoint} is not a checkpoint directory (no agent.pt)")
+    if planning:
+        if oracle:
+            _fail("--set: the oracle has no planning settings")
+        try:
+            load_trained(checkpoint, "cpu", planning)
+        except ValueError as exc:
+            _fail(f"--set: {exc}")
     if episodes < 1 or max_steps < 1 or workers < 1:
         _fail("--episodes, --max-steps and --workers must be >= 1")
     if seed is None:  # the cell's evaluation seed, as the reproduction and the service's pipeline use it
@@ -298,6 +312,7 @@ def evaluate(
             workers,
             progress=lambda d, t: progress("evaluate", d, t),
             device=dev,
+            planning=planning or None,
         )
     summary["checkpoint"] = str(checkpoint)
     base = Path(".") if oracle else checkpoint

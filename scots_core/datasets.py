@@ -275,6 +275,20 @@ class XYSupport:
         ij = np.clip(ij, 0, shape - 1)
         return on_grid & self.occupied[ij[..., 0], ij[..., 1]]
 
+    def path_outside_fraction(self, paths: np.ndarray) -> np.ndarray:
+        """[B, T, 2] xy polylines -> [B]: the fraction of each path's length that lies outside the xy support,
+        read at points every half grid square along the path, so a long jump across an empty square counts
+        as much as the points put there. A path of zero length is judged by its one point."""
+        paths = np.asarray(paths, np.float64)
+        h = self.resolution / 2
+        out = np.empty(len(paths))
+        for b, path in enumerate(paths):
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=-1))])
+            s = np.linspace(0.0, arc[-1], max(2, int(np.ceil(arc[-1] / h)) + 1))
+            pts = np.stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])], axis=-1)
+            out[b] = 1.0 - self.contains(pts).mean()
+        return out
+
     def contains_states(self, states: np.ndarray) -> np.ndarray:
         """[..., D] -> [...] bool: inside the xy support and, with a box, inside the box in every box dim."""
         ok = self.contains(states[..., :2])

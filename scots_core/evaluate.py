@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from scots_core.agents import Policy, load_policy
+from scots_core.agents.checkpoint import load_trained
 from scots_core.device import DeviceLike, resolve_device
 from scots_core.envs import MazeEnv, make_env
 from scots_core.expert import AntExpert, load_expert
@@ -149,7 +150,14 @@ _WORKER: dict[str, Any] = {}
 ORACLE = "oracle"  # the checkpoint name that evaluates `OraclePolicy` (with the shipped expert on antmaze)
 
 
-def _worker_init(checkpoint: str, env_name: str, max_steps: int, threads: int, device: str | None = None) -> None:
+def _worker_init(
+    checkpoint: str,
+    env_name: str,
+    max_steps: int,
+    threads: int,
+    device: str | None = None,
+    planning: dict[str, Any] | None = None,
+) -> None:
     import torch
 
     torch.set_num_threads(threads)
@@ -159,7 +167,7 @@ def _worker_init(checkpoint: str, env_name: str, max_steps: int, threads: int, d
         expert = load_expert() if getattr(env, "robot", "point") == "ant" else None
         _WORKER["policy"] = OraclePolicy(env, expert=expert)
     else:
-        _WORKER["policy"] = load_policy(Path(checkpoint), device)
+        _WORKER["policy"] = load_policy(Path(checkpoint), device, planning)
 
 
 def _worker_run(args: tuple[list[Episode], int, int, int]) -> list[EpisodeResult]:
@@ -178,15 +186,19 @@ def evaluate_checkpoint(
     keep_paths: int = 2,
     progress: Callable[[int, int], None] | None = None,
     device: DeviceLike = None,
+    planning: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], list[EpisodeResult]]:
     """Evaluate a checkpoint directory; `workers` > 1 runs episode chunks in that many processes. The policy
-    runs on `device` (`scots_core.device`, resolved here so a missing GPU fails before any process starts)."""
+    runs on `device` (`scots_core.device`, resolved here so a missing GPU fails before any process starts);
+    `planning` overrides an HD checkpoint's planning-time settings (checked here, before any episode)."""
     dev = str(resolve_device(device))
+    if planning and checkpoint != Path(ORACLE):
+        load_trained(checkpoint, "cpu", planning)  # a bad key or value fails now, not in every worker
     plan = episode_plan(tasks, episodes)
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
     if workers <= 1:
-        _worker_init(str(checkpoint), env_name, max_steps, 1, dev)
+        _worker_init(str(checkpoint), env_name, max_steps, 1, dev, planning)
         try:
             for k, ep in enumerate(plan):
                 results += _worker_run(([ep], seed, max_steps, keep_paths))
@@ -197,7 +209,7 @@ def evaluate_checkpoint(
     else:
         chunks = [plan[i::workers] for i in range(workers)]
         ctx = mp.get_context("spawn")  # MuJoCo envs and torch threads do not survive fork
-        with ctx.Pool(workers, _worker_init, (str(checkpoint), env_name, max_steps, 1, dev)) as pool:
+        with ctx.Pool(workers, _worker_init, (str(checkpoint), env_name, max_steps, 1, dev, planning)) as pool:
             for part in pool.imap_unordered(_worker_run, [(c, seed, max_steps, keep_paths) for c in chunks]):
                 results += part
                 if progress is not None:
@@ -214,6 +226,8 @@ def evaluate_checkpoint(
         seconds=elapsed,
         episodes_per_s=len(results) / elapsed if elapsed > 0 else 0.0,
     )
+    if planning:
+        summary["planning"] = dict(planning)  # part of the record: it changes what the cell measures
     return summary, results
 
 

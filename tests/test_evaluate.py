@@ -71,6 +71,38 @@ def test_evaluation_is_reproducible_and_identical_across_worker_counts(tmp_path,
     ]
     _other, r3 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=6, max_steps=60, workers=1)
     assert [r.path for r in r3] != [r.path for r in r1]  # the seed matters
+    # planning-time settings reach every worker process: best-of-3 plans, same episodes on 1 and 2 workers
+    best = {"plan_samples": 3}
+    b1, r4 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=1, planning=best)
+    _b2, r5 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=2, planning=best)
+    assert [(r.task_id, r.path) for r in r4] == [(r.task_id, r.path) for r in r5]
+    assert [r.path for r in r4] != [r.path for r in r1] and b1["planning"] == best
+
+
+def test_evaluate_takes_planning_settings_of_an_hd_checkpoint_only(tmp_path, stitch_small):
+    from scots_core.datasets import save_npz
+
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    for agent in ("hd", "gcbc"):
+        args = ["train", agent, "--dataset", str(data), "--out", str(tmp_path / agent), "--profile", "smoke"]
+        res = runner.invoke(app, args)
+        assert res.exit_code == 0, res.output
+    base = ["--env", "pointmaze-medium-v0", "--episodes", "1", "--tasks", "2", "--max-steps", "20"]
+    out = tmp_path / "best4.json"
+    res = runner.invoke(app, ["evaluate", str(tmp_path / "hd"), *base, "--set", "plan_samples=4", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    assert json.loads(out.read_text())["planning"] == {"plan_samples": 4}
+    assert not (tmp_path / "hd" / "eval-pointmaze-medium-v0.json").exists()  # --json decides where it goes
+    for args, said in (
+        (["--set", "high.horizon=3"], "not a planning setting"),
+        (["--set", "plan_samples=0"], "plan_samples"),
+    ):
+        res = runner.invoke(app, ["evaluate", str(tmp_path / "hd"), *base, *args])
+        assert res.exit_code == 2 and said in _said(res), res.output
+    res = runner.invoke(app, ["evaluate", str(tmp_path / "gcbc"), *base, "--set", "plan_samples=4"])
+    assert res.exit_code == 2 and "HD checkpoints only" in _said(res)
+    assert not list(tmp_path.glob("*/eval-*.json"))  # a refused evaluation writes nothing
 
 
 @pytest.mark.parametrize("agent", ["gcbc", "gciql", "hiql", "crl", "qrl", "hd"])

@@ -8,8 +8,8 @@ import torch
 
 from scots_core.agents import agent_config
 from scots_core.agents.common import GCAgent
-from scots_core.agents.hd import HDPlanner, fitted_high_horizon, train_hd_diffusers
-from scots_core.datasets import Dataset
+from scots_core.agents.hd import HDPlanner, fitted_high_horizon, train_hd_diffusers, with_planning
+from scots_core.datasets import Dataset, XYSupport
 
 
 @pytest.fixture(scope="module")
@@ -87,3 +87,52 @@ def test_pointer_advances_by_pointer_step_and_replans(hd_models):
     assert rec.goals[-1][0] == 100
     planner.act(np.array([99.5, 0.0]))  # step 50: replan, pointer back to 10
     assert len(calls) == 2 and rec.goals[-1][0] == 10
+
+
+def test_path_outside_fraction_counts_the_length_of_a_jump_across_empty_squares():
+    # data fills two 1 x 1 rooms, [0, 1) and [3, 4) along x, with an empty gap (a wall) between them
+    g = np.arange(0.0, 1.0, 0.05)
+    room = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    support = XYSupport.fit(np.concatenate([room, room + np.array([3.0, 0.0])]), resolution=0.5)
+    inside = np.stack([np.linspace(0.1, 0.9, 20), np.full(20, 0.5)], -1)
+    # 0.5 -> 3.5 along y = 0.5 (10 repeated points, one leap, 10 more): 1 of the 3 units is over occupied
+    # squares ([0.5, 1) and [3, 3.5])
+    jump = np.array([[0.5, 0.5], [3.5, 0.5]])
+    dense = np.stack([np.linspace(0.5, 3.5, 61), np.full(61, 0.5)], -1)
+    out = support.path_outside_fraction(np.stack([inside, np.repeat(jump, 10, 0)]))
+    assert out[0] == 0.0
+    assert abs(out[1] - 2 / 3) < 0.07  # read every 0.25 units along the path
+    # a two-point leap is judged like the dense walk through the same squares
+    np.testing.assert_allclose(support.path_outside_fraction(jump[None]), support.path_outside_fraction(dense[None]))
+
+
+def test_plan_selection_follows_the_drawn_plan_least_outside_the_support(hd_models):
+    ds, high, low, cfg = hd_models
+    assert high.support is not None and high.support.resolution == 0.25  # fitted on the dense xy
+    assert high.support.contains(ds.observations[:, :2]).all()
+    cfg = cfg.model_copy(update={"plan_samples": 6})
+    planner = HDPlanner(high, low, _Recorder(), cfg)
+    start, goal = np.array([1.3, 0.7]), np.array([18.2, 19.9])
+    drawn = planner.plan_batch(np.repeat(start[None], 6, 0), np.repeat(goal[None], 6, 0), np.random.default_rng(3))
+    scores = high.support.path_outside_fraction(drawn)
+    assert len(set(scores.round(6))) > 1  # the draws differ, so the choice means something
+    chosen = planner.plan(start, goal, np.random.default_rng(3))
+    np.testing.assert_array_equal(chosen, drawn[int(np.argmin(scores))])
+    assert high.support.path_outside_fraction(chosen[None])[0] == scores.min()
+
+
+def test_plan_selection_needs_a_support():
+    with pytest.raises(ValueError, match=r"high\.support_resolution"):
+        agent_config(
+            "hd", "smoke", "pointmaze-medium-stitch-v0.npz", {"plan_samples": 4, "high": {"support_resolution": 0}}
+        )
+    cfg = agent_config("hd", "smoke", "pointmaze-medium-stitch-v0.npz", {"plan_samples": 4})
+    assert cfg.plan_samples == 4 and cfg.high.support_resolution == 0.25
+    assert cfg.low.support_resolution == 0  # the low level is never scored
+    assert with_planning(cfg, {"plan_samples": 8, "replan_every": 25}).replan_every == 25
+    with pytest.raises(ValueError, match=r"high\.horizon: not a planning setting"):
+        with_planning(cfg, {"high.horizon": 5})
+    with pytest.raises(ValueError, match="trained without one"):
+        bare_high = cfg.high.model_copy(update={"support_resolution": 0})
+        no_support = cfg.model_copy(update={"plan_samples": 1, "high": bare_high})
+        with_planning(no_support, {"plan_samples": 2})

@@ -10,7 +10,7 @@ from typing import Any
 import torch
 
 from scots_core.agents.common import GCAgent
-from scots_core.agents.hd import HDConfig
+from scots_core.agents.hd import HDConfig, with_planning
 from scots_core.agents.policy import Policy
 from scots_core.agents.registry import GC_AGENTS, build_agent
 from scots_core.agents.trained import Trained
@@ -55,8 +55,9 @@ def save_checkpoint(out: Path, trained: Trained, meta: dict[str, Any] | None = N
     return written
 
 
-def load_trained(path: Path, device: DeviceLike = None) -> Trained:
-    """A checkpoint directory's agent (or HD's three parts), its tensors mapped onto `device`."""
+def load_trained(path: Path, device: DeviceLike = None, planning: dict[str, Any] | None = None) -> Trained:
+    """A checkpoint directory's agent (or HD's three parts), its tensors mapped onto `device`; `planning`
+    overrides an HD checkpoint's planning-time settings (`hd.PLANNING_FIELDS`, e.g. plan_samples)."""
     ck_path = Path(path) / "agent.pt"
     if not ck_path.is_file():
         raise FileNotFoundError(f"{path} is not a checkpoint directory: no agent.pt")
@@ -64,8 +65,12 @@ def load_trained(path: Path, device: DeviceLike = None) -> Trained:
     ck = load_file(ck_path, dev)
     dims = (int(ck["dims"][0]), int(ck["dims"][1]))
     config = json.loads((Path(path) / "config.json").read_text())
+    if planning and ck["agent"] != "hd":
+        raise ValueError(f"{', '.join(sorted(planning))}: planning settings apply to HD checkpoints only")
     if ck["agent"] == "hd":
         cfg = HDConfig.model_validate(config["config"])
+        if planning:
+            cfg = with_planning(cfg, planning)
         hd = (
             stitcher_from_state(ck["high"], dev),
             stitcher_from_state(ck["low"], dev),
@@ -76,5 +81,5 @@ def load_trained(path: Path, device: DeviceLike = None) -> Trained:
     return Trained(agent.cfg, dims, agent=agent)
 
 
-def load_policy(path: Path, device: DeviceLike = None) -> Policy:
-    return load_trained(path, device).policy()
+def load_policy(path: Path, device: DeviceLike = None, planning: dict[str, Any] | None = None) -> Policy:
+    return load_trained(path, device, planning).policy()

@@ -11,6 +11,10 @@ high horizon is lowered to what fits and the resolved config records it.
 Planning, at step 0 and every `replan_every` steps: sample H_h subgoals from the current xy to the goal
 xy, then one 26-state segment between each consecutive pair (one batch), and join the segments without
 their duplicate joints: (H_h - 1)·25 + 1 dense xy points.
+With `plan_samples` = N > 1, each replan samples N plans in the same two batched calls and follows the one
+whose path lies least outside the training data's xy support (the high level's `support_resolution` grid,
+fitted on the dense xy it was trained on; ties go to the first drawn). Only the data is consulted, never
+the maze map: a plan through a wall crosses squares no training state ever occupied.
 Execution: the controller (GCIQL for pointmaze and antmaze explore, CRL for antmaze stitch) is given the current
 observation with its xy replaced by plan[p]; the pointer p starts at `pointer_step` (10 with GCIQL, 5 with CRL)
 and advances by it, clamped to the plan's end, whenever ||xy - plan[p]|| <= `goal_tol` (1.0 GCIQL, 3.0 CRL).
@@ -23,7 +27,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from scots_core.agents.common import GCAgent
 from scots_core.agents.crl import CRLConfig
@@ -33,13 +37,17 @@ from scots_core.datasets import Dataset, Normalizer
 from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
 from scots_core.diffusion import StitcherModel, train_stitcher
 
-# planners never refine, so they keep no xy support grid (StitcherConfig.support_resolution)
+# planners never refine, so the low level keeps no xy support grid (StitcherConfig.support_resolution); the high
+# level keeps one (HIGH_SUPPORT) for plan selection (plan_samples > 1), fitted on the dense xy it trains on
 LEVEL_DEFAULTS: dict[str, Any] = {"steps": 1_000_000, "batch_size": 64, "support_resolution": 0.0}
+HIGH_SUPPORT: dict[str, Any] = {"support_resolution": 0.25}  # maze units; a maze cell is 4 x 4
 # the SCoTS release's controller settings (low_horizon, goal_tol) per controller agent
 CONTROLLER_TRACKING: dict[str, dict[str, float]] = {
     "gciql": {"pointer_step": 10, "goal_tol": 1.0},
     "crl": {"pointer_step": 5, "goal_tol": 3.0},
 }
+# the fields that change how a trained planner acts, not what it learnt: evaluation may override them
+PLANNING_FIELDS: tuple[str, ...] = ("plan_samples", "replan_every", "pointer_step", "goal_tol")
 ControllerConfig = Annotated[GCIQLConfig | CRLConfig, Field(discriminator="agent")]
 
 
@@ -48,7 +56,7 @@ class HDConfig(BaseModel):
 
     agent: Literal["hd"] = Field("hd", description="Agent name")
     high: StitcherConfig = Field(
-        default_factory=lambda: StitcherConfig(horizon=21, **LEVEL_DEFAULTS),
+        default_factory=lambda: StitcherConfig(horizon=21, **{**LEVEL_DEFAULTS, **HIGH_SUPPORT}),
         description="High-level diffuser over subgoals (horizon 21; 41 for giant)",
     )
     low: StitcherConfig = Field(
@@ -62,7 +70,19 @@ class HDConfig(BaseModel):
         default_factory=GCIQLConfig,
         description="Low-level controller (GCIQL, or CRL on antmaze stitch), trained when none is given",
     )
+    plan_samples: int = Field(
+        1,
+        ge=1,
+        description="Plans sampled per replan; the one least outside the data's xy support is followed "
+        "(needs high.support_resolution > 0). 1 = the paper",
+    )
     threads: int = Field(2, gt=0, description="torch threads while training")
+
+    @model_validator(mode="after")
+    def _plan_selection_needs_a_support(self) -> HDConfig:
+        if self.plan_samples > 1 and not self.high.support_resolution:
+            raise ValueError("plan_samples > 1 scores plans on the data's xy support: set high.support_resolution > 0")
+        return self
 
 
 def xy_dataset(dataset: Dataset) -> Dataset:
@@ -112,8 +132,17 @@ class HDPlanner:
         self.rng = np.random.default_rng(0)
 
     def plan(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Dense xy plan [(H_h - 1)·stride + 1, 2] from xy to goal_xy."""
-        return self.plan_batch(xy[None], goal_xy[None], rng)[0]
+        """Dense xy plan [(H_h - 1)·stride + 1, 2] from xy to goal_xy: the best of `plan_samples` drawn."""
+        n = self.cfg.plan_samples
+        plans = self.plan_batch(np.repeat(xy[None], n, 0), np.repeat(goal_xy[None], n, 0), rng)
+        return plans[self.best(plans)] if n > 1 else plans[0]
+
+    def best(self, plans: np.ndarray) -> int:
+        """Index of the plan [N, T, 2] least outside the high level's xy support (the first among equals)."""
+        support = self.high.support
+        if support is None:
+            raise ValueError("this HD checkpoint has no xy support to score plans with (high.support_resolution = 0)")
+        return int(np.argmin(support.path_outside_fraction(plans)))
 
     def plan_batch(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """B dense plans [B, (H_h - 1)·stride + 1, 2] from xy [B, 2] to goal_xy [B, 2], sampled in two batched
@@ -141,3 +170,18 @@ class HDPlanner:
         with torch.inference_mode():
             o = to_tensor(np.asarray(obs, np.float32)[None], dev)
             return to_numpy(self.controller.act(o, to_tensor(sub_goal[None], dev))[0]).astype(np.float64)
+
+
+def with_planning(cfg: HDConfig, planning: dict[str, Any]) -> HDConfig:
+    """`cfg` with planning-time fields (`PLANNING_FIELDS`) replaced, validated; any other key is an error."""
+    if planning.get("plan_samples", 1) > 1 and not cfg.high.support_resolution:
+        raise ValueError(
+            "plan_samples > 1 scores plans on the data's xy support, and this HD was trained without one "
+            "(high.support_resolution = 0): retrain it with high.support_resolution > 0"
+        )
+    unknown = sorted(set(planning) - set(PLANNING_FIELDS))
+    if unknown:
+        raise ValueError(
+            f"{', '.join(unknown)}: not a planning setting of a trained HD (expected {', '.join(PLANNING_FIELDS)})"
+        )
+    return HDConfig.model_validate({**cfg.model_dump(), **planning})

@@ -15,7 +15,7 @@ from scots_core.agents.common import GCAgent
 from scots_core.agents.crl import CRL, CRLConfig
 from scots_core.agents.gcbc import GCBC, GCBCConfig
 from scots_core.agents.gciql import GCIQL, GCIQLConfig
-from scots_core.agents.hd import CONTROLLER_TRACKING, LEVEL_DEFAULTS, HDConfig
+from scots_core.agents.hd import CONTROLLER_TRACKING, HIGH_SUPPORT, LEVEL_DEFAULTS, HDConfig
 from scots_core.agents.hiql import HIQL, HIQLConfig
 from scots_core.agents.qrl import QRL, QRLConfig
 from scots_core.config import Profile, _merge
@@ -88,7 +88,7 @@ def agent_config(
             raise UnknownNameError(f"unknown HD controller '{ctrl}' (expected one of {', '.join(CONTROLLER_TRACKING)})")
         controller = {"agent": ctrl, **_GC_PROFILES[profile], **_AGENT_PROFILE_EXTRA.get(ctrl, {}).get(profile, {})}
         values: dict[str, Any] = {
-            "high": {"horizon": hd_high_horizon(kind), **LEVEL_DEFAULTS, **level},
+            "high": {"horizon": hd_high_horizon(kind), **LEVEL_DEFAULTS, **HIGH_SUPPORT, **level},
             "low": {"horizon": 26, **LEVEL_DEFAULTS, **level},
             "controller": _merge(controller, agent_defaults(ctrl, kind)),
             **CONTROLLER_TRACKING[ctrl],
