@@ -79,32 +79,6 @@ def test_evaluation_is_reproducible_and_identical_across_worker_counts(tmp_path,
     assert [r.path for r in r4] != [r.path for r in r1] and b1["planning"] == best
 
 
-def test_evaluate_takes_planning_settings_of_an_hd_checkpoint_only(tmp_path, stitch_small):
-    from scots_core.datasets import save_npz
-
-    _, ds = stitch_small
-    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
-    for agent in ("hd", "gcbc"):
-        args = ["train", agent, "--dataset", str(data), "--out", str(tmp_path / agent), "--profile", "smoke"]
-        res = runner.invoke(app, args)
-        assert res.exit_code == 0, res.output
-    base = ["--env", "pointmaze-medium-v0", "--episodes", "1", "--tasks", "2", "--max-steps", "20"]
-    out = tmp_path / "best4.json"
-    res = runner.invoke(app, ["evaluate", str(tmp_path / "hd"), *base, "--set", "plan_samples=4", "--json", str(out)])
-    assert res.exit_code == 0, res.output
-    assert json.loads(out.read_text())["planning"] == {"plan_samples": 4}
-    assert not (tmp_path / "hd" / "eval-pointmaze-medium-v0.json").exists()  # --json decides where it goes
-    for args, said in (
-        (["--set", "high.horizon=3"], "not a planning setting"),
-        (["--set", "plan_samples=0"], "plan_samples"),
-    ):
-        res = runner.invoke(app, ["evaluate", str(tmp_path / "hd"), *base, *args])
-        assert res.exit_code == 2 and said in _said(res), res.output
-    res = runner.invoke(app, ["evaluate", str(tmp_path / "gcbc"), *base, "--set", "plan_samples=4"])
-    assert res.exit_code == 2 and "HD checkpoints only" in _said(res)
-    assert not list(tmp_path.glob("*/eval-*.json"))  # a refused evaluation writes nothing
-
-
 @pytest.mark.parametrize("agent", ["gcbc", "gciql", "hiql", "crl", "qrl", "hd"])
 def test_every_agent_trains_and_evaluates_through_the_cli(tmp_path, stitch_small, agent):
     from scots_core.datasets import save_npz
@@ -143,6 +117,19 @@ def test_every_agent_trains_and_evaluates_through_the_cli(tmp_path, stitch_small
     assert out["episodes"] == 1 and set(out["tasks"]) == {"2"} and 0.0 <= out["success"] <= 1.0
     assert out["episodes_detail"][0]["length"] <= 30
     assert (ck / "eval-pointmaze-medium-v0.png").stat().st_size > 5_000
+    # planning-time settings: an HD checkpoint takes them (recorded in the JSON), any other agent refuses them
+    base = ["evaluate", str(ck), "--env", "pointmaze-medium-v0", "--episodes", "1", "--tasks", "2", "--max-steps", "20"]
+    best = tmp_path / "best4.json"
+    res = runner.invoke(app, [*base, "--set", "plan_samples=4", "--json", str(best)])
+    if agent != "hd":
+        assert res.exit_code == 2 and "HD checkpoints only" in _said(res) and not best.exists()
+        return
+    assert res.exit_code == 0, res.output
+    assert json.loads(best.read_text())["planning"] == {"plan_samples": 4}
+    for bad, said in (("high.horizon=3", "not a planning setting"), ("plan_samples=0", "plan_samples")):
+        res = runner.invoke(app, [*base, "--set", bad, "--json", str(tmp_path / "bad.json")])
+        assert res.exit_code == 2 and said in _said(res), res.output
+    assert not (tmp_path / "bad.json").exists()
 
 
 def _said(res) -> str:
