@@ -44,11 +44,13 @@ from sqlalchemy import or_, select
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
+from scots_core.device import device_name
 from service import pipeline, plans, repo, submission
 from service.models import TERMINAL, Chunk, ChunkStatus, Job, JobStatus
 from service.schemas import SweepJob
 from service.settings import Settings
 from workers.ray_tasks import ensure_ray, submit
+from workers.tasks import GPU_TASKS
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +75,7 @@ class Dispatcher:
         self.data_dir = settings.data_dir.resolve()
         self.inflight: dict[int, ray.ObjectRef] = {}  # chunk id -> task
         self.inflight_cpus: dict[int, float] = {}  # chunk id -> CPUs it asked Ray for
+        self.inflight_gpus: dict[int, float] = {}  # chunk id -> GPU share it asked Ray for (GPU tasks on CUDA)
         self.inflight_attempt: dict[int, int] = {}  # chunk id -> the attempt its task runs
         self.owner = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.has_lock = False
@@ -109,6 +112,7 @@ class Dispatcher:
             ray.cancel(ref, force=True)
         self.inflight.clear()
         self.inflight_cpus.clear()
+        self.inflight_gpus.clear()
         self.inflight_attempt.clear()
 
     def hold_lock(self) -> bool:
@@ -159,6 +163,7 @@ class Dispatcher:
 
     def _forget(self, chunk_id: int) -> ray.ObjectRef | None:
         self.inflight_cpus.pop(chunk_id, None)
+        self.inflight_gpus.pop(chunk_id, None)
         self.inflight_attempt.pop(chunk_id, None)
         return self.inflight.pop(chunk_id, None)
 
@@ -263,11 +268,19 @@ class Dispatcher:
         self._log(s, job.id, f"expanded into {len(children)} child jobs")
 
     # --- 3. submit -------------------------------------------------------------------------------
-    def cluster_cpus(self) -> tuple[float, float]:
-        """(CPUs of all alive nodes, the most CPUs one node has): a task asking for more than the latter
-        would never be scheduled."""
-        nodes = [n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n.get("Alive")]
-        return float(sum(nodes)), (max(nodes, default=1.0) or 1.0)
+    def cluster_resources(self) -> tuple[float, float, float]:
+        """(CPUs of all alive nodes, the most CPUs one node has, GPUs of all alive nodes): a task asking for
+        more CPUs than one node has would never be scheduled."""
+        nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+        cpus = [r.get("CPU", 0.0) for r in nodes]
+        return float(sum(cpus)), (max(cpus, default=1.0) or 1.0), float(sum(r.get("GPU", 0.0) for r in nodes))
+
+    def gpu_share(self, task: str, cluster_gpus: float) -> float:
+        """The GPU share chunk `task` asks Ray for: `task_gpus` for a GPU task when the service's device is not
+        cpu and the cluster has GPUs (what `workers.ray_tasks.task_options` requests), else 0."""
+        if task in GPU_TASKS and cluster_gpus > 0 and device_name() != "cpu":
+            return self.settings.task_gpus
+        return 0.0
 
     def lease_for(self, payload: dict[str, Any]) -> float:
         """Every chunk's lease: renewed by the heartbeat while its task is alive, so it bounds how long a chunk
@@ -275,9 +288,10 @@ class Dispatcher:
         return self.settings.lease_seconds
 
     def _submit_pending_chunks(self) -> None:
-        """Admission control: a chunk is submitted only when the cluster has the CPUs it asks for free, so a
-        submitted task starts at once, and a chunk waiting for CPUs stays PENDING in the record (the progress
-        shows it as such) instead of queueing inside Ray. Each lease (and its attempt) is committed before its
+        """Admission control: a chunk is submitted only when the cluster has the CPUs it asks for free (and,
+        for a GPU task on a CUDA service, its share of a GPU), so a submitted task starts at once, and a chunk
+        waiting for CPUs or a GPU stays PENDING in the record (the progress shows it as such) instead of
+        queueing inside Ray. Each lease (and its attempt) is committed before its
         task is submitted: a task never runs for a lease the record does not hold."""
         with self.factory() as s:
             q = (
@@ -297,8 +311,9 @@ class Dispatcher:
         if not pending:
             return
         chunks = [(c.id, c.job_id, c.stage, c.chunk_index, self._payloads[c.id]) for c in pending]
-        total, largest = self.cluster_cpus()  # one cluster query per pass, not per chunk
+        total, largest, gpus = self.cluster_resources()  # one cluster query per pass, not per chunk
         free = total - sum(self.inflight_cpus.values())
+        free_gpus = gpus - sum(self.inflight_gpus.values())
         failed: set[str] = set()
         for chunk_id, job_id, stage, index, payload in chunks:
             if job_id in failed:
@@ -306,6 +321,9 @@ class Dispatcher:
             cpus = min(payload.get("cpus") or self.settings.task_cpus, largest)
             if cpus > free + 1e-9:
                 continue  # a smaller chunk further down may still fit
+            share = self.gpu_share(payload["task"], gpus)
+            if share > free_gpus + 1e-9:
+                continue  # a CPU-only chunk further down may still run
             with self.factory.begin() as s:
                 if not repo.lease_chunk(s, chunk_id, self.lease_for(payload)):
                     continue
@@ -313,7 +331,12 @@ class Dispatcher:
                 self._log(s, job_id, f"{stage}[{index}] submitted (attempt {attempt})")
             try:
                 ref = submit(
-                    payload["task"], payload["kwargs"], cpus, attempt=attempt, fault=self.settings.fault_inject
+                    payload["task"],
+                    payload["kwargs"],
+                    cpus,
+                    num_gpus=self.settings.task_gpus,
+                    attempt=attempt,
+                    fault=self.settings.fault_inject,
                 )
             except Exception as exc:  # a payload Ray cannot run: its job fails, the others go on
                 failed.add(job_id)
@@ -324,8 +347,11 @@ class Dispatcher:
                 continue
             self.inflight[chunk_id] = ref
             self.inflight_cpus[chunk_id] = cpus
+            if share:
+                self.inflight_gpus[chunk_id] = share
             self.inflight_attempt[chunk_id] = attempt
             free -= cpus
+            free_gpus -= share
 
     def _heartbeat(self) -> None:
         """Renew the lease of every chunk whose task is alive (not finished: a finished one is collected next)."""

@@ -68,11 +68,49 @@ def test_a_lease_is_committed_before_its_task_is_submitted(client, monkeypatch):
         return object()
 
     monkeypatch.setattr("service.dispatcher.submit", submit)
-    monkeypatch.setattr(disp, "cluster_cpus", lambda: (1.0, 1.0))
+    monkeypatch.setattr(disp, "cluster_resources", lambda: (1.0, 1.0, 0.0))
     disp._submit_pending_chunks()
     assert len(seen) == 2  # 1 CPU, 0.5 per chunk
     assert seen[0][0] == (ChunkStatus.RUNNING, 1) and seen[1][:2] == [(ChunkStatus.RUNNING, 1)] * 2
     assert set(disp.inflight_attempt.values()) == {1}
+
+
+@pytest.mark.parametrize("device", ["cuda", "cpu"])
+def test_a_gpu_task_waits_pending_for_its_gpu_share(tmp_path, monkeypatch, device):
+    """On a CUDA service a GPU task is admitted only while its share of the cluster's GPUs is free (a CPU task
+    behind it still runs); on a CPU service no task asks for a GPU."""
+    monkeypatch.setenv("SCOTS_DEVICE", device)
+    with TestClient(create_app(settings_for(tmp_path, task_gpus=0.75))) as client:
+        job = client.post("/v1/jobs", json={"spec": {**GEN, "episodes": 6}}, headers=AUTH).json()["id"]
+        disp = _dispatcher(client)
+        disp._start_pending_jobs()
+        with client.app.state.session_factory.begin() as s:
+            chunks = repo.chunks_of(s, job)
+            for c in chunks[:2]:  # two chunks that train (a GPU task), then the CPU-only generate chunks
+                c.payload = {**c.payload, "task": "agent_train"}
+            ids = [c.id for c in chunks]
+        asked: list[tuple[str, float]] = []
+
+        def submit(task, kwargs, cpus, num_gpus=None, **kw):
+            asked.append((task, num_gpus))
+            return object()
+
+        monkeypatch.setattr("service.dispatcher.submit", submit)
+        monkeypatch.setattr(disp, "cluster_resources", lambda: (4.0, 4.0, 1.0))
+        disp._submit_pending_chunks()
+        status = lambda: [c["status"] for c in client.get(f"/v1/jobs/{job}/chunks").json()]  # noqa: E731
+        cpu_only = len(ids) - 2
+        if device == "cpu":
+            assert status() == ["RUNNING"] * len(ids) and disp.inflight_gpus == {}
+            return
+        # 0.25 of the GPU left: the second trainer waits, the generate chunks behind it run
+        assert status() == ["RUNNING", "PENDING", *["RUNNING"] * cpu_only]
+        assert disp.inflight_gpus == {ids[0]: 0.75}
+        assert [t for t, _ in asked] == ["agent_train", *["generate_chunk"] * cpu_only]
+        disp._forget(ids[0])  # the first trainer's task ended: its share is free again
+        disp._submit_pending_chunks()
+        assert status()[1] == "RUNNING" and disp.inflight_gpus == {ids[1]: 0.75}
+        assert asked[-1] == ("agent_train", 0.75)
 
 
 def test_an_orphaned_chunk_is_retried_when_its_lease_runs_out(client):
