@@ -12,6 +12,12 @@ reference, windows of the same length drawn from the checkpoint's own training d
 step measures (a planner cannot be expected to be more physical than its data). The checkpoint's
 evaluation success, when its `eval-<env>.json` exists, is printed beside them.
 
+`--planning plan_samples=8` (repeatable, `KEY=V,KEY=V`) judges each checkpoint again with other planning
+settings of the trained planner (`HDConfig`'s `PLANNING_FIELDS`), and `--episodes N` also evaluates each
+setting in MuJoCo (5 tasks x N episodes, the cell's evaluation seed 1000 + training seed):
+    python experiments/hd_plans.py runs/repro-pm/medium/scots/hd-s0 --env pointmaze-medium-v0 \
+        --planning plan_samples=1 --planning plan_samples=8 --episodes 10 --out bench/results/hd_plan_selection.json
+
 The table of docs/results/hd-plans.md (`bench/results/hd_plans_{medium,large}.json`):
     python experiments/hd_plans.py runs/repro/medium/{original,scots}/hd-s{0,1,2} --env pointmaze-medium-v0 \
         --out bench/results/hd_plans_medium.json
@@ -34,8 +40,11 @@ from rich.table import Table
 
 from scots_core.agents.checkpoint import load_trained
 from scots_core.agents.hd import HDConfig, HDPlanner
+from scots_core.config import parse_overrides
 from scots_core.datasets import Dataset, concat, load_npz
 from scots_core.envs import maze_geometry
+from scots_core.evaluate import evaluate_checkpoint
+from scots_core.experiment import eval_seed
 from scots_core.metrics import path_metrics
 
 
@@ -43,6 +52,18 @@ from scots_core.metrics import path_metrics
 def _training_data(paths: tuple[str, ...]) -> Dataset:
     """A checkpoint's training datasets, concatenated (loaded once for the checkpoints that share them)."""
     return concat([load_npz(p) for p in paths])
+
+
+def find_datasets(names: list[str], dirs: list[Path]) -> list[str] | None:
+    """The paths of a checkpoint's training files (by name) in the first of `dirs` holding each; None if one is
+    in none of them."""
+    paths = []
+    for name in names:
+        hit = next((d / name for d in dirs if (d / name).is_file()), None)
+        if hit is None:
+            return None
+        paths.append(str(hit))
+    return paths
 
 
 def data_windows(paths: list[str], length: int, n: int, seed: int) -> np.ndarray:
@@ -55,8 +76,16 @@ def data_windows(paths: list[str], length: int, n: int, seed: int) -> np.ndarray
     return ds.windows(length, starts=pick)[..., :2]
 
 
-def judge(ck: Path, env: str, plans_per_task: int, lookahead: int, seed: int, plan_samples: int = 1) -> dict[str, Any]:
-    trained = load_trained(ck, planning={"plan_samples": plan_samples} if plan_samples > 1 else None)
+def judge(
+    ck: Path,
+    env: str,
+    plans_per_task: int,
+    lookahead: int,
+    seed: int,
+    planning: dict[str, Any] | None = None,
+    data_dirs: tuple[Path, ...] = (),
+) -> dict[str, Any]:
+    trained = load_trained(ck, planning=planning or None)
     if trained.hd is None:
         raise SystemExit(f"{ck}: not an HD checkpoint")
     assert isinstance(trained.cfg, HDConfig)
@@ -77,7 +106,7 @@ def judge(ck: Path, env: str, plans_per_task: int, lookahead: int, seed: int, pl
             per_task[str(task.task_id)] = path_metrics(plans, geo, lookahead)
     plans = np.concatenate(all_plans)
     config = json.loads((ck / "config.json").read_text())
-    windows = data_windows(config["datasets"], plans.shape[1], len(plans), seed)
+    found = find_datasets(config["datasets"], [*data_dirs, ck.parent.parent / "augmented", Path("runs/data")])
     out: dict[str, Any] = {
         "plan_samples": n,
         "plan_length": int(plans.shape[1]),
@@ -86,15 +115,25 @@ def judge(ck: Path, env: str, plans_per_task: int, lookahead: int, seed: int, pl
         # every `subgoal_stride`-th dense point is a high-level subgoal (segments are joined at them)
         "subgoal_wall_fraction": path_metrics(plans[:, :: trained.cfg.subgoal_stride], geo)["plan/wall_point_fraction"],
         "per_task": per_task,
-        "data": path_metrics(windows, geo, lookahead),
+        # the reference windows, where the training files are found (config.json records their names only)
+        "data": path_metrics(data_windows(found, plans.shape[1], len(plans), seed), geo, lookahead) if found else None,
         "datasets": config["datasets"],
     }
     ev = ck / f"eval-{env}.json"
-    if ev.is_file():
+    if ev.is_file() and not planning:
         e = json.loads(ev.read_text())
         out["success"] = e["success"]
         out["per_task_success"] = {t: v["success"] for t, v in e["tasks"].items()}
     return out
+
+
+def parse_planning(text: str) -> dict[str, Any]:
+    """'plan_samples=8,replan_every=25' -> {'plan_samples': 8, 'replan_every': 25} ('' -> {})."""
+    return parse_overrides([item for item in text.split(",") if item.strip()])
+
+
+def format_planning(planning: dict[str, Any]) -> str:
+    return ",".join(f"{k}={v}" for k, v in planning.items())
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -104,16 +143,52 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--plans", type=int, default=16, help="plans per task")
     p.add_argument("--lookahead", type=int, default=50, help="dense points executed before a replan")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--plan-samples", type=int, default=1, help="judge the best of N draws per plan (HD's plan_samples)")
+    p.add_argument(
+        "--planning",
+        action="append",
+        default=None,
+        help="planning settings to judge each checkpoint with, e.g. plan_samples=8,replan_every=25 (repeatable; "
+        "default: the checkpoint's own)",
+    )
+    p.add_argument(
+        "--episodes", type=int, default=0, help="also evaluate each setting on the 5 tasks x N episodes (0: no)"
+    )
+    p.add_argument("--max-steps", type=int, default=1000, help="evaluation step budget (HD's: 1000 medium/large)")
+    p.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
+    p.add_argument(
+        "--data-dir",
+        type=Path,
+        action="append",
+        default=[],
+        help="where the checkpoints' training files lie (repeatable; also searched: CK/../../augmented, runs/data)",
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    settings = [parse_planning(p) for p in (args.planning or [""])]
     results = {}
     for ck in args.checkpoints:
-        results[str(ck)] = judge(ck, args.env, args.plans, args.lookahead, args.seed, args.plan_samples)
-    best = f", each the best of {args.plan_samples} draws" if args.plan_samples > 1 else ""
-    title = f"HD plans on {args.env}: {args.plans} per task x 5 tasks{best}, from start to goal cell centre"
+        for planning in settings:
+            name = str(ck) + (f" [{format_planning(planning)}]" if planning else "")
+            r = judge(ck, args.env, args.plans, args.lookahead, args.seed, planning, tuple(args.data_dir))
+            results[name] = r
+            if args.episodes:
+                train_seed = json.loads((ck / "config.json").read_text()).get("seed", 0)
+                summary, _ = evaluate_checkpoint(
+                    ck,
+                    args.env,
+                    args.episodes,
+                    seed=eval_seed(train_seed),
+                    max_steps=args.max_steps,
+                    workers=args.workers,
+                    planning=planning or None,
+                )
+                r["success"] = summary["success"]
+                r["per_task_success"] = {t: v["success"] for t, v in summary["tasks"].items()}
+                r["eval"] = {"episodes": args.episodes, "seed": eval_seed(train_seed), "max_steps": args.max_steps}
+            r["planning"] = planning
+    title = f"HD plans on {args.env}: {args.plans} per task x 5 tasks, from start to goal cell centre"
     table = Table(title=title)
     for col in (
         "checkpoint",
@@ -131,7 +206,7 @@ def main(argv: list[str] | None = None) -> None:
     ):
         table.add_column(col)
     for name, r in results.items():
-        m, d = r["plans"], r["data"]
+        m, d = r["plans"], r["data"] or {"plan/valid_fraction": float("nan"), "plan/step_max": float("nan")}
         table.add_row(
             name,
             f"{r['success']:.2f}" if "success" in r else "–",
@@ -166,7 +241,9 @@ def main(argv: list[str] | None = None) -> None:
         meta = {
             "env": args.env,
             "plans_per_task": args.plans,
-            "plan_samples": args.plan_samples,
+            "planning": settings,
+            "episodes": args.episodes,
+            "max_steps": args.max_steps,
             "lookahead": args.lookahead,
             "seed": args.seed,
         }
