@@ -176,13 +176,15 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
     ]
     cells: dict[str, Any] = {}
     for maze in mazes:
+        env = parse_dataset_name(dataset_name(maze)).env_id
         for agent in agents:
             row = []
             counts = []
             for data in variants:
                 per_seed = {
                     f.parent.name.rsplit("-", 1)[1]: 100 * json.loads(f.read_text())["success"]
-                    for f in sorted((out / maze / data).glob(f"{agent}-s*/eval-*.json"))
+                    # the cell's record only (not eval-ENV.run.json, nor evaluations under other settings)
+                    for f in sorted((out / maze / data).glob(f"{agent}-s*/eval-{env}.json"))
                 }
                 cells[f"{maze}/{data}/{agent}"] = per_seed  # {"s0": success %, ...}
                 vals = list(per_seed.values())

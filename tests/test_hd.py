@@ -136,37 +136,3 @@ def test_plan_selection_needs_a_support():
         bare_high = cfg.high.model_copy(update={"support_resolution": 0})
         no_support = cfg.model_copy(update={"plan_samples": 1, "high": bare_high})
         with_planning(no_support, {"plan_samples": 2})
-
-
-def test_hd_plans_judges_and_evaluates_each_planning_setting(tmp_path, stitch_small):
-    import importlib.util
-    import json
-    from pathlib import Path
-
-    from typer.testing import CliRunner
-
-    from scots_core.cli import app
-    from scots_core.datasets import save_npz
-
-    _, ds = stitch_small
-    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
-    ck = tmp_path / "hd"
-    res = CliRunner().invoke(app, ["train", "hd", "--dataset", str(data), "--out", str(ck), "--profile", "smoke"])
-    assert res.exit_code == 0, res.output
-    path = Path(__file__).parents[1] / "experiments" / "hd_plans.py"
-    spec = importlib.util.spec_from_file_location("hd_plans", path)
-    assert spec is not None and spec.loader is not None
-    hd_plans = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(hd_plans)
-    out = tmp_path / "plans.json"
-    hd_plans.main(
-        [str(ck), "--env", "pointmaze-medium-v0", "--plans", "2", "--planning", "plan_samples=1",
-         "--planning", "plan_samples=3,replan_every=20", "--episodes", "1", "--max-steps", "20", "--out", str(out),
-         "--data-dir", str(tmp_path)]
-    )  # fmt: skip
-    rows = json.loads(out.read_text())["checkpoints"]
-    assert list(rows) == [f"{ck} [plan_samples=1]", f"{ck} [plan_samples=3,replan_every=20]"]
-    for row, n in zip(rows.values(), (1, 3), strict=True):
-        assert row["plan_samples"] == n and row["eval"]["seed"] == 1000 and 0 <= row["success"] <= 1
-        assert 0 <= row["plans"]["plan/wall_point_fraction"] <= 1 and set(row["per_task_success"]) == set("12345")
-        assert row["data"]["plan/valid_fraction"] == 1.0  # real windows of the training data are wall-free

@@ -1,0 +1,57 @@
+"""The experiment scripts researchers run (experiments/): their tables and measures on small inputs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+from types import ModuleType
+
+from typer.testing import CliRunner
+
+from scots_core.cli import app
+from scots_core.datasets import save_npz
+
+
+def _script(name: str) -> ModuleType:
+    path = Path(__file__).parents[1] / "experiments" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_reproduce_table_reads_each_cells_record_only(tmp_path):
+    reproduce = _script("reproduce")
+    for data, seed, success in (("original", 0, 0.2), ("original", 1, 0.4), ("scots", 0, 0.5)):
+        ck = tmp_path / "medium" / data / f"hiql-s{seed}"
+        ck.mkdir(parents=True)
+        (ck / "eval-pointmaze-medium-v0.json").write_text(json.dumps({"success": success}))
+        (ck / "eval-pointmaze-medium-v0.run.json").write_text(json.dumps({"seconds": 3.0}))  # how it ran
+        (ck / "eval-best8.json").write_text(json.dumps({"success": 1.0}))  # another evaluation of the cell
+    text = reproduce.table(tmp_path, ["medium"], ["hiql"])
+    assert "| pointmaze-medium-stitch | hiql | 30±14 | 50±0 | 2/1 |" in text
+    cells = json.loads((tmp_path / "table.json").read_text())
+    assert cells["medium/original/hiql"] == {"s0": 20.0, "s1": 40.0} and cells["medium/scots/hiql"] == {"s0": 50.0}
+
+
+def test_hd_plans_judges_and_evaluates_each_planning_setting(tmp_path, stitch_small):
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    ck = tmp_path / "hd"
+    res = CliRunner().invoke(app, ["train", "hd", "--dataset", str(data), "--out", str(ck), "--profile", "smoke"])
+    assert res.exit_code == 0, res.output
+    hd_plans = _script("hd_plans")
+    out = tmp_path / "plans.json"
+    hd_plans.main(
+        [str(ck), "--env", "pointmaze-medium-v0", "--plans", "2", "--planning", "plan_samples=1",
+         "--planning", "plan_samples=3,replan_every=20", "--episodes", "1", "--max-steps", "20", "--out", str(out),
+         "--data-dir", str(tmp_path)]
+    )  # fmt: skip
+    rows = json.loads(out.read_text())["checkpoints"]
+    assert list(rows) == [f"{ck} [plan_samples=1]", f"{ck} [plan_samples=3,replan_every=20]"]
+    for row, n in zip(rows.values(), (1, 3), strict=True):
+        assert row["plan_samples"] == n and row["eval"]["seed"] == 1000 and 0 <= row["success"] <= 1
+        assert 0 <= row["plans"]["plan/wall_point_fraction"] <= 1 and set(row["per_task_success"]) == set("12345")
+        assert row["data"]["plan/valid_fraction"] == 1.0  # real windows of the training data are wall-free
