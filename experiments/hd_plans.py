@@ -14,9 +14,10 @@ evaluation success, when its `eval-<env>.json` exists, is printed beside them.
 
 `--planning plan_samples=8` (repeatable, `KEY=V,KEY=V`) judges each checkpoint again with other planning
 settings of the trained planner (`HDConfig`'s `PLANNING_FIELDS`), and `--episodes N` also evaluates each
-setting in MuJoCo (5 tasks x N episodes, the cell's evaluation seed 1000 + training seed):
+setting in MuJoCo (5 tasks x N episodes, the cell's evaluation seed 1000 + training seed; the checkpoint's
+own settings are read from its eval-<env>.json where one exists):
     python experiments/hd_plans.py runs/repro-pm/medium/scots/hd-s0 --env pointmaze-medium-v0 \
-        --planning plan_samples=1 --planning plan_samples=8 --episodes 10 --out bench/results/hd_plan_selection.json
+        --planning "" --planning plan_samples=8 --episodes 10 --out bench/results/hd_plan_selection.json
 
 The table of docs/results/hd-plans.md (`bench/results/hd_plans_{medium,large}.json`):
     python experiments/hd_plans.py runs/repro/medium/{original,scots}/hd-s{0,1,2} --env pointmaze-medium-v0 \
@@ -173,7 +174,7 @@ def main(argv: list[str] | None = None) -> None:
             name = str(ck) + (f" [{format_planning(planning)}]" if planning else "")
             r = judge(ck, args.env, args.plans, args.lookahead, args.seed, planning, tuple(args.data_dir))
             results[name] = r
-            if args.episodes:
+            if args.episodes and (planning or "success" not in r):  # the checkpoint's own: its eval-ENV.json
                 train_seed = json.loads((ck / "config.json").read_text()).get("seed", 0)
                 summary, _ = evaluate_checkpoint(
                     ck,
