@@ -27,7 +27,7 @@ lint: $(STAMP)
 TEST_WORKERS ?= 2
 
 test: $(STAMP) lint
-	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 demo: $(STAMP)
 	$(BIN)/python -m service.demo
