@@ -69,12 +69,23 @@ def stitcher_state(model: StitcherModel, obs_dim: int) -> dict[str, Any]:
         else {
             "origin": model.support.origin.tolist(),
             "resolution": model.support.resolution,
-            "occupied": torch.from_numpy(model.support.occupied.astype(np.uint8)),
+            # bits, not a tensor: the grid is numpy data and stays on the CPU whatever device the model maps to
+            "occupied_shape": list(model.support.occupied.shape),
+            "occupied_bits": np.packbits(model.support.occupied).tobytes(),
             "box_dims": list(model.support.box_dims),
             "box_lo": None if model.support.box_lo is None else model.support.box_lo.tolist(),
             "box_hi": None if model.support.box_hi is None else model.support.box_hi.tolist(),
         },
     }
+
+
+def _occupied(sup: dict[str, Any]) -> np.ndarray:
+    """The support grid [nx, ny] bool of a saved support (packed bits; older checkpoints: a uint8 tensor)."""
+    if "occupied_bits" in sup:
+        shape = tuple(int(n) for n in sup["occupied_shape"])
+        bits = np.unpackbits(np.frombuffer(sup["occupied_bits"], np.uint8), count=int(np.prod(shape)))
+        return bits.reshape(shape).astype(bool)
+    return sup["occupied"].cpu().numpy() > 0
 
 
 def stitcher_from_state(ck: dict[str, Any], device: DeviceLike = None) -> StitcherModel:
@@ -91,7 +102,7 @@ def stitcher_from_state(ck: dict[str, Any], device: DeviceLike = None) -> Stitch
         else XYSupport(
             np.asarray(sup["origin"], np.float64),
             float(sup["resolution"]),
-            sup["occupied"].cpu().numpy() > 0,
+            _occupied(sup),
             tuple(int(d) for d in sup.get("box_dims") or ()),
             None if sup.get("box_lo") is None else np.asarray(sup["box_lo"], np.float64),
             None if sup.get("box_hi") is None else np.asarray(sup["box_hi"], np.float64),

@@ -136,3 +136,19 @@ def test_plan_selection_needs_a_support():
         bare_high = cfg.high.model_copy(update={"support_resolution": 0})
         no_support = cfg.model_copy(update={"plan_samples": 1, "high": bare_high})
         with_planning(no_support, {"plan_samples": 2})
+
+
+def test_the_plan_support_survives_a_checkpoint_round_trip_in_both_formats(hd_models):
+    from scots_core.checkpoints import stitcher_from_state, stitcher_state
+
+    _, high, _, _ = hd_models
+    state = stitcher_state(high, 2)
+    assert isinstance(state["support"]["occupied_bits"], bytes)  # not a tensor: stays on the CPU on any device
+    back = stitcher_from_state(state, "cpu").support
+    assert back is not None and high.support is not None
+    np.testing.assert_array_equal(back.occupied, high.support.occupied)
+    old = {k: v for k, v in state["support"].items() if not k.startswith("occupied_")}
+    old["occupied"] = torch.from_numpy(high.support.occupied.astype(np.uint8))  # checkpoints before the bits
+    legacy = stitcher_from_state({**state, "support": old}, "cpu").support
+    assert legacy is not None
+    np.testing.assert_array_equal(legacy.occupied, high.support.occupied)
