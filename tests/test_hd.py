@@ -132,6 +132,8 @@ def test_plan_selection_needs_a_support():
     assert with_planning(cfg, {"plan_samples": 8, "replan_every": 25}).replan_every == 25
     with pytest.raises(ValueError, match=r"high\.horizon: not a planning setting"):
         with_planning(cfg, {"high.horizon": 5})
+    with pytest.raises(ValueError, match="plan_samples"):
+        with_planning(cfg, {"plan_samples": "many"})  # a clear validation error, not a TypeError
     with pytest.raises(ValueError, match="trained without one"):
         bare_high = cfg.high.model_copy(update={"support_resolution": 0})
         no_support = cfg.model_copy(update={"plan_samples": 1, "high": bare_high})

@@ -174,7 +174,8 @@ class HDPlanner:
 
 def with_planning(cfg: HDConfig, planning: dict[str, Any]) -> HDConfig:
     """`cfg` with planning-time fields (`PLANNING_FIELDS`) replaced, validated; any other key is an error."""
-    if planning.get("plan_samples", 1) > 1 and not cfg.high.support_resolution:
+    samples = planning.get("plan_samples", 1)  # a non-integer is left to the model's own validation error
+    if isinstance(samples, int) and samples > 1 and not cfg.high.support_resolution:
         raise ValueError(
             "plan_samples > 1 scores plans on the data's xy support, and this HD was trained without one "
             "(high.support_resolution = 0): retrain it with high.support_resolution > 0"
