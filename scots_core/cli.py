@@ -274,7 +274,7 @@ def evaluate(
     device: DeviceOption = None,
 ) -> None:
     """MuJoCo success rate on OGBench's evaluation tasks; prints JSON (per task and overall) + a PNG."""
-    from scots_core.agents.checkpoint import load_trained
+    from scots_core.agents.checkpoint import check_planning
     from scots_core.config import parse_overrides
     from scots_core.envs import maze_geometry
     from scots_core.evaluate import ORACLE, evaluate_checkpoint, parse_tasks
@@ -293,7 +293,7 @@ def evaluate(
         if oracle:
             _fail("--set: the oracle has no planning settings")
         try:
-            load_trained(checkpoint, "cpu", planning)
+            check_planning(checkpoint, planning)
         except ValueError as exc:
             _fail(f"--set: {exc}")
     if episodes < 1 or max_steps < 1 or workers < 1:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from scots_core.agents import Policy, load_policy
-from scots_core.agents.checkpoint import load_trained
+from scots_core.agents.checkpoint import check_planning
 from scots_core.device import DeviceLike, resolve_device
 from scots_core.envs import MazeEnv, make_env
 from scots_core.expert import AntExpert, load_expert
@@ -193,7 +193,7 @@ def evaluate_checkpoint(
     `planning` overrides an HD checkpoint's planning-time settings (checked here, before any episode)."""
     dev = str(resolve_device(device))
     if planning and checkpoint != Path(ORACLE):
-        load_trained(checkpoint, "cpu", planning)  # a bad key or value fails now, not in every worker
+        check_planning(checkpoint, planning)  # a bad key or value fails now, not in every worker
     plan = episode_plan(tasks, episodes)
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []

@@ -81,5 +81,14 @@ def load_trained(path: Path, device: DeviceLike = None, planning: dict[str, Any]
     return Trained(agent.cfg, dims, agent=agent)
 
 
+def check_planning(path: Path, planning: dict[str, Any]) -> None:
+    """Raise ValueError unless `planning` (as for `load_trained`) applies to the checkpoint at `path`; reads
+    its config.json only, not the weights."""
+    config = json.loads((Path(path) / "config.json").read_text())
+    if config.get("agent") != "hd":
+        raise ValueError(f"{', '.join(sorted(planning))}: planning settings apply to HD checkpoints only")
+    with_planning(HDConfig.model_validate(config["config"]), planning)
+
+
 def load_policy(path: Path, device: DeviceLike = None, planning: dict[str, Any] | None = None) -> Policy:
     return load_trained(path, device, planning).policy()
