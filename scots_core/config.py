@@ -57,8 +57,14 @@ class StitcherConfig(_Frozen):
     """Boundary-conditioned DiT-1D diffusion over H normalised states (VP-SDE, ε-prediction, inpainting)."""
 
     horizon: int = Field(26, ge=3, description="States per window H")
-    d_model: int = Field(256, gt=0, description="Transformer width")
-    depth: int = Field(8, gt=0, description="DiT blocks")
+    denoiser: Literal["dit", "mlp"] = Field(
+        "dit",
+        description="ε-network: 'dit' = the DiT-1D over the window's states (the paper); 'mlp' = a residual MLP "
+        "over the flattened window (d_model wide, depth blocks; ~8x the windows/s on a CPU core for short "
+        "low-dimensional windows such as HD's subgoals)",
+    )
+    d_model: int = Field(256, gt=0, description="Transformer width (mlp: hidden width)")
+    depth: int = Field(8, gt=0, description="DiT blocks (mlp: residual blocks)")
     heads: int = Field(4, gt=0, description="Attention heads")
     mlp_ratio: float = Field(4.0, gt=0, description="MLP hidden width / d_model")
     steps: int = Field(200_000, ge=0, description="Gradient steps (200k pointmaze, 1M antmaze)")

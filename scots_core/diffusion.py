@@ -29,10 +29,11 @@ import torch
 from scots_core.config import StitcherConfig
 from scots_core.datasets import Dataset, Normalizer, XYSupport
 from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
-from scots_core.nets import DiT1D, polyak_, retain_freed_memory
+from scots_core.nets import DiT1D, MLPDenoiser, polyak_, retain_freed_memory
 from scots_core.training import TrainLog
 
 BETA0, BETA1, T_MIN = 0.1, 20.0, 1e-3
+Denoiser = DiT1D | MLPDenoiser  # StitcherConfig.denoiser
 
 
 def alpha_sigma(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -83,7 +84,7 @@ def offset_bounds(r: torch.Tensor) -> np.ndarray:
 
 
 def diffusion_loss(
-    model: DiT1D, x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor, cond: torch.Tensor | None = None
+    model: Denoiser, x0: torch.Tensor, t: torch.Tensor, eps: torch.Tensor, cond: torch.Tensor | None = None
 ) -> torch.Tensor:
     """ε-prediction MSE over the non-fixed entries; x0 [B, H, D], t [B], eps [B, H, D], cond [B, C] or None."""
     alpha, sigma = alpha_sigma(t)
@@ -97,7 +98,7 @@ def diffusion_loss(
 
 @torch.no_grad()
 def ddim_inpaint(
-    model: DiT1D,
+    model: Denoiser,
     first: torch.Tensor,
     last: torch.Tensor,
     horizon: int,
@@ -138,7 +139,7 @@ def ddim_inpaint(
 class StitcherModel:
     """The trained stitcher: EMA denoiser + the normaliser its windows live in."""
 
-    ema: DiT1D
+    ema: Denoiser
     normalizer: Normalizer
     cfg: StitcherConfig
     bounds: tuple[np.ndarray, np.ndarray] | None = None  # per-dim (min, max) of the training data, model frame
@@ -198,8 +199,11 @@ class StitcherResult:
     history: list[tuple[int, dict[str, float]]]
 
 
-def build_dit(obs_dim: int, cfg: StitcherConfig) -> DiT1D:
+def build_dit(obs_dim: int, cfg: StitcherConfig) -> Denoiser:
+    """The ε-network `cfg.denoiser` names (untrained), for windows of `obs_dim`-d states."""
     cond_dim = 2 * obs_dim if cfg.frame == "start" else 0
+    if cfg.denoiser == "mlp":
+        return MLPDenoiser(obs_dim, cfg.horizon, cfg.d_model, cfg.depth, cond_dim)
     return DiT1D(obs_dim, cfg.horizon, cfg.d_model, cfg.depth, cfg.heads, cfg.mlp_ratio, cond_dim)
 
 

@@ -266,3 +266,41 @@ class DiT1D(nn.Module):
             hidden = block.mlp[0].out_features
             per_block += 2 * horizon * (4 * d * d + 2 * d * hidden) + 2 * 2 * horizon * horizon * d
         return per_block + 2 * horizon * d * (self.proj.in_features + self.out.out_features)
+
+
+class MLPDenoiser(nn.Module):
+    """ε-predictor over a whole flattened window: [B, H, obs_dim] x t [B] (x condition [B, cond_dim]) ->
+    [B, H, obs_dim]. One input layer over (window, time features, condition), `depth` pre-LayerNorm residual
+    blocks of width `hidden`, a zero-initialised output layer. For short, low-dimensional windows (HD's xy
+    subgoals: 21 x 2 numbers) it sees ~8x the windows per second of the DiT of the `cpu` profile on one core
+    (bench/bench_train.py), so a CPU budget buys many more gradient steps."""
+
+    def __init__(self, obs_dim: int, horizon: int, hidden: int, depth: int, cond_dim: int = 0):
+        super().__init__()
+        self.cond_dim = cond_dim
+        self.t_embed = FourierTimeEmbedding(128)
+        self.inp = nn.Linear(obs_dim * horizon + 128 + cond_dim, hidden)
+        self.blocks = nn.ModuleList(
+            nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden), nn.Mish(), nn.Linear(hidden, hidden))
+            for _ in range(depth)
+        )
+        self.final_norm = nn.LayerNorm(hidden)
+        self.out = nn.Linear(hidden, obs_dim * horizon)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        b, h, d = x.shape
+        parts = [x.reshape(b, h * d), self.t_embed(t)]
+        if self.cond_dim:
+            if cond is None:
+                raise ValueError(f"this denoiser needs a condition of {self.cond_dim} features per window")
+            parts.append(cond)
+        z = self.inp(torch.cat(parts, dim=-1))
+        for block in self.blocks:
+            z = z + block(z)
+        return self.out(self.final_norm(z)).reshape(b, h, d)
+
+    def flops_per_window(self, horizon: int) -> float:
+        """Dense forward FLOPs for one window (2 per multiply-add)."""
+        return float(sum(2 * m.in_features * m.out_features for m in self.modules() if isinstance(m, nn.Linear)))

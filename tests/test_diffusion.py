@@ -180,3 +180,61 @@ def test_training_reduces_loss_and_refinement_keeps_endpoints(stitch_small, fram
     f, g = trajs[:, 0], trajs[:, 5]
     noise = np.random.default_rng(3).standard_normal((3, 6, 2)).astype(np.float32)
     np.testing.assert_allclose(back.sample_with_noise(f, g, noise), res.model.sample_with_noise(f, g, noise), rtol=1e-6)
+
+
+MLP_TINY = TINY.model_copy(update={"denoiser": "mlp", "d_model": 32, "depth": 2})
+
+
+def test_mlp_denoiser_starts_at_zero_and_keeps_endpoints_exact():
+    torch.manual_seed(0)
+    model = build_dit(2, MLP_TINY)
+    x0, eps, t = torch.randn(4, 6, 2), torch.randn(4, 6, 2), torch.full((4,), 0.3)
+    # zero-initialised output layer -> ε̂ = 0 -> the loss is the mean of ε² over the free entries
+    np.testing.assert_allclose(float(diffusion_loss(model, x0, t, eps)), float((eps[:, 1:-1] ** 2).mean()), rtol=1e-5)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    first, last = torch.randn(5, 2), torch.randn(5, 2)
+    x = ddim_inpaint(model, first, last, 6, 3, 0.5, torch.randn(5, 6, 2))
+    assert torch.equal(x[:, 0], first) and torch.equal(x[:, -1], last)
+    conditioned = build_dit(2, MLP_TINY.model_copy(update={"frame": "start"}))
+    assert conditioned.inp.in_features == 6 * 2 + 128 + 4
+    with pytest.raises(ValueError, match="condition"):
+        conditioned(torch.zeros(1, 6, 2), torch.ones(1))
+
+
+def test_mlp_stitcher_learns_straight_windows_and_round_trips():
+    """Windows that are straight lines between their endpoints: the trained MLP denoiser bridges new endpoints
+    close to the straight line (an untrained one does not), and its checkpoint samples the same windows."""
+    from scots_core.datasets import Dataset
+
+    rng = np.random.default_rng(0)
+    ends = rng.uniform(-1, 1, size=(400, 2, 2)).astype(np.float32)
+    line = np.linspace(0, 1, 6, dtype=np.float32)[None, :, None]
+    obs = (ends[:, :1] + line * (ends[:, 1:] - ends[:, :1])).reshape(-1, 2)  # 400 episodes of 6 rows
+    terminals = np.zeros(len(obs), np.float32)
+    terminals[5::6] = 1
+    ds = Dataset(obs, np.zeros((len(obs), 2), np.float32), terminals)
+    norm = Normalizer.fit(ds.observations)
+    cfg = MLP_TINY.model_copy(
+        update={
+            "d_model": 64,
+            "steps": 600,
+            "batch_size": 128,
+            "lr": 2e-3,
+            "ema": 0.9,
+            "mask_strategy": False,
+            "sample_steps": 20,
+        }
+    )
+    f, g = rng.uniform(-1, 1, size=(2, 64, 2)).astype(np.float32)
+    target = f[:, None] + line * (g - f)[:, None]
+    trained = train_stitcher(ds, norm, cfg, seed=0).model
+    untrained = train_stitcher(ds, norm, cfg.model_copy(update={"steps": 0}), seed=0).model
+    err = lambda m: float(np.abs(m.sample(f, g, np.random.default_rng(1)) - target)[:, 1:-1].mean())  # noqa: E731
+    assert err(trained) < 0.05 < 0.2 < err(untrained)
+    loaded = stitcher_from_state(stitcher_state(trained, 2))
+    assert isinstance(loaded.ema, type(trained.ema))
+    np.testing.assert_array_equal(
+        loaded.sample(f, g, np.random.default_rng(2)), trained.sample(f, g, np.random.default_rng(2))
+    )

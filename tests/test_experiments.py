@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 from typer.testing import CliRunner
 
 from scots_core.cli import app
@@ -55,3 +56,27 @@ def test_hd_plans_judges_and_evaluates_each_planning_setting(tmp_path, stitch_sm
         assert row["plan_samples"] == n and row["eval"]["seed"] == 1000 and 0 <= row["success"] <= 1
         assert 0 <= row["plans"]["plan/wall_point_fraction"] <= 1 and set(row["per_task_success"]) == set("12345")
         assert row["data"]["plan/valid_fraction"] == 1.0  # real windows of the training data are wall-free
+
+
+def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, stitch_small):
+    hd_levels = _script("hd_levels")
+    # a polyline walked every 0.1: (0,0) -> (0.25,0) takes 3 points, (0.25,0) -> (0.25,0.05) one more
+    (walk,) = hd_levels.densify(np.array([[[0.0, 0.0], [0.25, 0.0], [0.25, 0.05]]]))
+    np.testing.assert_allclose(walk, [[0, 0], [0.25 / 3, 0], [0.5 / 3, 0], [0.25, 0], [0.25, 0.05]], atol=1e-12)
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    out = tmp_path / "levels.json"
+    argv = [str(data), "--env", "pointmaze-medium-v0", "--plans", "8", "--work", str(tmp_path / "work"),
+            "--variant", "dit=steps=3,d_model=16,depth=1,heads=2",
+            "--variant", "mlp=denoiser=mlp,d_model=16,depth=1,steps=3",
+            "--sampling", "", "--sampling", "temperature=1.0", "--out", str(out)]  # fmt: skip
+    hd_levels.main(argv)
+    res = json.loads(out.read_text())
+    assert list(res["variants"]) == ["dit", "dit (temperature=1.0)", "mlp", "mlp (temperature=1.0)"]
+    for r in res["variants"].values():
+        assert r["subgoals"]["plan/paths"] == 40 and 0 <= r["walk/valid_fraction"] <= 1
+        assert 0 <= r["best_of_8"]["outside_support"] <= r["outside_support"] <= 1  # the best of 8 is no worse
+    assert res["variants"]["mlp (temperature=1.0)"]["sampling"] == {"temperature": 1.0}
+    first = res["variants"]["mlp"]["train_seconds"]
+    hd_levels.main(argv)  # the trained models are reused, not retrained
+    assert json.loads(out.read_text())["variants"]["mlp"]["train_seconds"] == first

@@ -1,0 +1,189 @@
+"""Which high-level diffuser learns the maze? HD's high level alone, trained under several configs, judged on the grid.
+
+    python experiments/hd_levels.py runs/repro-pm/medium/augmented/pointmaze-medium-stitch-v0-augmented.npz \
+        --env pointmaze-medium-v0 --variant cpu= \
+        --variant mlp512=denoiser=mlp,d_model=512,depth=3,batch_size=256,steps=20000,lr=1e-3 \
+        --sampling "" --sampling temperature=1.0 --out bench/results/hd_levels_medium_scots.json
+
+HD's plans cross walls because of its high level (docs/results/hd-plans.md): the low level only fills in the
+25 steps between two consecutive subgoals. Training a whole HD cell (controller, both levels, MuJoCo
+evaluation) per candidate costs most of an hour on one core, so this script trains only the high level of the
+`cpu` profile's HD (`agent_config("hd", "cpu", DATA)`; each `--variant NAME=KEY=V,...` overrides fields of
+`high`) on the dataset's xy with subgoals 25 rows apart, exactly as `train_hd_diffusers` does, and samples
+`--plans` subgoal plans per OGBench task from the start cell's centre to the goal cell's centre. Each
+`--sampling KEY=V,...` re-samples the same trained model with other sampling fields (temperature,
+sample_steps, clip_denoised). The plans are judged on the maze grid:
+
+- subgoals in walls (the points the controller is sent to);
+- the subgoal polyline walked every 0.1 units: its points in walls, its moves between cells that are not
+  neighbours, and the plans free of both (`valid`), i.e. whether straight segments between subgoals could be
+  followed at all;
+- the step between subgoals (mean / max; the data's own 25-row steps are printed as the reference);
+- the plan's share outside the data's xy support (`XYSupport.path_outside_fraction`, 0.25-unit grid; what
+  `plan_samples` selects on), and the same for the best of 8 draws.
+
+Trained models are saved under `--work/NAME/high.pt`, so a rerun judges them again without training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+
+from scots_core.agents.hd import HDConfig, fitted_high_horizon, xy_dataset
+from scots_core.agents.registry import agent_config
+from scots_core.checkpoints import load_stitcher, save_stitcher
+from scots_core.config import StitcherConfig, parse_overrides
+from scots_core.datasets import Normalizer, load_npz
+from scots_core.diffusion import StitcherModel, train_stitcher
+from scots_core.envs import maze_geometry
+from scots_core.mazes import MazeGeometry
+from scots_core.metrics import path_metrics
+
+
+def densify(paths: np.ndarray, spacing: float = 0.1) -> list[np.ndarray]:
+    """Each polyline [T, 2] of `paths` [B, T, 2] walked at points at most `spacing` apart (both ends kept)."""
+    out = []
+    for path in np.asarray(paths, np.float64):
+        pts = [path[:1]]
+        for a, b in itertools.pairwise(path):
+            n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
+            pts.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+        out.append(np.concatenate(pts))
+    return out
+
+
+def polyline_metrics(paths: np.ndarray, geo: MazeGeometry) -> dict[str, float]:
+    """Wall points, jumps and valid plans of the subgoal polylines walked every 0.1 units."""
+    walks = densify(paths)
+    per = [path_metrics(w[None], geo) for w in walks]
+    return {
+        "walk/wall_point_fraction": float(np.mean([m["plan/wall_point_fraction"] for m in per])),
+        "walk/jump_fraction": float(np.mean([m["plan/jump_fraction"] for m in per])),
+        "walk/valid_fraction": float(np.mean([m["plan/valid_fraction"] for m in per])),
+    }
+
+
+def judge_high(model: StitcherModel, geo: MazeGeometry, plans_per_task: int, seed: int) -> dict[str, Any]:
+    """Subgoal plans [5·plans_per_task, H, 2] from each task's start cell centre to its goal cell centre."""
+    rng = np.random.default_rng(seed)
+    plans = []
+    with torch.inference_mode():
+        for task in geo.tasks:
+            s = np.repeat(geo.ij_to_xy(np.array(task.init_ij))[None], plans_per_task, 0).astype(np.float32)
+            g = np.repeat(geo.ij_to_xy(np.array(task.goal_ij))[None], plans_per_task, 0).astype(np.float32)
+            plans.append(model.sample(s, g, rng))
+    sub = np.concatenate(plans)
+    out: dict[str, Any] = {"subgoals": path_metrics(sub, geo), **polyline_metrics(sub, geo)}
+    out["subgoal_wall_fraction"] = out["subgoals"]["plan/wall_point_fraction"]
+    if model.support is not None:
+        outside = model.support.path_outside_fraction(sub)
+        out["outside_support"] = float(outside.mean())
+        # what plan_samples = 8 follows: the best of each group of 8 draws (same task)
+        groups = outside[: len(outside) // 8 * 8].reshape(-1, 8)
+        best = sub[: len(outside) // 8 * 8].reshape(-1, 8, *sub.shape[1:])[np.arange(len(groups)), groups.argmin(1)]
+        out["best_of_8"] = {"outside_support": float(groups.min(1).mean()), **polyline_metrics(best, geo)}
+    out["per_task_walk_valid"] = {
+        str(t.task_id): polyline_metrics(p, geo)["walk/valid_fraction"] for t, p in zip(geo.tasks, plans, strict=True)
+    }
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("data", type=Path, help="training npz (HD trains on its xy)")
+    p.add_argument("--env", default="pointmaze-medium-v0")
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=None,
+        help="NAME=KEY=V,KEY=V: overrides of the cpu profile's HD high level (repeatable; 'cpu=' = the profile)",
+    )
+    p.add_argument("--sampling", action="append", default=None, help="KEY=V,...: sampling fields (repeatable)")
+    p.add_argument("--plans", type=int, default=16, help="plans per task")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--work", type=Path, default=Path("runs/hd-levels"))
+    p.add_argument("--out", type=Path)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    geo = maze_geometry(args.env)
+    ds = xy_dataset(load_npz(args.data))
+    norm = Normalizer.fit(ds.observations)
+    base = agent_config("hd", "cpu", args.data)
+    assert isinstance(base, HDConfig)
+    results: dict[str, Any] = {"data": args.data.name, "env": args.env, "plans_per_task": args.plans, "variants": {}}
+    horizon = fitted_high_horizon(ds, base)
+    span = (horizon - 1) * base.subgoal_stride + 1
+    pick = np.random.default_rng(args.seed).choice(ds.window_starts(span), 2000)
+    data_steps = ds.windows(span, starts=pick)[:, :: base.subgoal_stride]
+    step = np.linalg.norm(np.diff(data_steps, axis=1), axis=-1)
+    results["data_subgoal_step"] = {"mean": float(step.mean()), "max": float(step.max())}
+    for spec in args.variant or ["cpu="]:
+        name, _, text = spec.partition("=")
+        over = parse_overrides([x for x in text.split(",") if x.strip()])
+        cfg = StitcherConfig.model_validate({**base.high.model_dump(), "horizon": horizon, **over})
+        path = args.work / name / "high.pt"
+        meta_path = path.with_suffix(".json")
+        if path.exists() and json.loads(meta_path.read_text())["cfg"] == cfg.model_dump(mode="json"):
+            model, seconds = load_stitcher(path), json.loads(meta_path.read_text())["train_seconds"]
+        else:
+            t0 = time.perf_counter()
+            model = train_stitcher(ds, norm, cfg, args.seed, stride=base.subgoal_stride, prefix="hd_high").model
+            seconds = time.perf_counter() - t0
+            path.parent.mkdir(parents=True, exist_ok=True)
+            save_stitcher(path, model, 2)
+            meta_path.write_text(json.dumps({"cfg": cfg.model_dump(mode="json"), "train_seconds": seconds}))
+        print(f"{name}: trained in {seconds:.0f} s", flush=True)
+        for samp in args.sampling or [""]:
+            s_over = parse_overrides([x for x in samp.split(",") if x.strip()])
+            m = replace(model, cfg=model.cfg.model_copy(update=s_over))
+            key = name + (f" ({samp})" if samp else "")
+            r = judge_high(m, geo, args.plans, args.seed)
+            r.update({"overrides": over, "sampling": s_over, "train_seconds": seconds})
+            results["variants"][key] = r
+    table = Table(title=f"HD high level on {args.data.name}: {args.plans} subgoal plans per task x 5, {args.env}")
+    for col in (
+        "variant",
+        "train s",
+        "subgoals in wall",
+        "walk in wall",
+        "walk jumps",
+        "walk valid",
+        "step mean/max",
+        "outside support",
+        "best of 8: valid / outside",
+    ):
+        table.add_column(col)
+    for key, r in results["variants"].items():
+        b8 = r.get("best_of_8")
+        table.add_row(
+            key,
+            f"{r['train_seconds']:.0f}",
+            f"{r['subgoal_wall_fraction']:.3f}",
+            f"{r['walk/wall_point_fraction']:.3f}",
+            f"{r['walk/jump_fraction']:.4f}",
+            f"{r['walk/valid_fraction']:.2f}",
+            f"{r['subgoals']['plan/step_mean']:.2f}/{r['subgoals']['plan/step_max']:.2f}",
+            f"{r.get('outside_support', float('nan')):.3f}",
+            f"{b8['walk/valid_fraction']:.2f} / {b8['outside_support']:.3f}" if b8 else "–",
+        )
+    Console(width=200).print(table)
+    print(f"data: subgoal step mean {step.mean():.2f}, max {step.max():.2f}")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
