@@ -100,9 +100,10 @@ def log(msg: str) -> None:
 
 
 def dataset_files(
-    key: str, data_dir: Path, aug_root: Path, augment_profile: str, variants: list[str]
+    key: str, data_dir: Path, aug_root: Path, augment_profile: str, variants: list[str], threads: int = 2
 ) -> dict[str, Path]:
-    """The original file (generated if missing) and each asked-for augmented variant (augmented if missing)."""
+    """The original file (generated if missing) and each asked-for augmented variant (augmented if missing), the
+    augmentation with `threads` torch threads (`--threads`: a run pinned to one core must not run two)."""
     name = dataset_name(key)
     original = data_dir / f"{name}.npz"
     if not original.exists():
@@ -114,13 +115,14 @@ def dataset_files(
         files["scots"] = aug_dir / f"{name}-augmented.npz"
         if not files["scots"].exists():
             log(f"augmenting {name} with the {augment_profile} profile")
-            augment(original, aug_dir, augment_spec(augment_profile, 0, dataset=original.name))  # type: ignore[arg-type]
+            spec = augment_spec(augment_profile, 0, {"threads": threads}, original.name)  # type: ignore[arg-type]
+            augment(original, aug_dir, spec)
     if "scots-norefine" in variants:
         nr_dir = aug_root / "augmented-norefine"
         files["scots-norefine"] = nr_dir / f"{name}-augmented.npz"
         if not files["scots-norefine"].exists():
             log(f"stitching {name} without refinement (the scots run's φ and inverse dynamics)")
-            spec = augment_spec(augment_profile, 0, {"refine": {"enabled": False}}, original.name)  # type: ignore[arg-type]
+            spec = augment_spec(augment_profile, 0, {"refine": {"enabled": False}, "threads": threads}, original.name)  # type: ignore[arg-type]
             ck = {k: aug_dir / "checkpoints" / f"{k}.pt" for k in ("phi", "invdyn", "stitcher")}
             augment(original, nr_dir, spec, checkpoints=ck)
     return files
@@ -219,7 +221,12 @@ def main(argv: list[str] | None = None) -> None:
         "--max-steps", type=int, default=None, help="evaluation step budget (default: 1000; HD: the SCoTS budget)"
     )
     p.add_argument("--workers", type=int, default=2, help="evaluation worker processes")
-    p.add_argument("--threads", type=int, default=2, help="torch threads per training")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=2,
+        help="torch threads per training and per augmentation (1 for a run pinned to one core)",
+    )
     p.add_argument("--out", type=Path, default=Path("runs/repro"))
     p.add_argument("--data-dir", type=Path, default=Path("runs/data"))
     p.add_argument("--table-only", action="store_true", help="only print the table of what is done")
@@ -231,7 +238,7 @@ def main(argv: list[str] | None = None) -> None:
             kind = parse_dataset_name(dataset_name(key))
             ctrl_agent = hd_controller(kind)
             order = [a for a in ("gciql", "gcbc", "hiql", "crl", "qrl", "hd") if a in args.agents]
-            files = dataset_files(key, args.data_dir, args.out / key, args.augment_profile, args.data)
+            files = dataset_files(key, args.data_dir, args.out / key, args.augment_profile, args.data, args.threads)
             for seed in args.seeds:
                 for data in args.data:
                     for agent in order:

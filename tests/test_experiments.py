@@ -80,3 +80,24 @@ def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, sti
     first = res["variants"]["mlp"]["train_seconds"]
     hd_levels.main(argv)  # the trained models are reused, not retrained
     assert json.loads(out.read_text())["variants"]["mlp"]["train_seconds"] == first
+
+
+def test_reproduce_augments_with_the_runs_thread_count(tmp_path, monkeypatch, stitch_small):
+    """`--threads 1` (a run pinned to one core) reaches the augmentation too: two torch threads time-sharing one
+    core ran the cpu augmentation several times slower (session 11)."""
+    reproduce = _script("reproduce")
+    _, ds = stitch_small
+    save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    specs = []
+
+    def fake_augment(original, out_dir, spec, checkpoints=None):  # records the spec the runner asks for
+        specs.append(spec)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / f"{Path(original).stem}-augmented.npz").write_bytes(b"")
+
+    monkeypatch.setattr(reproduce, "augment", fake_augment)
+    files = reproduce.dataset_files(
+        "medium", tmp_path, tmp_path / "out", "smoke", ["original", "scots", "scots-norefine"], 1
+    )
+    assert [s.threads for s in specs] == [1, 1] and [s.refine.enabled for s in specs] == [True, False]
+    assert files["scots"].name == "pointmaze-medium-stitch-v0-augmented.npz"
