@@ -40,7 +40,7 @@ from scots_core.checkpoints import (
 )
 from scots_core.config import AugmentSpec, canonical_json, config_hash
 from scots_core.datasets import Dataset, Normalizer, load_npz, save_npz, val_path
-from scots_core.device import DeviceLike, module_device, resolve_device
+from scots_core.device import DeviceLike, module_device, resolve_device, use_bf16
 from scots_core.diffusion import StitcherModel, train_stitcher
 from scots_core.embedding import embed, train_embedding
 from scots_core.envs import MazeEnv, make_env, parse_env_id
@@ -386,6 +386,7 @@ def augment(
         timings["finalize"] = time.perf_counter() - t0
         extra = {"pool": {"windows": pool.size, "candidates": pool.candidates_total}}
         extra["checkpoints_reused"] = {k: str(v) for k, v in (checkpoints or {}).items()}
+        extra["refine_bf16"] = use_bf16(spec.refine.bf16, module_device(models.stitcher.ema))  # what 'auto' ran
         write_manifest(stage_dir, dataset_path, env_id, spec, metrics, timings, extra)
         # move into place: files first, manifest last (its presence marks a complete artefact)
         for p in sorted(stage_dir.rglob("*"), key=lambda p: (p.name == "manifest.json", str(p))):

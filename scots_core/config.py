@@ -167,12 +167,14 @@ class RefineConfig(_Frozen):
         description="Four state dims holding a unit quaternion, renormalised in every refined state before the "
         "support check (antmaze: 3-6, the torso orientation; the denoiser does not keep |q| = 1); () = none",
     )
-    bf16: bool = Field(
+    bf16: bool | Literal["auto"] = Field(
         False,
         description="Run the denoiser's matmuls in bfloat16 (torch autocast) while sampling; the DDIM update and "
         "the fixed endpoints stay float32. Faster on CPUs with bf16 matrix units and on GPUs, with the same "
-        "bridge replay error (docs/benchmarks.md, docs/results/refinement-error.md). Meant for the start frame with "
-        "clip_denoised: unclamped, the bf16 rounding of ε is amplified ~150x in x̂0 near t = 1. False = float32",
+        "bridge replay error (docs/benchmarks.md, docs/results/refinement-error.md); 8x slower where a CPU emulates "
+        "bf16 (AVX2 only). 'auto' = bf16 where the sampling device multiplies it natively (the manifest records "
+        "what ran). Meant for the start frame with clip_denoised: unclamped, the bf16 rounding of ε is amplified "
+        "~150x in x̂0 near t = 1. False = float32",
     )
 
     @field_validator("unit_quaternion")
@@ -222,7 +224,8 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000, "knn_backend": "kdtree"},
         # a briefly trained stitcher cuts wall corners: 5.7 % of refined states lie in a wall, holding 64 % of
         # the replay error (docs/results/refinement-error.md)
-        "refine": {"batch_windows": 200, "resample_invalid": 2, "bf16": True},
+        # bf16 where the device has it natively: 1.44x on an AMX CPU (compute.json), 8x slower on an AVX2-only one
+        "refine": {"batch_windows": 200, "resample_invalid": 2, "bf16": "auto"},
     },
     "smoke": {
         "embed": {"hidden": (64, 64), "latent_dim": 8, "steps": 60, "batch_size": 128, "log_every": 20},

@@ -55,6 +55,23 @@ def resolve_device(name: DeviceLike = None) -> torch.device:
     return torch.device(key)
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether `device` multiplies bfloat16 natively, where bf16 autocast pays: a CUDA GPU with bf16 support, or a
+    CPU with AVX512-BF16 or AMX (elsewhere a CPU emulates bf16 matmuls: refinement sampling ran 8x slower than
+    float32 on an AVX2-only EPYC, session 11)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    probes = (getattr(torch.cpu, "_is_avx512_bf16_supported", None), getattr(torch.cpu, "_is_amx_tile_supported", None))
+    return any(bool(f()) for f in probes if f is not None)
+
+
+def use_bf16(setting: bool | str, device: torch.device) -> bool:
+    """A `bf16` setting resolved for `device`: True / False as given; 'auto' = `native_bf16(device)`."""
+    return native_bf16(device) if setting == "auto" else bool(setting)
+
+
 def module_device(module: nn.Module) -> torch.device:
     """The device of a module's first parameter (or buffer); the CPU for a module without any."""
     for t in module.parameters():

@@ -22,6 +22,7 @@ import numpy as np
 
 from scots_core.config import RefineConfig
 from scots_core.datasets import Dataset, Normalizer
+from scots_core.device import module_device, use_bf16
 from scots_core.diffusion import StitcherModel
 from scots_core.invdyn import InverseDynamics, label_actions
 
@@ -45,9 +46,10 @@ def _sample(
 ) -> np.ndarray:
     out = np.empty(noise.shape, dtype=np.float32)
     batch = cfg.batch_windows
+    bf16 = use_bf16(cfg.bf16, module_device(stitcher.ema))
     for s in range(0, len(noise), batch):
         e = min(s + batch, len(noise))
-        out[s:e] = stitcher.sample_with_noise(firsts[s:e], lasts[s:e], noise[s:e], cfg.bf16)
+        out[s:e] = stitcher.sample_with_noise(firsts[s:e], lasts[s:e], noise[s:e], bf16)
     if cfg.unit_quaternion:  # the interior only: the endpoints are data states, kept bit for bit
         unit_quaternions(out[:, 1:-1], cfg.unit_quaternion)
     sup = stitcher.support

@@ -10,6 +10,7 @@ import torch
 from scots_core.checkpoints import stitcher_from_state, stitcher_state
 from scots_core.config import RefineConfig, StitcherConfig
 from scots_core.datasets import Normalizer, XYSupport
+from scots_core.device import native_bf16, use_bf16
 from scots_core.diffusion import (
     StartFrame,
     StitcherModel,
@@ -172,6 +173,9 @@ def test_training_reduces_loss_and_refinement_keeps_endpoints(stitch_small, fram
         assert dev.max() < 0.01, dev.max()  # measured 0.0025
         again = refine_trajectories(res.model, trajs[1:], RefineConfig(batch_windows=4, bf16=True), seed=0, first=1)
         np.testing.assert_allclose(again, half[1:], rtol=1e-3, atol=1e-3)
+    # 'auto' (the cpu profile) runs what this CPU multiplies natively: bit for bit the bf16 or the float32 run
+    auto = refine_trajectories(res.model, trajs, RefineConfig(batch_windows=5, bf16="auto"), seed=0, first=0)
+    np.testing.assert_array_equal(auto, half if native_bf16(torch.device("cpu")) else out)
     # a checkpoint round trip keeps the frame, the clip box and the xy support: the same noise, the same windows
     back = stitcher_from_state(stitcher_state(res.model, ds.obs_dim))
     assert back.support is not None and res.model.support is not None
@@ -238,3 +242,16 @@ def test_mlp_stitcher_learns_straight_windows_and_round_trips():
     np.testing.assert_array_equal(
         loaded.sample(f, g, np.random.default_rng(2)), trained.sample(f, g, np.random.default_rng(2))
     )
+
+
+def test_bf16_setting_resolves_per_device(monkeypatch):
+    cpu = torch.device("cpu")
+    assert use_bf16(True, cpu) and not use_bf16(False, cpu)
+    for native in (True, False):  # the CPU probe torch offers decides 'auto'
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda n=native: n, raising=False)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+        assert native_bf16(cpu) is native and use_bf16("auto", cpu) is native
+    assert not use_bf16("auto", torch.device("meta"))
+    assert RefineConfig(bf16="auto").bf16 == "auto"
+    with pytest.raises(ValueError):
+        RefineConfig(bf16="sometimes")

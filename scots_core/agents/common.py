@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 from scots_core.datasets import Dataset
-from scots_core.device import DeviceLike, resolve_device, to_tensor
+from scots_core.device import DeviceLike, native_bf16, resolve_device, to_tensor
 from scots_core.nets import MLP, polyak_, retain_freed_memory
 from scots_core.training import TrainLog
 
@@ -219,8 +219,7 @@ class TrainResult:
 
 def native_cpu_bf16() -> bool:
     """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX), where `bf16` pays."""
-    probes = (getattr(torch.cpu, "_is_avx512_bf16_supported", None), getattr(torch.cpu, "_is_amx_tile_supported", None))
-    return any(bool(f()) for f in probes if f is not None)
+    return native_bf16(torch.device("cpu"))
 
 
 def train_agent(
