@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from scots_core.agents.checkpoint import load_trained
@@ -209,7 +210,7 @@ def main(argv: list[str] | None = None) -> None:
     for name, r in results.items():
         m, d = r["plans"], r["data"] or {"plan/valid_fraction": float("nan"), "plan/step_max": float("nan")}
         table.add_row(
-            name,
+            escape(name),  # "[plan_samples=8]" is not rich markup
             f"{r['success']:.2f}" if "success" in r else "–",
             str(r["plan_length"]),
             f"{m['plan/valid_fraction']:.2f}",
@@ -235,7 +236,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"{m['plan/valid_fraction']:.2f} / {m['plan/progress_mean']:+.1f}"
                 + (f" / {succ:.1f}" if succ is not None else "")
             )
-        per_task.add_row(name, *cells)
+        per_task.add_row(escape(name), *cells)
     Console(width=200).print(per_task)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
