@@ -138,6 +138,11 @@ def test_plan_selection_needs_a_support():
         bare_high = cfg.high.model_copy(update={"support_resolution": 0})
         no_support = cfg.model_copy(update={"plan_samples": 1, "high": bare_high})
         with_planning(no_support, {"plan_samples": 2})
+    # the cpu profile follows the best of 8 plans (measured, docs/results/hd-plans.md); smoke and paper draw one
+    for profile, n in (("cpu", 8), ("smoke", 1), ("paper", 1)):
+        resolved = agent_config("hd", profile, "pointmaze-medium-stitch-v0.npz")
+        assert resolved.plan_samples == n and resolved.high.support_resolution == 0.25
+    assert agent_config("hd", "cpu", "pointmaze-medium-stitch-v0.npz", {"plan_samples": 1}).plan_samples == 1
 
 
 def test_the_plan_support_survives_a_checkpoint_round_trip_in_both_formats(hd_models):

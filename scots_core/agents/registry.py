@@ -68,6 +68,22 @@ _HD_LEVEL_PROFILES: dict[str, dict[str, Any]] = {
     },
 }
 
+# What the high level changes on top of the level profile. cpu: a residual MLP over the flattened 21 x 2 subgoal
+# window instead of the DiT: 9560 vs 531 windows/s on one core, so 20k steps at batch 256 (5.1M windows) fit in
+# the DiT's 3000 x 64 time (358 vs 407 s). Its plans stay inside the maze more (subgoals in walls 9.8 -> 6.8 %,
+# largest subgoal step 9.8 -> 5.0, the data's own 5.25; experiments/hd_levels.py), and HD on medium SCoTS data,
+# seed 0, went 42 -> 82 % (docs/results/hd-plans.md)
+_HD_HIGH_PROFILES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {"denoiser": "mlp", "d_model": 256, "depth": 3, "batch_size": 256, "steps": 20_000, "lr": 1e-3},
+    "smoke": {},
+}
+# HD planning settings per profile. cpu: follow the best of 8 plans (the one least outside the data's xy support);
+# the paper's briefly trained planner draws plans that cross walls, and on medium SCoTS data (seed 0) best of 8
+# took success 42 -> 56 % (plan points in walls 9.6 -> 6.0 %); on the original data 36 -> 36 %
+# (docs/results/hd-plans.md). A planning setting: training is unchanged, evaluation samples 8x the plans
+_HD_PLANNING_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"plan_samples": 8}, "smoke": {}}
+
 
 def agent_config(
     agent: str,
@@ -88,10 +104,17 @@ def agent_config(
             raise UnknownNameError(f"unknown HD controller '{ctrl}' (expected one of {', '.join(CONTROLLER_TRACKING)})")
         controller = {"agent": ctrl, **_GC_PROFILES[profile], **_AGENT_PROFILE_EXTRA.get(ctrl, {}).get(profile, {})}
         values: dict[str, Any] = {
-            "high": {"horizon": hd_high_horizon(kind), **LEVEL_DEFAULTS, **HIGH_SUPPORT, **level},
+            "high": {
+                "horizon": hd_high_horizon(kind),
+                **LEVEL_DEFAULTS,
+                **HIGH_SUPPORT,
+                **level,
+                **_HD_HIGH_PROFILES[profile],
+            },
             "low": {"horizon": 26, **LEVEL_DEFAULTS, **level},
             "controller": _merge(controller, agent_defaults(ctrl, kind)),
             **CONTROLLER_TRACKING[ctrl],
+            **_HD_PLANNING_PROFILES[profile],
         }
         return HDConfig.model_validate(_merge(values, overrides or {}))
     values = {"agent": agent, **_GC_PROFILES[profile], **_AGENT_PROFILE_EXTRA.get(agent, {}).get(profile, {})}
