@@ -272,8 +272,8 @@ class MLPDenoiser(nn.Module):
     """ε-predictor over a whole flattened window: [B, H, obs_dim] x t [B] (x condition [B, cond_dim]) ->
     [B, H, obs_dim]. One input layer over (window, time features, condition), `depth` pre-LayerNorm residual
     blocks of width `hidden`, a zero-initialised output layer. For short, low-dimensional windows (HD's xy
-    subgoals: 21 x 2 numbers) it sees ~8x the windows per second of the DiT of the `cpu` profile on one core
-    (bench/bench_train.py), so a CPU budget buys many more gradient steps."""
+    subgoals: 21 x 2 numbers) it sees 8x (width 512) to 18x (width 256) the windows per second of the `cpu`
+    profile's DiT on one core (docs/results/hd-plans.md), so a CPU budget buys many more gradient steps."""
 
     def __init__(self, obs_dim: int, horizon: int, hidden: int, depth: int, cond_dim: int = 0):
         super().__init__()
