@@ -63,14 +63,16 @@ def densify(paths: np.ndarray, spacing: float = 0.1) -> list[np.ndarray]:
     return out
 
 
-def polyline_metrics(paths: np.ndarray, geo: MazeGeometry) -> dict[str, float]:
-    """Wall points, jumps and valid plans of the subgoal polylines walked every 0.1 units."""
-    walks = densify(paths)
-    per = [path_metrics(w[None], geo) for w in walks]
+def walk_metrics(paths: np.ndarray, geo: MazeGeometry) -> list[dict[str, float]]:
+    """Per path: `path_metrics` of its subgoal polyline walked every 0.1 units."""
+    return [path_metrics(w[None], geo) for w in densify(paths)]
+
+
+def polyline_metrics(per: list[dict[str, float]]) -> dict[str, float]:
+    """Wall points, jumps and valid plans of walked polylines (`walk_metrics`), averaged over the paths."""
     return {
-        "walk/wall_point_fraction": float(np.mean([m["plan/wall_point_fraction"] for m in per])),
-        "walk/jump_fraction": float(np.mean([m["plan/jump_fraction"] for m in per])),
-        "walk/valid_fraction": float(np.mean([m["plan/valid_fraction"] for m in per])),
+        f"walk/{k}": float(np.mean([m[f"plan/{k}"] for m in per]))
+        for k in ("wall_point_fraction", "jump_fraction", "valid_fraction")
     }
 
 
@@ -84,7 +86,8 @@ def judge_high(model: StitcherModel, geo: MazeGeometry, plans_per_task: int, see
             g = np.repeat(geo.ij_to_xy(np.array(task.goal_ij))[None], plans_per_task, 0).astype(np.float32)
             plans.append(model.sample(s, g, rng))
     sub = np.concatenate(plans)
-    out: dict[str, Any] = {"subgoals": path_metrics(sub, geo), **polyline_metrics(sub, geo)}
+    walks = walk_metrics(sub, geo)  # task-major, plans_per_task each
+    out: dict[str, Any] = {"subgoals": path_metrics(sub, geo), **polyline_metrics(walks)}
     out["subgoal_wall_fraction"] = out["subgoals"]["plan/wall_point_fraction"]
     if model.support is not None:
         outside = model.support.path_outside_fraction(sub)
@@ -92,9 +95,11 @@ def judge_high(model: StitcherModel, geo: MazeGeometry, plans_per_task: int, see
         # what plan_samples = 8 follows: the best of each group of 8 draws (same task)
         groups = outside[: len(outside) // 8 * 8].reshape(-1, 8)
         best = sub[: len(outside) // 8 * 8].reshape(-1, 8, *sub.shape[1:])[np.arange(len(groups)), groups.argmin(1)]
-        out["best_of_8"] = {"outside_support": float(groups.min(1).mean()), **polyline_metrics(best, geo)}
+        out["best_of_8"] = {"outside_support": float(groups.min(1).mean()), **polyline_metrics(walk_metrics(best, geo))}
+    n = plans_per_task
     out["per_task_walk_valid"] = {
-        str(t.task_id): polyline_metrics(p, geo)["walk/valid_fraction"] for t, p in zip(geo.tasks, plans, strict=True)
+        str(t.task_id): polyline_metrics(walks[k * n : (k + 1) * n])["walk/valid_fraction"]
+        for k, t in enumerate(geo.tasks)
     }
     return out
 
@@ -135,8 +140,9 @@ def main(argv: list[str] | None = None) -> None:
         cfg = StitcherConfig.model_validate({**base.high.model_dump(), "horizon": horizon, **over})
         path = args.work / name / "high.pt"
         meta_path = path.with_suffix(".json")
-        if path.exists() and json.loads(meta_path.read_text())["cfg"] == cfg.model_dump(mode="json"):
-            model, seconds = load_stitcher(path), json.loads(meta_path.read_text())["train_seconds"]
+        meta = json.loads(meta_path.read_text()) if path.exists() and meta_path.exists() else {}
+        if meta.get("cfg") == cfg.model_dump(mode="json"):
+            model, seconds = load_stitcher(path), meta["train_seconds"]
         else:
             t0 = time.perf_counter()
             model = train_stitcher(ds, norm, cfg, args.seed, stride=base.subgoal_stride, prefix="hd_high").model

@@ -217,11 +217,6 @@ class TrainResult:
     seconds: float
 
 
-def native_cpu_bf16() -> bool:
-    """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX), where `bf16` pays."""
-    return native_bf16(torch.device("cpu"))
-
-
 def train_agent(
     agent: GCAgent,
     sampler: GoalSampler,
@@ -235,7 +230,7 @@ def train_agent(
     The agent is moved to `device` (`scots_core.device`) and stays there; batches are drawn on the CPU.
     Adam is the fused implementation (the same update as the per-parameter loop, to float rounding)."""
     dev = resolve_device(device)
-    if cfg.bf16 and dev.type == "cpu" and not native_cpu_bf16():
+    if cfg.bf16 and dev.type == "cpu" and not native_bf16(dev):
         warnings.warn(
             "bf16=true on a CPU without AVX512-BF16 or AMX: bfloat16 matmuls are emulated and slower than float32;"
             " set bf16=false for this machine",
