@@ -138,11 +138,25 @@ def test_plan_selection_needs_a_support():
         bare_high = cfg.high.model_copy(update={"support_resolution": 0})
         no_support = cfg.model_copy(update={"plan_samples": 1, "high": bare_high})
         with_planning(no_support, {"plan_samples": 2})
-    # the cpu profile follows the best of 8 plans (measured, docs/results/hd-plans.md); smoke and paper draw one
-    for profile, n in (("cpu", 8), ("smoke", 1), ("paper", 1)):
+    # the cpu profile follows the best of 16 plans (measured, docs/results/hd-plans.md); smoke and paper draw one
+    for profile, n in (("cpu", 16), ("smoke", 1), ("paper", 1)):
         resolved = agent_config("hd", profile, "pointmaze-medium-stitch-v0.npz")
         assert resolved.plan_samples == n and resolved.high.support_resolution == 0.25
     assert agent_config("hd", "cpu", "pointmaze-medium-stitch-v0.npz", {"plan_samples": 1}).plan_samples == 1
+
+
+def test_the_cpu_profile_runs_both_levels_on_the_mlp_denoiser_and_paper_keeps_the_dit():
+    cpu = agent_config("hd", "cpu", "pointmaze-medium-stitch-v0.npz")
+    for level, steps in ((cpu.high, 20_000), (cpu.low, 10_000)):
+        shape = (level.denoiser, level.d_model, level.depth, level.batch_size, level.steps)
+        assert shape == ("mlp", 256, 3, 256, steps)
+    assert (cpu.high.horizon, cpu.low.horizon) == (21, 26)
+    assert cpu.low.support_resolution == 0  # still never scored
+    paper = agent_config("hd", "paper", "pointmaze-giant-stitch-v0.npz")
+    assert (paper.high.denoiser, paper.low.denoiser, paper.high.horizon) == ("dit", "dit", 41)
+    # an override still wins over the profile
+    dit_low = agent_config("hd", "cpu", "pointmaze-medium-stitch-v0.npz", {"low": {"denoiser": "dit", "steps": 3000}})
+    assert (dit_low.low.denoiser, dit_low.low.steps, dit_low.high.denoiser) == ("dit", 3000, "mlp")
 
 
 def test_the_plan_support_survives_a_checkpoint_round_trip_in_both_formats(hd_models):

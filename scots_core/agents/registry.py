@@ -78,11 +78,20 @@ _HD_HIGH_PROFILES: dict[str, dict[str, Any]] = {
     "cpu": {"denoiser": "mlp", "d_model": 256, "depth": 3, "batch_size": 256, "steps": 20_000, "lr": 1e-3},
     "smoke": {},
 }
-# HD planning settings per profile. cpu: follow the best of 8 plans (the one least outside the data's xy support);
-# the paper's briefly trained planner draws plans that cross walls, and on medium SCoTS data (seed 0) best of 8
-# took success 42 -> 56 % (plan points in walls 9.6 -> 6.0 %); on the original data 36 -> 36 %
-# (docs/results/hd-plans.md). A planning setting: training is unchanged, evaluation samples 8x the plans
-_HD_PLANNING_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"plan_samples": 8}, "smoke": {}}
+# What the low level changes on top of the level profile. cpu: the same residual MLP over the flattened 26 x 2
+# window instead of the DiT; the DiT's dense plans stepped 0.53 on average (max 2.28, the data's max 0.77), the
+# MLP's 0.15 (max 0.62), and with the MLP high level HD on medium SCoTS data, seed 0, best of 8, went 84 -> 92 %
+# (plan points in walls 7.0 -> 2.2 %); an evaluation samples in 28 s instead of ~1000 s (docs/results/hd-plans.md)
+_HD_LOW_PROFILES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {"denoiser": "mlp", "d_model": 256, "depth": 3, "batch_size": 256, "steps": 10_000, "lr": 1e-3},
+    "smoke": {},
+}
+# HD planning settings per profile. cpu: follow the best of 16 plans (the one least outside the data's xy support);
+# a CPU-trained planner still draws some plans that cross walls: with both MLP levels on medium SCoTS data (seed 0)
+# plan points in walls are 7.1 % with 1 plan, 2.2 % with 8, 1.3 % with 16, 1.1 % with 32 (docs/results/hd-plans.md).
+# A planning setting: training is unchanged, evaluation samples 16x the plans (cheap with MLP levels)
+_HD_PLANNING_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"plan_samples": 16}, "smoke": {}}
 
 
 def agent_config(
@@ -111,7 +120,7 @@ def agent_config(
                 **level,
                 **_HD_HIGH_PROFILES[profile],
             },
-            "low": {"horizon": 26, **LEVEL_DEFAULTS, **level},
+            "low": {"horizon": 26, **LEVEL_DEFAULTS, **level, **_HD_LOW_PROFILES[profile]},
             "controller": _merge(controller, agent_defaults(ctrl, kind)),
             **CONTROLLER_TRACKING[ctrl],
             **_HD_PLANNING_PROFILES[profile],
