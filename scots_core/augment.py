@@ -3,7 +3,8 @@
 Stages (each a function here, called in sequence by `augment` and one by one by the Ray workers):
     train_models   φ, inverse dynamics and the stitcher (or reuse given checkpoints) -> checkpoints/
     stitch_part    trajectories [first, first + count): pool + exact KNN + lockstep stitching -> raw states
-    refine_part    the same trajectories refined (every window regenerated, endpoints fixed)
+    refine_part    the same trajectories refined (every window, or with refine.junction_horizon the states
+                   around every junction, regenerated with its endpoints fixed)
     finalize       label actions, write `<name>-augmented.npz` / `-val.npz`, metrics (original vs unrefined vs
                    augmented), plot and manifest
 A part depends only on (spec, dataset, checkpoints, first, count), so any split into parts gives the same files
@@ -48,7 +49,7 @@ from scots_core.invdyn import InverseDynamics, train_inverse_dynamics
 from scots_core.metrics import MetricsConfig, dataset_metrics, replay_error
 from scots_core.nets import MLP
 from scots_core.plots import plot_trajectories
-from scots_core.refine import refine_trajectories, to_dataset
+from scots_core.refine import refine_trajectories, refine_windows, to_dataset
 from scots_core.stitching import (
     KnnIndex,
     WindowPool,
@@ -104,6 +105,22 @@ class Models:
 
 
 # --- stage 1: the learned parts -----------------------------------------------------------------------
+def _check_stitcher_horizon(model: StitcherModel, spec: AugmentSpec) -> None:
+    want = spec.denoiser_config().horizon
+    if model.cfg.horizon != want:
+        raise ValueError(
+            f"the reused stitcher samples {model.cfg.horizon}-state windows and this spec refines {want}-state ones "
+            "(stitcher.horizon, or refine.junction_horizon when set): reuse a stitcher trained for this "
+            "refinement or train a new one"
+        )
+
+
+def check_checkpoints(spec: AugmentSpec, checkpoints: dict[str, Path] | None) -> None:
+    """Fail before any training when a checkpoint to reuse cannot serve `spec` (a stitcher of another horizon)."""
+    if checkpoints and "stitcher" in checkpoints:
+        _check_stitcher_horizon(load_stitcher(checkpoints["stitcher"], "cpu"), spec)
+
+
 def train_models(
     original: Dataset,
     spec: AugmentSpec,
@@ -147,10 +164,12 @@ def train_models(
         save_invdyn(ck_dir / CHECKPOINT_FILES["invdyn"], model, spec.invdyn, norm, (original.obs_dim, original.act_dim))
 
     def stitcher() -> None:
+        cfg = spec.denoiser_config()  # with refine.junction_horizon: the same model on junction-length windows
         if "stitcher" in checkpoints:
             model = load_stitcher(checkpoints["stitcher"], dev)
+            _check_stitcher_horizon(model, spec)
         else:
-            model = train_stitcher(original, normalizer, spec.stitcher, spec.seed, hook("stitcher"), device=dev).model
+            model = train_stitcher(original, normalizer, cfg, spec.seed, hook("stitcher"), device=dev).model
         save_stitcher(ck_dir / CHECKPOINT_FILES["stitcher"], model, original.obs_dim)
 
     for part, run in (("phi", phi), ("invdyn", invdyn), ("stitcher", stitcher)):
@@ -172,7 +191,7 @@ def load_models(ck_dir: Path, device: DeviceLike = None) -> Models:
 # --- stages 2 and 3: stitching and refinement parts -----------------------------------------------------
 def make_pool(original: Dataset, models: Models, spec: AugmentSpec) -> tuple[WindowPool, KnnIndex]:
     """The window pool (embedded on φ's device) and its KNN index (on the GPU too where faiss can)."""
-    pool = build_pool(original, lambda x: embed(models.encoder, x), models.stitcher.cfg.horizon, spec.stitch, spec.seed)
+    pool = build_pool(original, lambda x: embed(models.encoder, x), spec.stitcher.horizon, spec.stitch, spec.seed)
     index = make_index(
         spec.stitch.knn_backend, pool.phi_first, spec.stitch.rerank_margin, spec.threads, module_device(models.encoder)
     )
@@ -195,7 +214,7 @@ def refine_part(
     if not spec.refine.enabled:
         return stitched
     part: dict[str, int] = {}
-    out = refine_trajectories(models.stitcher, stitched, spec.refine, spec.seed, first, part)
+    out = refine_trajectories(models.stitcher, stitched, spec.refine, spec.seed, first, part, spec.stitcher.horizon)
     if stats is not None:
         for k, v in part.items():
             stats[k] = stats.get(k, 0) + v
@@ -246,7 +265,7 @@ def finalize(
     train_path = save_npz(out_dir / f"{name}-augmented.npz", aug_train)
     save_npz(val_path(train_path), aug_val)
     mcfg = metrics_cfg or MetricsConfig()
-    h = models.stitcher.cfg.horizon
+    h = spec.stitcher.horizon  # the segment length (the stitcher's own horizon differs under junction refinement)
     env = make_env(env_id)
     try:
         metrics = {
@@ -257,10 +276,11 @@ def finalize(
         for key, ds in (("stitched (unrefined)", raw_stitch), ("augmented", aug_train)):
             metrics[key].update(junction_error(ds, env, segments_for(spec.stitch, h), h, mcfg.replay_samples))
         # windows refinement left stitched (refine.resample_invalid found no draw inside the data's support)
-        n_win = (refined.shape[1] - 1) // (h - 1)
-        inner = np.arange(refined.shape[1]) % (h - 1) != 0
-        same = (refined[:, inner] == stitched[:, inner]).reshape(len(refined), n_win, h - 2, -1).all(axis=(2, 3))
-        metrics["augmented"]["data/unrefined_window_fraction"] = float(same.mean())
+        starts, w = refine_windows(refined.shape[1], h, spec.refine.junction_horizon)
+        if len(starts):
+            inner = starts[:, None] + np.arange(1, w - 1)[None, :]  # [windows, w - 2] positions
+            same = (refined[:, inner] == stitched[:, inner]).all(axis=(2, 3))
+            metrics["augmented"]["data/unrefined_window_fraction"] = float(same.mean())
         if refine_stats and refine_stats.get("windows"):
             n = refine_stats["windows"]
             metrics["augmented"]["data/redrawn_window_fraction"] = refine_stats["redrawn"] / n
@@ -339,6 +359,7 @@ def augment(
     env_id = parse_env_id(env_name or name)[1]  # fail before any work on an unknown env
     report = progress or (lambda stage, done, total: None)
     original = load_npz(dataset_path)
+    check_checkpoints(spec, checkpoints)
     out_dir.mkdir(parents=True, exist_ok=True)
     stage_dir = Path(tempfile.mkdtemp(prefix=".augment-", dir=out_dir))
     history: dict[str, list[tuple[int, dict[str, float]]]] = {}

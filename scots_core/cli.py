@@ -163,6 +163,7 @@ def augment(
 ) -> None:
     """SCoTS: train φ / inverse dynamics / stitcher, stitch, refine, label; write <name>-augmented.npz."""
     from scots_core.augment import augment as run_augment
+    from scots_core.augment import check_checkpoints
     from scots_core.config import augment_spec, config_hash, parse_overrides
 
     try:
@@ -174,6 +175,10 @@ def augment(
     for key, path in checkpoints.items():
         if not path.is_file():
             _fail(f"--{key}: no such checkpoint: {path}")
+    try:
+        check_checkpoints(spec, checkpoints)
+    except ValueError as exc:
+        _fail(f"--stitcher: {exc}")
     dev = _resolve_device(device)
     console.print(f"profile {profile}, config hash {config_hash(spec)[:12]}, device {dev}")
     with stage_bars() as progress:

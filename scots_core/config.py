@@ -13,7 +13,7 @@ import json
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 Profile = Literal["smoke", "cpu", "paper"]
 
@@ -177,6 +177,22 @@ class RefineConfig(_Frozen):
         "~150x in x̂0 near t = 1. False = float32",
     )
 
+    junction_horizon: int = Field(
+        0,
+        ge=0,
+        description="0 = regenerate every H-state window (the paper). J >= 3 = regenerate only the J states centred "
+        "on each junction (where one chosen window ends and the next begins), with its two endpoints real data "
+        "states, by a stitcher trained on J-state windows; every other state stays the data's own, so it replays "
+        "exactly. Needs J < stitcher.horizon",
+    )
+
+    @field_validator("junction_horizon")
+    @classmethod
+    def _a_window(cls, v: int) -> int:
+        if v in (1, 2):
+            raise ValueError(f"junction_horizon must be 0 (off) or >= 3 (a window with an interior), got {v}")
+        return v
+
     @field_validator("unit_quaternion")
     @classmethod
     def _four_dims(cls, v: tuple[int, ...]) -> tuple[int, ...]:
@@ -196,6 +212,22 @@ class AugmentSpec(_Frozen):
     stitch: StitchConfig = Field(default_factory=StitchConfig)
     refine: RefineConfig = Field(default_factory=RefineConfig)
     threads: int = Field(2, gt=0, description="torch/faiss threads per process")
+
+    @model_validator(mode="after")
+    def _junctions_inside_a_segment(self) -> AugmentSpec:
+        j, h = self.refine.junction_horizon, self.stitcher.horizon
+        if j and j >= h:
+            raise ValueError(f"refine.junction_horizon ({j}) must be below stitcher.horizon ({h}), the segment length")
+        return self
+
+    def denoiser_config(self) -> StitcherConfig:
+        """The config the stitcher checkpoint is trained with: `stitcher` itself, or with refine.junction_horizon
+        = J the same model on J-state windows of any displacement (junction windows are short by construction;
+        `stitcher.horizon` stays the segment length the stitching uses)."""
+        j = self.refine.junction_horizon
+        if not j:
+            return self.stitcher
+        return self.stitcher.model_copy(update={"horizon": j, "min_xy_displacement": 0.0})
 
 
 _PROFILES: dict[str, dict[str, dict[str, Any]]] = {

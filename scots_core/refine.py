@@ -6,6 +6,11 @@ states between them. Only the kNN-chosen endpoints survive from the original dat
 given their endpoints, so they are batched across trajectories and positions. Trajectory i's sampling noise
 comes from SeedSequence([seed, i]) alone.
 
+With `junction_horizon` = J (junction refinement), the refined windows are instead the J states centred on
+each junction n(H-1), n = 1..N-1 (positions n(H-1) - (J-1)//2 ... n(H-1) + J-1-(J-1)//2), where the stitched
+trajectory jumps from one chosen window into the next; both endpoints are the data's own states and the
+stitcher, trained on J-state windows, resamples the J-2 between them. Every other state stays real data.
+
 With `unit_quaternion` (antmaze), the torso quaternion of every generated state is renormalised first; with
 `clamp_to_support`, its support dims (antmaze: torso height, joint angles) are clamped into the support's range.
 With `resample_invalid` = R > 0, a window with a state outside the stitcher's support (an xy square of the grid
@@ -60,6 +65,21 @@ def _sample(
     return out
 
 
+def refine_windows(length: int, segment_horizon: int, junction_horizon: int = 0) -> tuple[np.ndarray, int]:
+    """(first position of every refined window, the window length) in a stitched trajectory of `length` states
+    made of `segment_horizon`-state segments: every segment (junction_horizon 0), or the junction_horizon
+    states centred on each junction between two segments."""
+    h = segment_horizon
+    if (length - 1) % (h - 1):
+        raise ValueError(f"trajectory length {length} is not 1 + n*(H-1) for H = {h}")
+    bounds = np.arange((length - 1) // (h - 1) + 1) * (h - 1)
+    if not junction_horizon:
+        return bounds[:-1], h
+    if not 3 <= junction_horizon < h:
+        raise ValueError(f"junction_horizon {junction_horizon} must lie in [3, H) for H = {h}")
+    return bounds[1:-1] - (junction_horizon - 1) // 2, junction_horizon
+
+
 def refine_trajectories(
     stitcher: StitcherModel,
     trajectories: np.ndarray,
@@ -67,25 +87,35 @@ def refine_trajectories(
     seed: int,
     first: int,
     stats: dict[str, int] | None = None,
+    segment_horizon: int | None = None,
 ) -> np.ndarray:
     """[B, L, obs] stitched (trajectory ids first..first+B-1) -> refined [B, L, obs].
 
-    `stats`, if given, receives the counts of windows, redrawn windows and windows left stitched."""
+    `segment_horizon` is the stitching's segment length (default: the stitcher's horizon, which it must be
+    unless `cfg.junction_horizon` is set, and then the stitcher's horizon must be that). `stats`, if given,
+    receives the counts of windows, redrawn windows and windows left stitched."""
     b, length, d = trajectories.shape
-    h = stitcher.cfg.horizon
-    if (length - 1) % (h - 1):
-        raise ValueError(f"trajectory length {length} is not 1 + n*(H-1) for H = {h}")
+    starts, w = refine_windows(length, segment_horizon or stitcher.cfg.horizon, cfg.junction_horizon)
+    if w != stitcher.cfg.horizon:
+        raise ValueError(
+            f"refinement needs {w}-state windows and this stitcher samples {stitcher.cfg.horizon}: train the "
+            "stitcher at that horizon (refine.junction_horizon trains it on junction windows)"
+        )
     support = stitcher.support
     if cfg.resample_invalid and support is None:
         raise ValueError(
             "refine.resample_invalid needs a stitcher saved with its xy support (stitcher.support_resolution > 0); "
             "retrain the stitcher or set refine.resample_invalid=0"
         )
-    n_win = (length - 1) // (h - 1)
-    bounds = np.arange(n_win + 1) * (h - 1)
-    firsts = trajectories[:, bounds[:-1]].reshape(-1, d)  # [B*n_win, d], trajectory-major
-    lasts = trajectories[:, bounds[1:]].reshape(-1, d)
-    noise = np.concatenate([_noise(seed, first + i, 0, (n_win, h, d)) for i in range(b)])
+    refined = trajectories.astype(np.float32, copy=True)
+    n_win = len(starts)
+    if n_win == 0:  # one segment and junction refinement: nothing to refine
+        if stats is not None:
+            stats.update(windows=0, redrawn=0, left_stitched=0)
+        return refined
+    firsts = trajectories[:, starts].reshape(-1, d)  # [B*n_win, d], trajectory-major
+    lasts = trajectories[:, starts + w - 1].reshape(-1, d)
+    noise = np.concatenate([_noise(seed, first + i, 0, (n_win, w, d)) for i in range(b)])
     out = _sample(stitcher, firsts, lasts, noise, cfg)
     redrawn = left = 0
     if cfg.resample_invalid and support is not None:
@@ -95,20 +125,19 @@ def refine_trajectories(
             if len(bad) == 0:
                 break
             trajs = np.unique(bad // n_win)
-            fresh = {int(t): _noise(seed, first + int(t), attempt, (n_win, h, d)) for t in trajs}
-            draw = np.stack([fresh[int(w // n_win)][w % n_win] for w in bad])
+            fresh = {int(t): _noise(seed, first + int(t), attempt, (n_win, w, d)) for t in trajs}
+            draw = np.stack([fresh[int(k // n_win)][k % n_win] for k in bad])
             out[bad] = _sample(stitcher, firsts[bad], lasts[bad], draw, cfg)
             bad = bad[~support.contains_states(out[bad, 1:-1]).all(axis=1)]
-        for w in bad:  # still outside: keep the stitched states of that window
-            t, n = divmod(int(w), n_win)
-            out[w] = trajectories[t, bounds[n] : bounds[n + 1] + 1]
+        for k in bad:  # still outside: keep the stitched states of that window
+            t, n = divmod(int(k), n_win)
+            out[k] = trajectories[t, starts[n] : starts[n] + w]
         left = len(bad)
     if stats is not None:
         stats.update(windows=b * n_win, redrawn=redrawn, left_stitched=left)
-    refined = trajectories.astype(np.float32, copy=True)
-    windows = out.reshape(b, n_win, h, d)
-    for n in range(n_win):
-        refined[:, bounds[n] + 1 : bounds[n + 1]] = windows[:, n, 1:-1]
+    windows = out.reshape(b, n_win, w, d)
+    for n, s0 in enumerate(starts):
+        refined[:, s0 + 1 : s0 + w - 1] = windows[:, n, 1:-1]
     return refined
 
 

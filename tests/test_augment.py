@@ -30,6 +30,19 @@ def test_profiles_and_overrides():
     with pytest.raises(ValueError, match="must look like"):
         parse_overrides(["stitch.beta"])
 
+    # junction refinement: the stitcher checkpoint is the same model on J-state windows of any displacement
+    cpu = augment_spec("cpu")
+    assert cpu.refine.junction_horizon == 0 and cpu.denoiser_config() == cpu.stitcher
+    junction = augment_spec("cpu", overrides={"refine": {"junction_horizon": 9}})
+    model = junction.denoiser_config()
+    assert (model.horizon, model.min_xy_displacement, junction.stitcher.horizon) == (9, 0.0, 26)
+    assert model.model_copy(update={"horizon": 26, "min_xy_displacement": 2.0}) == cpu.stitcher
+    for bad in (1, 2):
+        with pytest.raises(ValueError, match="junction_horizon must be 0"):
+            augment_spec("cpu", overrides={"refine": {"junction_horizon": bad}})
+    with pytest.raises(ValueError, match=r"refine.junction_horizon \(30\) must be below stitcher.horizon \(26\)"):
+        augment_spec("cpu", overrides={"refine": {"junction_horizon": 30}})
+
 
 def test_augment_smoke_through_the_cli(tmp_path, stitch_small):
     _, ds = stitch_small
@@ -77,6 +90,36 @@ def test_augment_smoke_through_the_cli(tmp_path, stitch_small):
     a = np.load(train)["observations"]
     b = np.load(out2 / train.name)["observations"]
     np.testing.assert_allclose(a, b, atol=1e-5)
+
+    # junction refinement: the same φ and inverse dynamics, a stitcher trained on 7-state windows; only the 5
+    # states around each junction are generated, every other state is one of the dataset's own, bit for bit
+    out3 = tmp_path / "aug3"
+    junction = [*args[:3], str(out3), *args[4:], "--phi", str(ck / "phi.pt"), "--invdyn", str(ck / "invdyn.pt")]
+    # (no redraws: the smoke stitcher's draws rarely stay inside the 12 episodes' 0.1-unit support grid)
+    res = runner.invoke(app, [*junction, "--set", "refine.junction_horizon=7", "--set", "refine.resample_invalid=0"])
+    assert res.exit_code == 0, res.output
+    manifest = json.loads((out3 / "manifest.json").read_text())
+    assert manifest["spec"]["refine"]["junction_horizon"] == 7 and manifest["spec"]["stitcher"]["horizon"] == 26
+    from scots_core.checkpoints import load_stitcher
+
+    assert load_stitcher(out3 / "checkpoints" / "stitcher.pt").cfg.horizon == 7
+    obs = np.load(out3 / train.name)["observations"].reshape(spec.stitch.num_train, length, 2)
+    generated = np.zeros(length, bool)
+    for j in range(25, length - 1, 25):
+        generated[j - 2 : j + 3] = True
+    real = {tuple(r) for r in ds.observations.tolist()}
+    assert all(tuple(r) in real for r in obs[:, ~generated].reshape(-1, 2).tolist())
+    assert not any(tuple(r) in real for r in obs[:, generated].reshape(-1, 2).tolist())
+    assert manifest["metrics"]["augmented"]["data/unrefined_window_fraction"] == 0
+    # a stitcher trained for whole windows cannot refine junction windows: a clear error, nothing written
+    out4 = tmp_path / "aug4"
+    reuse = [*args[:3], str(out4), *args[4:], "--phi", str(ck / "phi.pt"), "--stitcher", str(ck / "stitcher.pt")]
+    res = runner.invoke(app, [*reuse, "--set", "refine.junction_horizon=7"])
+    assert res.exit_code == 2 and "--stitcher: the reused stitcher samples 26-state windows" in res.output, res.output
+    assert "junction_horizon" in res.output and "invdyn" not in res.output  # failed before training anything
+    assert not (out4 / "manifest.json").exists()
+    res = runner.invoke(app, [*args[:3], str(out4), *args[4:], "--set", "refine.junction_horizon=26"])
+    assert res.exit_code == 2 and "junction_horizon (26) must be below stitcher.horizon (26)" in res.output
 
 
 def test_augment_bad_input_leaves_nothing(tmp_path):

@@ -255,3 +255,49 @@ def test_bf16_setting_resolves_per_device(monkeypatch):
     assert RefineConfig(bf16="auto").bf16 == "auto"
     with pytest.raises(ValueError):
         RefineConfig(bf16="sometimes")
+
+
+def test_refine_windows_places_every_segment_or_each_junction_window():
+    from scots_core.refine import refine_windows
+
+    starts, w = refine_windows(1001, 26)
+    assert w == 26 and len(starts) == 40 and starts[0] == 0 and starts[-1] == 975
+    starts, w = refine_windows(1001, 26, 7)
+    # centred on the 39 junctions 25, 50, ..., 975: states 22..28 around 25, the first and last state real
+    assert w == 7 and len(starts) == 39
+    np.testing.assert_array_equal(starts, np.arange(1, 40) * 25 - 3)
+    starts, w = refine_windows(1001, 26, 8)  # an even window takes one more state after the junction
+    assert starts[0] == 22 and starts[0] + w - 1 == 29
+    assert len(refine_windows(26, 26, 7)[0]) == 0  # one segment: no junction
+    with pytest.raises(ValueError, match="1 \\+ n\\*\\(H-1\\)"):
+        refine_windows(1000, 26, 7)
+    with pytest.raises(ValueError, match="junction_horizon 26"):
+        refine_windows(1001, 26, 26)
+
+
+def test_junction_refinement_regenerates_only_the_states_around_each_junction(stitch_small):
+    _, ds = stitch_small
+    norm = Normalizer.fit(ds.observations)
+    cfg = TINY.model_copy(update={"horizon": 5, "frame": "start", "clip_denoised": True, "steps": 30})
+    model = train_stitcher(ds, norm, cfg, seed=0).model
+    # 3 stitched trajectories of four 11-state segments (1 + 4*10 states), each segment from another episode, so
+    # every junction at 10, 20, 30 jumps
+    trajs = np.stack([np.concatenate([ds.episode(k + s)[:11][1 if s else 0 :] for s in range(4)]) for k in range(3)])
+    assert trajs.shape[1] == 41
+    rc = RefineConfig(batch_windows=4, junction_horizon=5)
+    stats: dict[str, int] = {}
+    out = refine_trajectories(model, trajs, rc, seed=0, first=0, stats=stats, segment_horizon=11)
+    assert stats == {"windows": 9, "redrawn": 0, "left_stitched": 0}
+    regenerated = np.zeros(41, bool)
+    for j in (10, 20, 30):
+        regenerated[j - 1 : j + 2] = True  # window j-2 .. j+2, endpoints j-2 and j+2 kept
+    np.testing.assert_array_equal(out[:, ~regenerated], trajs[:, ~regenerated])  # the data's own states, bit for bit
+    assert not np.isclose(out[:, regenerated], trajs[:, regenerated]).all(axis=-1).any()
+    # chunk invariance: the same trajectories as part of another chunk get the same noise
+    again = refine_trajectories(model, trajs[1:], rc, seed=0, first=1, segment_horizon=11)
+    np.testing.assert_allclose(again, out[1:], rtol=1e-5, atol=1e-6)
+    # the stitcher's horizon must be the window refinement needs
+    with pytest.raises(ValueError, match="needs 5-state windows and this stitcher samples 11"):
+        refine_trajectories(replace(model, cfg=model.cfg.model_copy(update={"horizon": 11})), trajs, rc, 0, 0, None, 11)
+    with pytest.raises(ValueError, match="needs 11-state windows and this stitcher samples 5"):
+        refine_trajectories(model, trajs, RefineConfig(), 0, 0, None, 11)
