@@ -206,6 +206,63 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
     return text
 
 
+def _git_commit() -> str:
+    import subprocess
+
+    try:
+        root = Path(__file__).resolve().parents[1]
+        return subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"], text=True).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def export(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, ...], command: str) -> dict[str, Any]:
+    """Every finished cell's record in one self-describing dict: the commit and command that wrote the export, and
+    per cell and seed the success, the per-task successes, the evaluation's seed, budget and planning settings,
+    the resolved training config and its hash, the training and evaluation seconds, and the augmentation's
+    config hash for SCoTS data."""
+    cells: dict[str, Any] = {}
+    augmentations: dict[str, Any] = {}
+    for maze in mazes:
+        env = parse_dataset_name(dataset_name(maze)).env_id
+        for variant in ("augmented", "augmented-norefine"):
+            manifest = out / maze / variant / "manifest.json"
+            if manifest.exists():
+                m = json.loads(manifest.read_text())
+                augmentations[f"{maze}/{variant}"] = {"config_hash": m["config_hash"], "spec": m["spec"]}
+        for agent in agents:
+            for data in variants:
+                per_seed: dict[str, Any] = {}
+                for f in sorted((out / maze / data).glob(f"{agent}-s*/eval-{env}.json")):
+                    ev = json.loads(f.read_text())
+                    meta = json.loads((f.parent / "config.json").read_text())
+                    run = f.with_name(f"eval-{env}.run.json")
+                    per_seed[f.parent.name.rsplit("-", 1)[1]] = {
+                        "success": 100 * ev["success"],
+                        "per_task": {k: 100 * v["success"] for k, v in ev.get("tasks", {}).items()},
+                        "eval": {k: ev.get(k) for k in ("episodes", "seed", "max_steps", "planning")},
+                        "eval_seconds": json.loads(run.read_text()).get("seconds") if run.exists() else None,
+                        "train_seconds": meta.get("train_seconds"),
+                        "config_hash": meta.get("config_hash"),
+                        "config": meta.get("config"),
+                        "controller": meta.get("controller"),
+                    }
+                if per_seed:
+                    vals = [c["success"] for c in per_seed.values()]
+                    cells[f"{maze}/{data}/{agent}"] = {
+                        "mean": float(np.mean(vals)),
+                        "std": float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0,
+                        "seeds": per_seed,
+                    }
+    return {
+        "commit": _git_commit(),
+        "date": time.strftime("%Y-%m-%d"),
+        "command": command,
+        "augmentations": augmentations,
+        "cells": cells,
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"], help="agent profile")
@@ -230,6 +287,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, default=Path("runs/repro"))
     p.add_argument("--data-dir", type=Path, default=Path("runs/data"))
     p.add_argument("--table-only", action="store_true", help="only print the table of what is done")
+    p.add_argument(
+        "--export",
+        type=Path,
+        default=None,
+        help="also write every finished cell (per seed and task, with its resolved config) and the commit and "
+        "command to this JSON file (e.g. bench/results/...)",
+    )
     args = p.parse_args(argv)
     for key in args.datasets:
         parse_dataset_name(dataset_name(key))  # fail on an unknown name before any work
@@ -249,6 +313,10 @@ def main(argv: list[str] | None = None) -> None:
                         run_cell(ck, agent, files[data], kind.env_id, args, seed, controller)
     variants = tuple(v for v in VARIANTS if v in args.data or v in ("original", "scots"))
     print(table(args.out, args.datasets, args.agents, variants))
+    if args.export is not None:
+        command = "python experiments/reproduce.py " + " ".join(sys.argv[1:] if argv is None else argv)
+        args.export.write_text(json.dumps(export(args.out, args.datasets, args.agents, variants, command), indent=1))
+        print(f"exported {args.export}")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,34 @@ def test_reproduce_table_reads_each_cells_record_only(tmp_path):
     assert cells["medium/original/hiql"] == {"s0": 20.0, "s1": 40.0} and cells["medium/scots/hiql"] == {"s0": 50.0}
 
 
+def test_reproduce_export_records_each_cell_with_its_config_and_the_command(tmp_path):
+    reproduce = _script("reproduce")
+    for seed, success in ((0, 0.2), (1, 0.4)):
+        ck = tmp_path / "medium" / "original" / f"hiql-s{seed}"
+        ck.mkdir(parents=True)
+        ev = {"success": success, "episodes": 50, "seed": 1000 + seed, "max_steps": 1000, "planning": None}
+        ev["tasks"] = {"1": {"success": success, "episodes": 10}}
+        (ck / "eval-pointmaze-medium-v0.json").write_text(json.dumps(ev))
+        (ck / "eval-pointmaze-medium-v0.run.json").write_text(json.dumps({"seconds": 3.0}))
+        meta = {"config_hash": f"h{seed}", "config": {"agent": "hiql", "steps": 5}, "train_seconds": 7.5}
+        (ck / "config.json").write_text(json.dumps(meta))
+    (tmp_path / "medium" / "augmented").mkdir(parents=True)
+    (tmp_path / "medium" / "augmented" / "manifest.json").write_text(json.dumps({"config_hash": "a", "spec": {}}))
+    out = tmp_path / "export.json"
+    reproduce.main(
+        ["--table-only", "--datasets", "medium", "--agents", "hiql", "--out", str(tmp_path), "--export", str(out)]
+    )
+    res = json.loads(out.read_text())
+    assert res["command"].endswith(f"--export {out}") and res["commit"] and res["date"]
+    assert res["augmentations"] == {"medium/augmented": {"config_hash": "a", "spec": {}}}
+    cell = res["cells"]["medium/original/hiql"]
+    assert cell["mean"] == 30.0 and abs(cell["std"] - 14.142) < 1e-3
+    s1 = cell["seeds"]["s1"]
+    assert s1["success"] == 40.0 and s1["per_task"] == {"1": 40.0} and s1["eval"]["seed"] == 1001
+    assert (s1["config_hash"], s1["train_seconds"], s1["eval_seconds"], s1["config"]["steps"]) == ("h1", 7.5, 3.0, 5)
+    assert "medium/scots/hiql" not in res["cells"]  # no finished cell, no entry
+
+
 def test_hd_plans_judges_and_evaluates_each_planning_setting(tmp_path, stitch_small):
     _, ds = stitch_small
     data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
