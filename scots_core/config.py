@@ -295,7 +295,10 @@ _FAMILY_PROFILES: dict[tuple[str, str], dict[str, dict[str, Any]]] = {
         # clamp the torso height and joint angles into the data's range (the joint limits): generated joint angles
         # overshoot it in 70 % of windows of the 12000-step stitcher; redrawing those left 71 % of the windows
         # stitched (docs/results/antmaze-augment.md)
-        "refine": {"unit_quaternion": ANT_TORSO_QUATERNION, "clamp_to_support": True},
+        # junction refinement: the unrefined data's replay error sits at the junctions (xy 0.87 each, 0.034 per
+        # step overall), so only the 5 states around each are redrawn (7-state stitcher, real endpoints): xy replay
+        # 0.085 -> 0.024 per step, junction 0.37 -> 0.10, same reach (docs/results/antmaze-augment.md)
+        "refine": {"unit_quaternion": ANT_TORSO_QUATERNION, "clamp_to_support": True, "junction_horizon": 7},
         # the support: the xy grid plus the torso height and joint angles' range in the data (min / max);
         # clamp each position to the displacement range data windows show that many steps from either endpoint:
         # bridging real windows, the first step shrinks 0.65 -> 0.33 (data 0.16), its xy replay error 0.59 -> 0.28

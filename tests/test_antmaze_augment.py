@@ -67,6 +67,9 @@ def test_profiles_switch_on_the_ant_checks_only_on_antmaze():
     assert point.refine.unit_quaternion == () and point.stitcher.support_dims == ()
     paper = augment_spec("paper", 0, None, "antmaze-large-stitch-v0.npz")
     assert paper.stitcher.steps == 1_000_000 and paper.refine.unit_quaternion == ()  # the release's values
+    # junction refinement on antmaze's cpu profile only: the stitcher checkpoint is trained on 7-state windows
+    assert (ant.refine.junction_horizon, ant.denoiser_config().horizon, ant.stitcher.horizon) == (7, 7, 26)
+    assert point.refine.junction_horizon == 0 and paper.refine.junction_horizon == 0
     assert (
         augment_spec("cpu", 0, {"refine": {"unit_quaternion": []}}, "antmaze-medium-stitch-v0").refine.unit_quaternion
         == ()
