@@ -139,6 +139,11 @@ def train_models(
     wanted = set(only) if only is not None else set(CHECKPOINT_FILES)
     torch.set_num_threads(spec.threads)
     checkpoints = checkpoints or {}
+    # a reused stitcher is loaded (and its horizon checked) before anything trains
+    reused_stitcher = None
+    if "stitcher" in checkpoints and "stitcher" in wanted:
+        reused_stitcher = load_stitcher(checkpoints["stitcher"], dev)
+        _check_stitcher_horizon(reused_stitcher, spec)
     ck_dir.mkdir(parents=True, exist_ok=True)
     normalizer = Normalizer.fit(original.observations)
     timings: dict[str, float] = {}
@@ -165,9 +170,8 @@ def train_models(
 
     def stitcher() -> None:
         cfg = spec.denoiser_config()  # with refine.junction_horizon: the same model on junction-length windows
-        if "stitcher" in checkpoints:
-            model = load_stitcher(checkpoints["stitcher"], dev)
-            _check_stitcher_horizon(model, spec)
+        if reused_stitcher is not None:
+            model = reused_stitcher
         else:
             model = train_stitcher(original, normalizer, cfg, spec.seed, hook("stitcher"), device=dev).model
         save_stitcher(ck_dir / CHECKPOINT_FILES["stitcher"], model, original.obs_dim)
@@ -359,7 +363,6 @@ def augment(
     env_id = parse_env_id(env_name or name)[1]  # fail before any work on an unknown env
     report = progress or (lambda stage, done, total: None)
     original = load_npz(dataset_path)
-    check_checkpoints(spec, checkpoints)
     out_dir.mkdir(parents=True, exist_ok=True)
     stage_dir = Path(tempfile.mkdtemp(prefix=".augment-", dir=out_dir))
     history: dict[str, list[tuple[int, dict[str, float]]]] = {}

@@ -73,20 +73,13 @@ _HD_LEVEL_PROFILES: dict[str, dict[str, Any]] = {
 # the DiT's 3000 x 64 time (358 vs 407 s). Its plans stay inside the maze more (subgoals in walls 9.8 -> 6.8 %,
 # largest subgoal step 9.8 -> 5.0, the data's own 5.25; experiments/hd_levels.py), and HD on medium SCoTS data,
 # seed 0, went 42 -> 82 % (docs/results/hd-plans.md)
-_HD_HIGH_PROFILES: dict[str, dict[str, Any]] = {
-    "paper": {},
-    "cpu": {"denoiser": "mlp", "d_model": 256, "depth": 3, "batch_size": 256, "steps": 20_000, "lr": 1e-3},
-    "smoke": {},
-}
+_HD_MLP_LEVEL: dict[str, Any] = {"denoiser": "mlp", "d_model": 256, "depth": 3, "batch_size": 256, "lr": 1e-3}
+_HD_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {**_HD_MLP_LEVEL, "steps": 20_000}, "smoke": {}}
 # What the low level changes on top of the level profile. cpu: the same residual MLP over the flattened 26 x 2
 # window instead of the DiT; the DiT's dense plans stepped 0.53 on average (max 2.28, the data's max 0.77), the
 # MLP's 0.15 (max 0.62), and with the MLP high level HD on medium SCoTS data, seed 0, best of 8, went 84 -> 92 %
 # (plan points in walls 7.0 -> 2.2 %); an evaluation samples in 28 s instead of ~1000 s (docs/results/hd-plans.md)
-_HD_LOW_PROFILES: dict[str, dict[str, Any]] = {
-    "paper": {},
-    "cpu": {"denoiser": "mlp", "d_model": 256, "depth": 3, "batch_size": 256, "steps": 10_000, "lr": 1e-3},
-    "smoke": {},
-}
+_HD_LOW_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {**_HD_MLP_LEVEL, "steps": 10_000}, "smoke": {}}
 # HD planning settings per profile. cpu: follow the best of 16 plans (the one least outside the data's xy support);
 # a CPU-trained planner still draws some plans that cross walls: with both MLP levels on medium SCoTS data (seed 0)
 # plan points in walls are 7.1 % with 1 plan, 2.2 % with 8, 1.3 % with 16, 1.1 % with 32 (docs/results/hd-plans.md).
