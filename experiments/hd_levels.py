@@ -136,27 +136,29 @@ def main(argv: list[str] | None = None) -> None:
     results["data_subgoal_step"] = {"mean": float(step.mean()), "max": float(step.max())}
     for spec in args.variant or ["cpu="]:
         name, _, text = spec.partition("=")
-        over = parse_overrides([x for x in text.split(",") if x.strip()])
+        over = parse_overrides([x for x in text.split(";" if ";" in text else ",") if x.strip()])
+        strides = over.pop("high_strides", None) or base.subgoal_stride  # an HD field, not one of `high`
         cfg = StitcherConfig.model_validate({**base.high.model_dump(), "horizon": horizon, **over})
         path = args.work / name / "high.pt"
         meta_path = path.with_suffix(".json")
         meta = json.loads(meta_path.read_text()) if path.exists() and meta_path.exists() else {}
-        if meta.get("cfg") == cfg.model_dump(mode="json"):
+        if meta.get("cfg") == cfg.model_dump(mode="json") and meta.get("strides", base.subgoal_stride) == strides:
             model, seconds = load_stitcher(path), meta["train_seconds"]
         else:
             t0 = time.perf_counter()
-            model = train_stitcher(ds, norm, cfg, args.seed, stride=base.subgoal_stride, prefix="hd_high").model
+            model = train_stitcher(ds, norm, cfg, args.seed, stride=strides, prefix="hd_high").model
             seconds = time.perf_counter() - t0
             path.parent.mkdir(parents=True, exist_ok=True)
             save_stitcher(path, model, 2)
-            meta_path.write_text(json.dumps({"cfg": cfg.model_dump(mode="json"), "train_seconds": seconds}))
+            meta = {"cfg": cfg.model_dump(mode="json"), "strides": strides, "train_seconds": seconds}
+            meta_path.write_text(json.dumps(meta))
         print(f"{name}: trained in {seconds:.0f} s", flush=True)
         for samp in args.sampling or [""]:
             s_over = parse_overrides([x for x in samp.split(",") if x.strip()])
             m = replace(model, cfg=model.cfg.model_copy(update=s_over))
             key = name + (f" ({samp})" if samp else "")
             r = judge_high(m, geo, args.plans, args.seed)
-            r.update({"overrides": over, "sampling": s_over, "train_seconds": seconds})
+            r.update({"overrides": over, "strides": strides, "sampling": s_over, "train_seconds": seconds})
             results["variants"][key] = r
     table = Table(title=f"HD high level on {args.data.name}: {args.plans} subgoal plans per task x 5, {args.env}")
     for col in (

@@ -146,7 +146,8 @@ def run_cell(
             over["controller"]["agent"] = json.loads((controller / "config.json").read_text())["agent"]
     cfg = agent_config(agent, args.profile, data, over)
     if (ck / "config.json").exists():  # resuming: a cell trained with another config is not this cell
-        saved = json.loads((ck / "config.json").read_text())["config"]
+        # validated first, so a field added since (its default = the old behaviour) does not make it another cell
+        saved = type(cfg).model_validate(json.loads((ck / "config.json").read_text())["config"]).model_dump(mode="json")
         if _without_threads(saved) != _without_threads(cfg.model_dump(mode="json")):
             raise SystemExit(
                 f"{ck} was trained with another config than `--profile {args.profile}` resolves to now"

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import copy
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -207,18 +207,34 @@ def build_dit(obs_dim: int, cfg: StitcherConfig) -> Denoiser:
     return DiT1D(obs_dim, cfg.horizon, cfg.d_model, cfg.depth, cfg.heads, cfg.mlp_ratio, cond_dim)
 
 
+def _window_starts(dataset: Dataset, cfg: StitcherConfig, span: int, prefix: str) -> np.ndarray:
+    """The first rows of the `span`-row windows training draws from: all of them, or with `min_xy_displacement`
+    those that move at least that far in xy (an error if some exist and none does)."""
+    starts = dataset.window_starts(span)
+    if cfg.min_xy_displacement > 0 and len(starts):
+        moved = dataset.window_displacement(starts, span) >= cfg.min_xy_displacement
+        if not moved.any():
+            raise ValueError(
+                f"no {span}-row window moves >= {cfg.min_xy_displacement} in xy: lower {prefix}.min_xy_displacement"
+            )
+        starts = starts[moved]
+    return starts
+
+
 def train_stitcher(
     dataset: Dataset,
     normalizer: Normalizer,
     cfg: StitcherConfig,
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
-    stride: int = 1,
+    stride: int | Sequence[int] = 1,
     prefix: str = "stitcher",
     device: DeviceLike = None,
 ) -> StitcherResult:
     """Train on windows of H states `stride` rows apart ((H-1)·stride + 1 rows of one episode each); the
-    stitcher uses stride 1, the Hierarchical Diffuser's high level uses stride 25 (subgoals).
+    stitcher uses stride 1, the Hierarchical Diffuser's high level uses stride 25 (subgoals). With several
+    strides, each batch is drawn at one of them (uniformly, among those some episode is long enough for), so the
+    model learns windows that span more of an episode; one stride draws exactly what the int does.
 
     Windows, times and noise are drawn on the CPU and moved to `device`; the frame scale and the bounds are
     computed on the CPU copy of the data, so they are the same on every device."""
@@ -226,19 +242,17 @@ def train_stitcher(
     retain_freed_memory()
     torch.manual_seed(seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xD1F]))
-    span = (cfg.horizon - 1) * stride + 1
-    starts = dataset.window_starts(span)
-    if len(starts) == 0:
+    strides = [stride] if isinstance(stride, int) else sorted({int(s) for s in stride})
+    if not strides or strides[0] < 1:
+        raise ValueError(f"{prefix}: strides must be >= 1, got {stride}")
+    windows = [(s, _window_starts(dataset, cfg, (cfg.horizon - 1) * s + 1, prefix)) for s in strides]
+    windows = [(s, w) for s, w in windows if len(w)]  # a longer stride may fit no episode: it is left out
+    if not windows:
+        span = (cfg.horizon - 1) * strides[0] + 1
         raise ValueError(f"no episode has {span} rows: lower {prefix}.horizon")
-    if cfg.min_xy_displacement > 0:
-        moved = dataset.window_displacement(starts, span) >= cfg.min_xy_displacement
-        if not moved.any():
-            raise ValueError(
-                f"no {span}-row window moves >= {cfg.min_xy_displacement} in xy: lower {prefix}.min_xy_displacement"
-            )
-        starts = starts[moved]
+    starts = windows[0][1]
     obs = torch.from_numpy(normalizer.normalize(dataset.observations))
-    offsets = torch.arange(cfg.horizon) * stride
+    offsets = torch.arange(cfg.horizon) * windows[0][0]
     frame = None
     if cfg.frame == "start":  # fitted on up to 20k windows drawn from their own stream (training draws unchanged)
         probe = np.random.default_rng(np.random.SeedSequence([seed, 0xF4A])).choice(starts, min(len(starts), 20_000))
@@ -246,14 +260,16 @@ def train_stitcher(
         frame = StartFrame.fit(probe_windows)
     model = build_dit(dataset.obs_dim, cfg).to(dev)  # initialised on the CPU
     ema = copy.deepcopy(model).requires_grad_(False).eval()
-    obs_dev, offsets_dev = obs.to(dev), offsets.to(dev)
+    obs_dev = obs.to(dev)
+    offsets_dev = [(torch.arange(cfg.horizon) * s).to(dev) for s, _ in windows]
     frame_dev = None if frame is None else StartFrame(frame.scale.to(dev))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1))
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
     model.train()
     for step in range(1, cfg.steps + 1):
-        rows = to_tensor(rng.choice(starts, size=cfg.batch_size), dev)[:, None] + offsets_dev
+        k = int(rng.integers(len(windows))) if len(windows) > 1 else 0  # one stride: the int's draws, unchanged
+        rows = to_tensor(rng.choice(windows[k][1], size=cfg.batch_size), dev)[:, None] + offsets_dev[k]
         x0 = obs_dev[rows]
         if cfg.mask_strategy:
             x0 = apply_mask_strategy(x0, int(rng.integers(cfg.horizon - 1)))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -89,6 +91,35 @@ def test_pointer_advances_by_pointer_step_and_replans(hd_models):
     assert len(calls) == 2 and rec.goals[-1][0] == 10
 
 
+def test_skip_outside_sends_the_controller_past_plan_points_outside_the_support(hd_models):
+    _, high, low, cfg = hd_models
+    # a support of the strip 0 <= x < 101 along y in [0, 1), with the squares of x in [12, 27) left empty (a wall)
+    xs = np.concatenate([np.arange(0.0, 12.0, 0.1), np.arange(27.0, 101.0, 0.1)])
+    support = XYSupport.fit(np.stack([xs, np.full(len(xs), 0.5)], -1), resolution=0.5)
+    line = np.stack([np.arange(101.0), np.full(101, 0.5)], -1)  # the plan walks x = 0, 1, ..., 100
+    assert not support.contains(line[12:27]).any() and support.contains(line[:12]).all()
+    for skip, first, second in ((False, 10, 20), (True, 10, 27)):
+        rec = _Recorder()
+        planner = HDPlanner(high, low, rec, cfg.model_copy(update={"skip_outside": skip}))
+        planner.high = dataclasses.replace(high, support=support)  # the trained high level, with this support
+        planner.plan = lambda xy, goal_xy, rng: line  # type: ignore[method-assign]
+        planner.reset(np.array([100.0, 0.5]), np.random.default_rng(0))
+        planner.act(np.array([0.0, 0.5]))  # step 0: pointer 10, inside the support
+        assert rec.goals[-1][0] == first
+        planner.act(np.array([9.5, 0.5]))  # reached: pointer 20, in the wall; skip_outside moves on to 27
+        assert rec.goals[-1][0] == second
+        planner.act(np.array([second - 0.5, 0.5]))  # reached: advance pointer_step from where it points
+        assert rec.goals[-1][0] == second + 10
+    with pytest.raises(ValueError, match=r"skip_outside.*high\.support_resolution"):
+        agent_config(
+            "hd", "smoke", "pointmaze-medium-stitch-v0.npz", {"skip_outside": True, "high": {"support_resolution": 0}}
+        )
+    no_support = cfg.model_copy(update={"high": cfg.high.model_copy(update={"support_resolution": 0})})
+    with pytest.raises(ValueError, match="trained without one"):
+        with_planning(no_support, {"skip_outside": True})
+    assert with_planning(cfg, {"skip_outside": True}).skip_outside
+
+
 def test_path_outside_fraction_counts_the_length_of_a_jump_across_empty_squares():
     # data fills two 1 x 1 rooms, [0, 1) and [3, 4) along x, with an empty gap (a wall) between them
     g = np.arange(0.0, 1.0, 0.05)
@@ -173,3 +204,55 @@ def test_the_plan_support_survives_a_checkpoint_round_trip_in_both_formats(hd_mo
     legacy = stitcher_from_state({**state, "support": old}, "cpu").support
     assert legacy is not None
     np.testing.assert_array_equal(legacy.occupied, high.support.occupied)
+
+
+def _weights(model) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in model.ema.parameters()]
+
+
+def test_training_at_several_strides_leaves_out_those_no_episode_fits(stitch_small):
+    from scots_core.datasets import Normalizer
+    from scots_core.diffusion import train_stitcher
+
+    _, ds = stitch_small
+    xy = Dataset(ds.observations[:, :2].copy(), ds.actions, ds.terminals)
+    norm = Normalizer.fit(xy.observations)
+    cfg = agent_config("hd", "smoke", "pointmaze-medium-stitch-v0.npz").high.model_copy(update={"horizon": 9})
+    # 201-row episodes: 9 subgoals fit at stride 25 (201 rows), not at 30 (241 rows)
+    one = train_stitcher(xy, norm, cfg, seed=0, stride=25).model
+    listed = train_stitcher(xy, norm, cfg, seed=0, stride=[25]).model
+    left_out = train_stitcher(xy, norm, cfg, seed=0, stride=[25, 30]).model
+    for a, b, c in zip(_weights(one), _weights(listed), _weights(left_out), strict=True):
+        assert torch.equal(a, b) and torch.equal(a, c)  # the same draws: one stride is the int
+    short = cfg.model_copy(update={"horizon": 4})  # 76 / 91 rows: both strides fit, so batches differ
+    both = train_stitcher(xy, norm, short, seed=0, stride=[25, 30]).model
+    single = train_stitcher(xy, norm, short, seed=0, stride=25).model
+    assert any(not torch.equal(a, b) for a, b in zip(_weights(both), _weights(single), strict=True))
+    with pytest.raises(ValueError, match="no episode has 241 rows"):
+        train_stitcher(xy, norm, cfg, seed=0, stride=[30, 35])
+    with pytest.raises(ValueError, match="strides must be >= 1"):
+        train_stitcher(xy, norm, cfg, seed=0, stride=[0, 25])
+
+
+def test_hd_strides_are_validated_and_reach_both_levels(stitch_small, monkeypatch):
+    import scots_core.agents.hd as hd
+
+    with pytest.raises(ValueError, match="high_strides: the smallest must be subgoal_stride"):
+        agent_config("hd", "smoke", "pointmaze-medium-stitch-v0.npz", {"high_strides": [30, 50]})
+    with pytest.raises(ValueError, match="low_strides: the smallest must be 1"):
+        agent_config("hd", "smoke", "pointmaze-medium-stitch-v0.npz", {"low_strides": [2]})
+    cfg = agent_config(
+        "hd", "smoke", "pointmaze-medium-stitch-v0.npz", {"high_strides": [25, 50], "low_strides": [1, 2]}
+    )
+    seen = {}
+    real = hd.train_stitcher
+
+    def spy(dataset, normalizer, level_cfg, seed, on_log=None, stride=1, prefix="", device=None):
+        seen[prefix] = stride
+        return real(dataset, normalizer, level_cfg, seed, on_log, stride=stride, prefix=prefix, device=device)
+
+    monkeypatch.setattr(hd, "train_stitcher", spy)
+    train_hd_diffusers(stitch_small[1], cfg, seed=0)
+    assert seen == {"hd_high": (25, 50), "hd_low": (1, 2)}
+    paper = agent_config("hd", "paper", "pointmaze-medium-stitch-v0.npz")
+    assert paper.high_strides == () and paper.low_strides == ()  # the paper: one stride per level

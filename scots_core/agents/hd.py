@@ -18,6 +18,8 @@ the maze map: a plan through a wall crosses squares no training state ever occup
 Execution: the controller (GCIQL for pointmaze and antmaze explore, CRL for antmaze stitch) is given the current
 observation with its xy replaced by plan[p]; the pointer p starts at `pointer_step` (10 with GCIQL, 5 with CRL)
 and advances by it, clamped to the plan's end, whenever ||xy - plan[p]|| <= `goal_tol` (1.0 GCIQL, 3.0 CRL).
+With `skip_outside`, a p whose point lies outside the xy support moves on to the next point inside it: a
+subgoal in a wall can never be reached, and the controller would push against the wall until the next replan.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ CONTROLLER_TRACKING: dict[str, dict[str, float]] = {
     "crl": {"pointer_step": 5, "goal_tol": 3.0},
 }
 # the fields that change how a trained planner acts, not what it learnt: evaluation may override them
-PLANNING_FIELDS: tuple[str, ...] = ("plan_samples", "replan_every", "pointer_step", "goal_tol")
+PLANNING_FIELDS: tuple[str, ...] = ("plan_samples", "replan_every", "pointer_step", "goal_tol", "skip_outside")
 ControllerConfig = Annotated[GCIQLConfig | CRLConfig, Field(discriminator="agent")]
 
 
@@ -63,6 +65,16 @@ class HDConfig(BaseModel):
         default_factory=lambda: StitcherConfig(horizon=26, **LEVEL_DEFAULTS), description="Low-level diffuser, dense xy"
     )
     subgoal_stride: int = Field(25, gt=0, description="Dense steps between consecutive high-level subgoals")
+    high_strides: tuple[int, ...] = Field(
+        (),
+        description="Train the high level on windows at these subgoal strides (one drawn per batch; the smallest "
+        "must be subgoal_stride), so its plans learn to span more of an episode. () = subgoal_stride only (the paper)",
+    )
+    low_strides: tuple[int, ...] = Field(
+        (),
+        description="Train the low level on 26-state windows at these row strides (the smallest must be 1), so it "
+        "can fill the longer gaps between subgoals of high_strides. () = stride 1 only (the paper)",
+    )
     replan_every: int = Field(50, gt=0, description="Env steps between plans")
     pointer_step: int = Field(10, gt=0, description="Subgoal pointer start and advance (low_horizon; 5 for CRL)")
     goal_tol: float = Field(1.0, gt=0, description="Pointer advances when xy is this close to the subgoal (3 for CRL)")
@@ -76,12 +88,23 @@ class HDConfig(BaseModel):
         description="Plans sampled per replan; the one least outside the data's xy support is followed "
         "(needs high.support_resolution > 0). 1 = the paper",
     )
+    skip_outside: bool = Field(
+        False,
+        description="Never send the controller to a plan point outside the data's xy support: the pointer moves on "
+        "to the next point inside it (needs high.support_resolution > 0). False = the paper",
+    )
     threads: int = Field(2, gt=0, description="torch threads while training")
 
     @model_validator(mode="after")
     def _plan_selection_needs_a_support(self) -> HDConfig:
         if self.plan_samples > 1 and not self.high.support_resolution:
             raise ValueError("plan_samples > 1 scores plans on the data's xy support: set high.support_resolution > 0")
+        if self.skip_outside and not self.high.support_resolution:
+            raise ValueError("skip_outside reads the data's xy support: set high.support_resolution > 0")
+        if self.high_strides and min(self.high_strides) != self.subgoal_stride:
+            raise ValueError(f"high_strides: the smallest must be subgoal_stride ({self.subgoal_stride})")
+        if self.low_strides and min(self.low_strides) != 1:
+            raise ValueError("low_strides: the smallest must be 1 (the dense plan's own spacing)")
         return self
 
 
@@ -113,10 +136,10 @@ def train_hd_diffusers(
     if h != cfg.high.horizon:
         cfg = cfg.model_copy(update={"high": cfg.high.model_copy(update={"horizon": h})})
     norm = Normalizer.fit(xy.observations)
-    high = train_stitcher(
-        xy, norm, cfg.high, seed, on_log, stride=cfg.subgoal_stride, prefix="hd_high", device=dev
-    ).model
-    low = train_stitcher(xy, norm, cfg.low, seed + 1, on_log, prefix="hd_low", device=dev).model
+    high_stride = cfg.high_strides or cfg.subgoal_stride
+    high = train_stitcher(xy, norm, cfg.high, seed, on_log, stride=high_stride, prefix="hd_high", device=dev).model
+    low_stride = cfg.low_strides or 1
+    low = train_stitcher(xy, norm, cfg.low, seed + 1, on_log, stride=low_stride, prefix="hd_low", device=dev).model
     return high, low, cfg
 
 
@@ -127,6 +150,7 @@ class HDPlanner:
     def __init__(self, high: StitcherModel, low: StitcherModel, controller: GCAgent, cfg: HDConfig):
         self.high, self.low, self.controller, self.cfg = high, low, controller, cfg
         self.plan_xy = np.zeros((0, 2))
+        self.plan_inside = np.zeros(0, dtype=bool)  # per plan point: inside the xy support (skip_outside)
         self.pointer, self.t = 0, 0
         self.goal = np.zeros(2)
         self.rng = np.random.default_rng(0)
@@ -156,13 +180,26 @@ class HDPlanner:
     def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
         self.goal, self.rng, self.t = np.asarray(goal, np.float64), rng, 0
 
+    def target(self, pointer: int) -> int:
+        """The plan index the controller is sent to for `pointer`: `pointer` itself, or with `skip_outside` the
+        first index from it whose point lies inside the xy support (the plan's end if none does)."""
+        if not self.cfg.skip_outside:
+            return pointer
+        later = np.flatnonzero(self.plan_inside[pointer:])
+        return pointer + int(later[0]) if len(later) else len(self.plan_xy) - 1
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         xy = obs[:2]
         if self.t % self.cfg.replan_every == 0:
             self.plan_xy = self.plan(xy, self.goal[:2], self.rng)
-            self.pointer = min(self.cfg.pointer_step, len(self.plan_xy) - 1)
+            if self.cfg.skip_outside:
+                support = self.high.support
+                if support is None:
+                    raise ValueError("skip_outside needs an HD checkpoint with an xy support (high.support_resolution)")
+                self.plan_inside = support.contains(self.plan_xy)
+            self.pointer = self.target(min(self.cfg.pointer_step, len(self.plan_xy) - 1))
         elif np.linalg.norm(xy - self.plan_xy[self.pointer]) <= self.cfg.goal_tol:
-            self.pointer = min(self.pointer + self.cfg.pointer_step, len(self.plan_xy) - 1)
+            self.pointer = self.target(min(self.pointer + self.cfg.pointer_step, len(self.plan_xy) - 1))
         self.t += 1
         sub_goal = np.array(obs, np.float32)
         sub_goal[:2] = self.plan_xy[self.pointer]
@@ -178,6 +215,11 @@ def with_planning(cfg: HDConfig, planning: dict[str, Any]) -> HDConfig:
     if isinstance(samples, int) and samples > 1 and not cfg.high.support_resolution:
         raise ValueError(
             "plan_samples > 1 scores plans on the data's xy support, and this HD was trained without one "
+            "(high.support_resolution = 0): retrain it with high.support_resolution > 0"
+        )
+    if planning.get("skip_outside") is True and not cfg.high.support_resolution:
+        raise ValueError(
+            "skip_outside reads the data's xy support, and this HD was trained without one "
             "(high.support_resolution = 0): retrain it with high.support_resolution > 0"
         )
     unknown = sorted(set(planning) - set(PLANNING_FIELDS))
