@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import re
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> None:
     results["data_subgoal_step"] = {"mean": float(step.mean()), "max": float(step.max())}
     for spec in args.variant or ["cpu="]:
         name, _, text = spec.partition("=")
-        over = parse_overrides([x for x in text.split(";" if ";" in text else ",") if x.strip()])
+        over = parse_overrides([x for x in re.split(r",(?![^\[]*\])", text) if x.strip()])  # not inside [..]
         strides = over.pop("high_strides", None) or base.subgoal_stride  # an HD field, not one of `high`
         cfg = StitcherConfig.model_validate({**base.high.model_dump(), "horizon": horizon, **over})
         path = args.work / name / "high.pt"
