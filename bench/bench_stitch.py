@@ -6,7 +6,10 @@ states, distances to the visited set, scores, argmax. It runs with faiss on 1 th
 per the performance notes). The batched loop (`scots_core.stitching.stitch_chunk`) advances a whole chunk of
 trajectories per step with one batched search and precomputed pool embeddings.
 
-Both use the same pool and the same φ (the paper's 512-512-512 -> 32 MLP; weights do not change the cost).
+Both use the same pool and the same φ (the paper's 512-512-512 -> 32 MLP, untrained). Its weights do not change
+faiss's cost (a flat scan), but they do change the k-d tree's: an untrained φ's embeddings fill their 32
+dimensions, a trained φ's have a low intrinsic dimension, where the tree prunes well (on the antmaze pool: 122
+segment steps/s here, ~1600 in the `cpu` profile's own run with its trained φ).
 The baseline is timed on a subset of trajectories (it would take hours on all), so both are reported as
 segment steps per second. Usage:
     .venv/bin/python bench/bench_stitch.py [--pools 100000 300000 1000000] [--trajs 100 1000 5500]

@@ -6,19 +6,19 @@ already. Imported by the scripts in this folder (run as `python bench/NAME.py`, 
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from scots_core.provenance import git_commit
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def commit() -> str:
-    """The short commit of the tree the benchmark ran from ('' outside a git checkout)."""
-    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    return out.stdout.strip()
+    """The short commit of the tree the benchmark ran from (`+dirty` with uncommitted changes)."""
+    return git_commit(short=True)
 
 
 def save(out: Path, result: Any) -> None:

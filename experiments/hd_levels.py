@@ -50,6 +50,7 @@ from scots_core.diffusion import StitcherModel, train_stitcher
 from scots_core.envs import maze_geometry
 from scots_core.mazes import MazeGeometry
 from scots_core.metrics import path_metrics
+from scots_core.provenance import stamp
 
 
 def densify(paths: np.ndarray, spacing: float = 0.1) -> list[np.ndarray]:
@@ -128,7 +129,13 @@ def main(argv: list[str] | None = None) -> None:
     norm = Normalizer.fit(ds.observations)
     base = agent_config("hd", "cpu", args.data)
     assert isinstance(base, HDConfig)
-    results: dict[str, Any] = {"data": args.data.name, "env": args.env, "plans_per_task": args.plans, "variants": {}}
+    results: dict[str, Any] = {
+        **stamp(),
+        "data": args.data.name,
+        "env": args.env,
+        "plans_per_task": args.plans,
+        "variants": {},
+    }
     horizon = fitted_high_horizon(ds, base)
     span = (horizon - 1) * base.subgoal_stride + 1
     pick = np.random.default_rng(args.seed).choice(ds.window_starts(span), 2000)

@@ -48,6 +48,7 @@ from scots_core.envs import maze_geometry
 from scots_core.evaluate import evaluate_checkpoint
 from scots_core.experiment import eval_seed
 from scots_core.metrics import path_metrics
+from scots_core.provenance import stamp
 
 
 @functools.cache
@@ -249,7 +250,7 @@ def main(argv: list[str] | None = None) -> None:
             "lookahead": args.lookahead,
             "seed": args.seed,
         }
-        args.out.write_text(json.dumps({"meta": meta, "checkpoints": results}, indent=2) + "\n")
+        args.out.write_text(json.dumps({**stamp(), "meta": meta, "checkpoints": results}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

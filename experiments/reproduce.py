@@ -38,6 +38,7 @@ from scots_core.evaluate import evaluate_checkpoint
 from scots_core.experiment import eval_seed, train_checkpoint, write_eval
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.hyperparams import hd_controller, hd_step_budget
+from scots_core.provenance import git_commit
 
 # success rates (%) the papers report: the SCoTS paper's main table (HD), its GCRL table and rebuttal (HIQL/CRL
 # + SCoTS, the refinement ablation) and OGBench's paper (the GCRL agents on the original data)
@@ -207,16 +208,6 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
     return text
 
 
-def _git_commit() -> str:
-    import subprocess
-
-    try:
-        root = Path(__file__).resolve().parents[1]
-        return subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"], text=True).strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def export(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, ...], command: str) -> dict[str, Any]:
     """Every finished cell's record in one self-describing dict: the commit and command that wrote the export, and
     per cell and seed the success, the per-task successes, the evaluation's seed, budget and planning settings,
@@ -256,7 +247,7 @@ def export(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, 
                         "seeds": per_seed,
                     }
     return {
-        "commit": _git_commit(),
+        "commit": git_commit(),
         "date": time.strftime("%Y-%m-%d"),
         "command": command,
         "augmentations": augmentations,

@@ -1,0 +1,34 @@
+"""Where a result came from: the commit of the tree that computed it, the command, the date.
+
+Every results file an experiment or benchmark writes carries these (`stamp`), so a number in the docs can be
+traced to the code and the invocation that made it. Outside a git checkout the commit reads "unknown"; a tree
+with uncommitted changes is marked `+dirty`, so a result is never attributed to a commit it did not run."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def git_commit(short: bool = False) -> str:
+    """HEAD of the checkout this package runs from (`+dirty` when tracked files differ from it)."""
+    try:
+        args = ["git", "-C", str(ROOT), "rev-parse", *(["--short"] if short else []), "HEAD"]
+        head = subprocess.check_output(args, text=True, stderr=subprocess.DEVNULL).strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(ROOT), "diff", "--quiet", "HEAD", "--"], stderr=subprocess.DEVNULL
+        ).returncode
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty == 1 else "")
+
+
+def stamp(argv: list[str] | None = None) -> dict[str, Any]:
+    """{"commit", "command", "date"} for a results file; `argv` defaults to this process's command line."""
+    args = sys.argv if argv is None else argv
+    return {"commit": git_commit(), "command": "python " + " ".join(args), "date": time.strftime("%Y-%m-%d")}

@@ -1,0 +1,38 @@
+"""Result provenance: the commit, command and date every results file carries."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+
+import scots_core.provenance as provenance
+
+
+def test_stamp_names_this_checkout_commit_and_the_command():
+    head = subprocess.check_output(["git", "-C", str(provenance.ROOT), "rev-parse", "HEAD"], text=True).strip()
+    s = provenance.stamp(["experiments/x.py", "--seeds", "0"])
+    assert s["command"] == "python experiments/x.py --seeds 0"
+    assert s["commit"].removesuffix("+dirty") == head
+    assert re.fullmatch(r"\d{4}-\d{2}-\d{2}", s["date"])
+    short = provenance.git_commit(short=True).removesuffix("+dirty")
+    assert 7 <= len(short) < 40 and head.startswith(short)
+
+
+def test_outside_a_checkout_the_commit_is_unknown(tmp_path, monkeypatch):
+    monkeypatch.setattr(provenance, "ROOT", tmp_path)
+    assert provenance.git_commit() == "unknown"
+
+
+def test_uncommitted_changes_mark_the_commit_dirty(tmp_path, monkeypatch):
+    def git(*args: str) -> None:
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "f.txt").write_text("a")
+    git("add", "f.txt")
+    git("-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "one")
+    monkeypatch.setattr(provenance, "ROOT", tmp_path)
+    clean = provenance.git_commit()
+    assert re.fullmatch(r"[0-9a-f]{40}", clean)
+    (tmp_path / "f.txt").write_text("b")
+    assert provenance.git_commit() == clean + "+dirty"
