@@ -9,7 +9,7 @@ trajectories per step with one batched search and precomputed pool embeddings.
 Both use the same pool and the same φ (the paper's 512-512-512 -> 32 MLP, untrained). Its weights do not change
 faiss's cost (a flat scan), but they do change the k-d tree's: an untrained φ's embeddings fill their 32
 dimensions, a trained φ's have a low intrinsic dimension, where the tree prunes well (on the antmaze pool: 122
-segment steps/s here, ~1600 in the `cpu` profile's own run with its trained φ).
+segment steps/s here, ~1600 in the `cpu` profile's own run with its trained φ); `--phi phi.pt` times a trained one.
 The baseline is timed on a subset of trajectories (it would take hours on all), so both are reported as
 segment steps per second. Usage:
     .venv/bin/python bench/bench_stitch.py [--pools 100000 300000 1000000] [--trajs 100 1000 5500]
@@ -32,6 +32,7 @@ from benchio import save
 from rich.console import Console
 from rich.table import Table
 
+from scots_core.checkpoints import load_embedding
 from scots_core.config import StitchConfig
 from scots_core.datasets import concat, load_npz
 from scots_core.embedding import embed
@@ -81,12 +82,18 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=Path("runs/data"))
     parser.add_argument("--datasets", nargs="+", default=["pointmaze-medium-stitch-v0", "pointmaze-large-stitch-v0"])
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "stitch.json")
+    parser.add_argument(
+        "--phi", type=Path, default=None, help="a trained φ checkpoint (phi.pt) instead of the untrained paper-size MLP"
+    )
     args = parser.parse_args()
     torch.set_num_threads(2)
     torch.manual_seed(0)
 
     source = concat([load_npz(args.data / f"{name}.npz") for name in args.datasets])
-    phi = MLP(source.obs_dim, (512, 512, 512), 32).eval()  # the paper's φ architecture
+    if args.phi is not None:
+        phi = load_embedding(args.phi)[0].eval()
+    else:
+        phi = MLP(source.obs_dim, (512, 512, 512), 32).eval()  # the paper's φ architecture
     rows = []
     for pool_size in args.pools:
         cfg = StitchConfig(min_xy_displacement=0.0, max_pool=pool_size, segments=args.segments, chunk_trajectories=1000)
@@ -156,6 +163,7 @@ def main() -> None:
         "rows": rows,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "threads": 2,
+        "phi": str(args.phi) if args.phi else "untrained 512-512-512 -> 32",
     }
     save(args.out, result)
 
