@@ -168,6 +168,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
+    provenance = stamp()  # the tree this run starts from, not the one it ends in
     torch.set_num_threads(args.threads)
     settings = [parse_planning(p) for p in (args.planning or [""])]
     results = {}
@@ -250,7 +251,7 @@ def main(argv: list[str] | None = None) -> None:
             "lookahead": args.lookahead,
             "seed": args.seed,
         }
-        args.out.write_text(json.dumps({**stamp(), "meta": meta, "checkpoints": results}, indent=2) + "\n")
+        args.out.write_text(json.dumps({**provenance, "meta": meta, "checkpoints": results}, indent=2) + "\n")
 
 
 if __name__ == "__main__":
