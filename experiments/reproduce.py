@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from scots_core.agents import agent_config
 from scots_core.augment import augment
@@ -148,11 +149,17 @@ def run_cell(
     cfg = agent_config(agent, args.profile, data, over)
     if (ck / "config.json").exists():  # resuming: a cell trained with another config is not this cell
         # validated first, so a field added since (its default = the old behaviour) does not make it another cell
-        saved = type(cfg).model_validate(json.loads((ck / "config.json").read_text())["config"]).model_dump(mode="json")
+        try:
+            saved_cfg = type(cfg).model_validate(json.loads((ck / "config.json").read_text())["config"])
+        except ValidationError as e:
+            raise SystemExit(
+                f"{ck} holds a config this code cannot read ({e}): move it away or use another --out"
+            ) from e
+        saved = saved_cfg.model_dump(mode="json")
         if _without_threads(saved) != _without_threads(cfg.model_dump(mode="json")):
             raise SystemExit(
                 f"{ck} was trained with another config than `--profile {args.profile}` resolves to now"
-                f" ({config_hash(type(cfg).model_validate(saved))[:10]} vs {config_hash(cfg)[:10]}):"
+                f" ({config_hash(saved_cfg)[:10]} vs {config_hash(cfg)[:10]}):"
                 " move it away or use another --out"
             )
     if out.exists():

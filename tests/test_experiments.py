@@ -129,3 +129,32 @@ def test_reproduce_augments_with_the_runs_thread_count(tmp_path, monkeypatch, st
     )
     assert [s.threads for s in specs] == [1, 1] and [s.refine.enabled for s in specs] == [True, False]
     assert files["scots"].name == "pointmaze-medium-stitch-v0-augmented.npz"
+
+
+def test_reproduce_resumes_a_cell_whose_config_lacks_a_field_added_since_and_refuses_another(tmp_path):
+    import argparse
+
+    import pytest
+
+    from scots_core.agents import agent_config
+
+    reproduce = _script("reproduce")
+    args = argparse.Namespace(threads=1, profile="smoke", max_steps=None, episodes=1, workers=1)
+    data = tmp_path / "pointmaze-medium-stitch-v0.npz"
+    ck = tmp_path / "medium" / "original" / "hd-s0"
+    ck.mkdir(parents=True)
+    over = {"threads": 1, "controller": {"threads": 1}}
+    cfg = agent_config("hd", "smoke", data, over).model_dump(mode="json")
+    record = {"success": 0.5}
+    (ck / "eval-pointmaze-medium-v0.json").write_text(json.dumps(record))
+
+    def resume(saved: dict) -> dict:
+        (ck / "config.json").write_text(json.dumps({"config": saved}))
+        return reproduce.run_cell(ck, "hd", data, "pointmaze-medium-v0", args, 0, None)
+
+    older = {k: v for k, v in cfg.items() if k not in ("skip_outside", "high_strides", "low_strides")}
+    assert resume(older) == record  # written before those fields existed: their defaults, the same cell
+    with pytest.raises(SystemExit, match="another config"):
+        resume({**cfg, "plan_samples": 3})
+    with pytest.raises(SystemExit, match="cannot read"):
+        resume({**cfg, "no_such_field": 1})
