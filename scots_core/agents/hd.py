@@ -35,7 +35,7 @@ from scots_core.agents.common import GCAgent
 from scots_core.agents.crl import CRLConfig
 from scots_core.agents.gciql import GCIQLConfig
 from scots_core.config import StitcherConfig
-from scots_core.datasets import Dataset, Normalizer
+from scots_core.datasets import Dataset, Normalizer, XYSupport
 from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
 from scots_core.diffusion import StitcherModel, train_stitcher
 
@@ -161,12 +161,15 @@ class HDPlanner:
         plans = self.plan_batch(np.repeat(xy[None], n, 0), np.repeat(goal_xy[None], n, 0), rng)
         return plans[self.best(plans)] if n > 1 else plans[0]
 
+    def support(self) -> XYSupport:
+        """The high level's xy support (plan selection and skip_outside read it)."""
+        if self.high.support is None:
+            raise ValueError("this HD checkpoint has no xy support to read plans with (high.support_resolution = 0)")
+        return self.high.support
+
     def best(self, plans: np.ndarray) -> int:
         """Index of the plan [N, T, 2] least outside the high level's xy support (the first among equals)."""
-        support = self.high.support
-        if support is None:
-            raise ValueError("this HD checkpoint has no xy support to score plans with (high.support_resolution = 0)")
-        return int(np.argmin(support.path_outside_fraction(plans)))
+        return int(np.argmin(self.support().path_outside_fraction(plans)))
 
     def plan_batch(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """B dense plans [B, (H_h - 1)·stride + 1, 2] from xy [B, 2] to goal_xy [B, 2], sampled in two batched
@@ -193,10 +196,7 @@ class HDPlanner:
         if self.t % self.cfg.replan_every == 0:
             self.plan_xy = self.plan(xy, self.goal[:2], self.rng)
             if self.cfg.skip_outside:
-                support = self.high.support
-                if support is None:
-                    raise ValueError("skip_outside needs an HD checkpoint with an xy support (high.support_resolution)")
-                self.plan_inside = support.contains(self.plan_xy)
+                self.plan_inside = self.support().contains(self.plan_xy)
             self.pointer = self.target(min(self.cfg.pointer_step, len(self.plan_xy) - 1))
         elif np.linalg.norm(xy - self.plan_xy[self.pointer]) <= self.cfg.goal_tol:
             self.pointer = self.target(min(self.pointer + self.cfg.pointer_step, len(self.plan_xy) - 1))
@@ -212,16 +212,14 @@ class HDPlanner:
 def with_planning(cfg: HDConfig, planning: dict[str, Any]) -> HDConfig:
     """`cfg` with planning-time fields (`PLANNING_FIELDS`) replaced, validated; any other key is an error."""
     samples = planning.get("plan_samples", 1)  # a non-integer is left to the model's own validation error
-    if isinstance(samples, int) and samples > 1 and not cfg.high.support_resolution:
-        raise ValueError(
-            "plan_samples > 1 scores plans on the data's xy support, and this HD was trained without one "
-            "(high.support_resolution = 0): retrain it with high.support_resolution > 0"
-        )
-    if planning.get("skip_outside") is True and not cfg.high.support_resolution:
-        raise ValueError(
-            "skip_outside reads the data's xy support, and this HD was trained without one "
-            "(high.support_resolution = 0): retrain it with high.support_resolution > 0"
-        )
+    reads_support = {"plan_samples > 1": isinstance(samples, int) and samples > 1}
+    reads_support["skip_outside"] = planning.get("skip_outside") is True
+    for name, on in reads_support.items():
+        if on and not cfg.high.support_resolution:
+            raise ValueError(
+                f"{name} reads the data's xy support, and this HD was trained without one "
+                "(high.support_resolution = 0): retrain it with high.support_resolution > 0"
+            )
     unknown = sorted(set(planning) - set(PLANNING_FIELDS))
     if unknown:
         raise ValueError(
