@@ -9,10 +9,12 @@
 Every cell (dataset, data, agent, seed) is a checkpoint directory `OUT/<key>/<data>/<agent>-s<seed>` with
 its `eval-<env>.json` (key = the short name, or the dataset name); a cell already done is skipped, so the
 table can be built over several sessions (e.g. `--seeds 0` now, the rest later) and re-printed with
-`--table-only`. Per dataset: generate it with OGBench's protocol if missing, augment it once (SCoTS,
-`--augment-profile`, seed 0), then train each agent on the original data and on the augmented data only
-(SCoTS's aug_only), and evaluate each on OGBench's 5 tasks. `scots-norefine` is the refinement ablation: the
-same stitched trajectories (the scots run's φ and inverse dynamics, reused) left unrefined.
+`--table-only`; when `runs/` is lost, `--import-cells EXPORT...` counts the cells of earlier `--export` files
+as done (those whose config and augmentation still match). Per dataset: generate it with OGBench's protocol
+if missing, augment it once (SCoTS, `--augment-profile`, seed 0), then train each agent on the original data and
+on the augmented data only (SCoTS's aug_only), and evaluate each on OGBench's 5 tasks. `scots-norefine` is the
+refinement ablation: the same stitched trajectories (the scots run's φ and inverse dynamics, reused) left
+unrefined.
 HD's low-level controller is trained on the original data with the same seed, as the SCoTS scripts do: GCIQL
 on pointmaze and antmaze explore, CRL on antmaze stitch (`scots_core.hyperparams.hd_controller`); HD is
 evaluated with the SCoTS code's step budget (`hd_step_budget`: 1000, or 2000 on giant, antmaze large and
@@ -137,16 +139,34 @@ def _without_threads(config: Any) -> Any:
     return config
 
 
-def run_cell(
-    ck: Path, agent: str, data: Path, env: str, args: argparse.Namespace, seed: int, controller: Path | None
-) -> dict[str, Any]:
-    out = ck / f"eval-{env}.json"
+def cell_config(agent: str, data: Path, args: argparse.Namespace, controller_agent: str | None) -> Any:
+    """The config `--profile` resolves to for a cell (HD: driven by a `controller_agent` checkpoint)."""
     over: dict[str, Any] = {"threads": args.threads}
     if agent == "hd":
         over["controller"] = {"threads": args.threads}
-        if controller is not None:  # the controller's agent, so the HD config records what drives it
-            over["controller"]["agent"] = json.loads((controller / "config.json").read_text())["agent"]
-    cfg = agent_config(agent, args.profile, data, over)
+        if controller_agent is not None:  # the controller's agent, so the HD config records what drives it
+            over["controller"]["agent"] = controller_agent
+    return agent_config(agent, args.profile, data, over)
+
+
+def run_cell(
+    ck: Path,
+    agent: str,
+    data: Path,
+    env: str,
+    args: argparse.Namespace,
+    seed: int,
+    controller: Path | None,
+    need_weights: bool = False,
+) -> dict[str, Any]:
+    """Train and evaluate one cell, or return its record when it is done. `need_weights`: the cell's checkpoint
+    is needed (HD's controller), so a cell imported without weights is trained and evaluated anew."""
+    out = ck / f"eval-{env}.json"
+    ctrl_agent = json.loads((controller / "config.json").read_text())["agent"] if controller is not None else None
+    cfg = cell_config(agent, data, args, ctrl_agent)
+    if need_weights and out.exists() and not (ck / "agent.pt").exists():
+        log(f"{ck} was imported without weights and drives HD: training it anew")
+        out.unlink()
     if (ck / "config.json").exists():  # resuming: a cell trained with another config is not this cell
         # validated first, so a field added since (its default = the old behaviour) does not make it another cell
         try:
@@ -176,6 +196,77 @@ def run_cell(
     write_eval(summary, results, out, ck / f"eval-{env}.png", f"{ck.parent.name}/{ck.name} on {env}")
     log(f"  {ck.name}: success {summary['success']:.3f} ({summary['seconds']:.0f} s eval, {budget} steps)")
     return summary
+
+
+def import_cells(
+    exports: list[Path], out: Path, key: str, files: dict[str, Path], args: argparse.Namespace
+) -> list[str]:
+    """Write the finished cells of earlier `--export` files into `out/key/...` as done (eval-ENV.json and
+    config.json, each with an `imported` record of the export's file, commit and command; no weights), for the
+    `--data`, `--agents` and `--seeds` asked for. A cell is imported only when it is not done here, its saved
+    config is the one `--profile` resolves to now (threads aside) and, on SCoTS data, the export's augmentation
+    has this run's augmentation config hash; every cell left out is logged with the reason. Returns the cells
+    imported (`data/agent-sSEED`)."""
+    env = parse_dataset_name(dataset_name(key)).env_id
+    done: list[str] = []
+    for path in exports:
+        exp = json.loads(path.read_text())
+        source = {"file": str(path), "commit": exp.get("commit"), "command": exp.get("command")}
+        for data in args.data:
+            variant = {"scots": "augmented", "scots-norefine": "augmented-norefine"}.get(data)
+            if variant is not None:
+                theirs = exp.get("augmentations", {}).get(f"{key}/{variant}", {}).get("config_hash")
+                manifest = out / key / variant / "manifest.json"
+                ours = json.loads(manifest.read_text())["config_hash"] if manifest.exists() else None
+                if theirs is None or theirs != ours:
+                    if any(c.startswith(f"{key}/{data}/") for c in exp.get("cells", {})):
+                        log(f"import {path}: {key}/{data} left out (augmentation {theirs} here {ours})")
+                    continue
+            for agent in args.agents:
+                seeds = exp.get("cells", {}).get(f"{key}/{data}/{agent}", {}).get("seeds", {})
+                for seed in args.seeds:
+                    cell = seeds.get(f"s{seed}")
+                    ck = out / key / data / f"{agent}-s{seed}"
+                    name = f"{data}/{agent}-s{seed}"
+                    if cell is None or (ck / f"eval-{env}.json").exists() or (ck / "config.json").exists():
+                        continue
+                    ctrl = (cell.get("controller") or {}).get("agent") if agent == "hd" else None
+                    cfg = cell_config(agent, files[data], args, ctrl)
+                    try:
+                        theirs_cfg = type(cfg).model_validate(cell["config"]).model_dump(mode="json")
+                    except (ValidationError, KeyError, TypeError) as e:
+                        log(f"import {path}: {name} left out (its config cannot be read: {e})")
+                        continue
+                    if _without_threads(theirs_cfg) != _without_threads(cfg.model_dump(mode="json")):
+                        log(f"import {path}: {name} left out (trained with another config than --profile's)")
+                        continue
+                    record = cell.get("record") or {
+                        "success": cell["success"] / 100,
+                        "episodes": cell["eval"].get("episodes"),
+                        "tasks": {t: {"success": v / 100} for t, v in cell["per_task"].items()},
+                        "env": env,
+                        "seed": cell["eval"].get("seed"),
+                        "max_steps": cell["eval"].get("max_steps"),
+                        **({"planning": cell["eval"]["planning"]} if cell["eval"].get("planning") else {}),
+                    }
+                    meta = {
+                        "agent": agent,
+                        "config": theirs_cfg,
+                        "config_hash": cell.get("config_hash"),
+                        "train_seconds": cell.get("train_seconds"),
+                        "seed": seed,
+                        **({"controller": cell["controller"]} if cell.get("controller") else {}),
+                        "imported": {**source, "eval_seconds": cell.get("eval_seconds")},
+                    }
+                    ck.mkdir(parents=True, exist_ok=True)
+                    for fname, obj in (("config.json", meta), (f"eval-{env}.json", {**record, "imported": source})):
+                        tmp = ck / f".{fname}.tmp"
+                        tmp.write_text(json.dumps(obj, indent=2, sort_keys=fname == "config.json"))
+                        tmp.replace(ck / fname)
+                    done.append(name)
+    if done:
+        log(f"imported {len(done)} finished cells of {key}: {', '.join(done)}")
+    return done
 
 
 def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, ...] = ("original", "scots")) -> str:
@@ -236,15 +327,19 @@ def export(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, 
                     ev = json.loads(f.read_text())
                     meta = json.loads((f.parent / "config.json").read_text())
                     run = f.with_name(f"eval-{env}.run.json")
+                    imported = meta.get("imported")
+                    eval_seconds = json.loads(run.read_text()).get("seconds") if run.exists() else None
                     per_seed[f.parent.name.rsplit("-", 1)[1]] = {
                         "success": 100 * ev["success"],
                         "per_task": {k: 100 * v["success"] for k, v in ev.get("tasks", {}).items()},
                         "eval": {k: ev.get(k) for k in ("episodes", "seed", "max_steps", "planning")},
-                        "eval_seconds": json.loads(run.read_text()).get("seconds") if run.exists() else None,
+                        "eval_seconds": imported.get("eval_seconds") if imported else eval_seconds,
                         "train_seconds": meta.get("train_seconds"),
                         "config_hash": meta.get("config_hash"),
                         "config": meta.get("config"),
                         "controller": meta.get("controller"),
+                        "record": {k: v for k, v in ev.items() if k != "imported"},  # eval-ENV.json as written
+                        **({"imported": imported} if imported else {}),
                     }
                 if per_seed:
                     vals = [c["success"] for c in per_seed.values()]
@@ -293,6 +388,15 @@ def main(argv: list[str] | None = None) -> None:
         help="also write every finished cell (per seed and task, with its resolved config) and the commit and "
         "command to this JSON file (e.g. bench/results/...)",
     )
+    p.add_argument(
+        "--import-cells",
+        nargs="+",
+        type=Path,
+        default=[],
+        metavar="EXPORT",
+        help="count the finished cells of earlier --export files as done (when runs/ was lost): only cells whose "
+        "config, and SCoTS augmentation config hash, match this run's; each keeps its export's commit and command",
+    )
     args = p.parse_args(argv)
     for key in args.datasets:
         parse_dataset_name(dataset_name(key))  # fail on an unknown name before any work
@@ -302,13 +406,16 @@ def main(argv: list[str] | None = None) -> None:
             ctrl_agent = hd_controller(kind)
             order = [a for a in ("gciql", "gcbc", "hiql", "crl", "qrl", "hd") if a in args.agents]
             files = dataset_files(key, args.data_dir, args.out / key, args.augment_profile, args.data, args.threads)
+            if args.import_cells:
+                import_cells(args.import_cells, args.out, key, files, args)
             for seed in args.seeds:
                 for data in args.data:
                     for agent in order:
                         controller = args.out / key / "original" / f"{ctrl_agent}-s{seed}" if agent == "hd" else None
-                        if controller is not None and not (controller / "agent.pt").exists():
-                            run_cell(controller, ctrl_agent, files["original"], kind.env_id, args, seed, None)
                         ck = args.out / key / data / f"{agent}-s{seed}"
+                        hd_todo = not (ck / f"eval-{kind.env_id}.json").exists()
+                        if controller is not None and hd_todo and not (controller / "agent.pt").exists():
+                            run_cell(controller, ctrl_agent, files["original"], kind.env_id, args, seed, None, True)
                         run_cell(ck, agent, files[data], kind.env_id, args, seed, controller)
     variants = tuple(v for v in VARIANTS if v in args.data or v in ("original", "scots"))
     print(table(args.out, args.datasets, args.agents, variants))

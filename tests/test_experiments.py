@@ -158,3 +158,79 @@ def test_reproduce_resumes_a_cell_whose_config_lacks_a_field_added_since_and_ref
         resume({**cfg, "plan_samples": 3})
     with pytest.raises(SystemExit, match="cannot read"):
         resume({**cfg, "no_such_field": 1})
+
+
+def test_reproduce_imports_matching_cells_of_an_export_and_retrains_a_controller_imported_without_weights(
+    tmp_path, monkeypatch
+):
+    """`--import-cells`: when runs/ is lost, an earlier export's cells count as done, but only those whose config
+    and augmentation are this run's; an imported HD controller (no weights) is trained and evaluated anew."""
+    import argparse
+
+    from scots_core.agents import agent_config
+
+    reproduce = _script("reproduce")
+    env = "pointmaze-medium-v0"
+    data = tmp_path / "pointmaze-medium-stitch-v0.npz"
+    old = tmp_path / "old"
+    for variant, agent, seed, success, steps in (
+        ("original", "gciql", 0, 0.2, None),
+        ("original", "gciql", 1, 0.4, 7),  # trained with another config: left out
+        ("scots", "gciql", 0, 0.6, None),
+        ("scots-norefine", "gciql", 0, 0.1, None),  # its augmentation differs from this run's: left out
+    ):
+        ck = old / "medium" / variant / f"{agent}-s{seed}"
+        ck.mkdir(parents=True)
+        cfg = agent_config(agent, "smoke", data, {"threads": 2}).model_dump(mode="json")
+        if steps is not None:
+            cfg["steps"] = steps
+        ev = {"success": success, "episodes": 5, "tasks": {"1": {"success": success, "episodes": 5}}, "env": env}
+        (ck / f"eval-{env}.json").write_text(json.dumps({**ev, "seed": 1000 + seed, "max_steps": 1000}))
+        (ck / "config.json").write_text(json.dumps({"agent": agent, "config": cfg, "config_hash": "h", "seed": seed}))
+    for variant, h in (("augmented", "a"), ("augmented-norefine", "b")):
+        (old / "medium" / variant).mkdir()
+        (old / "medium" / variant / "manifest.json").write_text(json.dumps({"config_hash": h, "spec": {}}))
+    exported = reproduce.export(old, ["medium"], ["gciql"], reproduce.VARIANTS, "python experiments/reproduce.py")
+    (tmp_path / "export.json").write_text(json.dumps(exported))
+
+    new = tmp_path / "new"
+    for variant, h in (("augmented", "a"), ("augmented-norefine", "other")):
+        (new / "medium" / variant).mkdir(parents=True)
+        (new / "medium" / variant / "manifest.json").write_text(json.dumps({"config_hash": h, "spec": {}}))
+    args = argparse.Namespace(
+        threads=1, profile="smoke", max_steps=None, episodes=1, workers=1, data=list(reproduce.VARIANTS),
+        agents=["gciql"], seeds=[0, 1],
+    )  # fmt: skip
+    files = {v: data for v in reproduce.VARIANTS}
+    done = reproduce.import_cells([tmp_path / "export.json"], new, "medium", files, args)
+    assert done == ["original/gciql-s0", "scots/gciql-s0"]
+    assert reproduce.import_cells([tmp_path / "export.json"], new, "medium", files, args) == []  # done: kept
+    again = reproduce.export(new, ["medium"], ["gciql"], reproduce.VARIANTS, "again")["cells"]
+    assert set(again) == {"medium/original/gciql", "medium/scots/gciql"}
+    s0 = again["medium/scots/gciql"]["seeds"]["s0"]
+    assert s0["success"] == 60.0 and s0["per_task"] == {"1": 60.0} and s0["eval"]["seed"] == 1000
+    assert s0["imported"]["commit"] == exported["commit"] and s0["record"]["episodes"] == 5
+    row = reproduce.table(new, ["medium"], ["gciql"]).splitlines()[2]
+    assert row.startswith("| pointmaze-medium-stitch | gciql | 20±0 | 60±0 | 1 |")
+
+    calls = []
+
+    def fake_train(cfg, datasets, seed, out, controller=None):
+        calls.append(("train", out.name))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "agent.pt").write_bytes(b"w")
+        (out / "config.json").write_text(json.dumps({"agent": "gciql", "config": cfg.model_dump(mode="json")}))
+        return argparse.Namespace(seconds=1.0)
+
+    def fake_eval(ck, env_id, episodes, seed, max_steps, workers):
+        calls.append(("eval", ck.name))
+        return {"success": 0.3, "env": env_id, "seconds": 1.0}, []
+
+    monkeypatch.setattr(reproduce, "train_checkpoint", fake_train)
+    monkeypatch.setattr(reproduce, "evaluate_checkpoint", fake_eval)
+    monkeypatch.setattr(reproduce, "write_eval", lambda s, r, out, png, title: out.write_text(json.dumps(s)))
+    ck = new / "medium" / "original" / "gciql-s0"
+    assert reproduce.run_cell(ck, "gciql", data, env, args, 0, None)["success"] == 0.2  # a record: kept
+    assert calls == []
+    assert reproduce.run_cell(ck, "gciql", data, env, args, 0, None, need_weights=True)["success"] == 0.3
+    assert calls == [("train", "gciql-s0"), ("eval", "gciql-s0")]
