@@ -306,8 +306,11 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
     return text
 
 
-def export(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, ...], command: str) -> dict[str, Any]:
-    """Every finished cell's record in one self-describing dict: the commit and command that wrote the export, and
+def export(
+    out: Path, mazes: list[str], agents: list[str], variants: tuple[str, ...], command: str, commit: str | None = None
+) -> dict[str, Any]:
+    """Every finished cell's record in one self-describing dict: the commit (`commit`: the tree the run started
+    from, default the current one) and command that wrote the export, and
     per cell and seed the success, the per-task successes, the evaluation's seed, budget and planning settings,
     the resolved training config and its hash, the training and evaluation seconds, and the augmentation's
     config hash for SCoTS data."""
@@ -349,7 +352,7 @@ def export(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, 
                         "seeds": per_seed,
                     }
     return {
-        "commit": git_commit(),
+        "commit": commit or git_commit(),
         "date": time.strftime("%Y-%m-%d"),
         "command": command,
         "augmentations": augmentations,
@@ -386,7 +389,7 @@ def main(argv: list[str] | None = None) -> None:
         type=Path,
         default=None,
         help="also write every finished cell (per seed and task, with its resolved config) and the commit and "
-        "command to this JSON file (e.g. bench/results/...)",
+        "command to this JSON file (e.g. bench/results/...), rewritten after every cell",
     )
     p.add_argument(
         "--import-cells",
@@ -400,6 +403,18 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     for key in args.datasets:
         parse_dataset_name(dataset_name(key))  # fail on an unknown name before any work
+    variants = tuple(v for v in VARIANTS if v in args.data or v in ("original", "scots"))
+    command = "python experiments/reproduce.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    commit = git_commit()  # the tree this run started from, not whatever is checked out when a cell ends
+
+    def write_export() -> None:  # after every cell too, so a run stopped midway leaves its cells exported
+        if args.export is not None:
+            tmp = args.export.with_name(f".{args.export.name}.tmp")
+            tmp.write_text(
+                json.dumps(export(args.out, args.datasets, args.agents, variants, command, commit), indent=1)
+            )
+            tmp.replace(args.export)
+
     if not args.table_only:
         for key in args.datasets:
             kind = parse_dataset_name(dataset_name(key))
@@ -417,11 +432,10 @@ def main(argv: list[str] | None = None) -> None:
                         if controller is not None and hd_todo and not (controller / "agent.pt").exists():
                             run_cell(controller, ctrl_agent, files["original"], kind.env_id, args, seed, None, True)
                         run_cell(ck, agent, files[data], kind.env_id, args, seed, controller)
-    variants = tuple(v for v in VARIANTS if v in args.data or v in ("original", "scots"))
+                        write_export()
     print(table(args.out, args.datasets, args.agents, variants))
+    write_export()
     if args.export is not None:
-        command = "python experiments/reproduce.py " + " ".join(sys.argv[1:] if argv is None else argv)
-        args.export.write_text(json.dumps(export(args.out, args.datasets, args.agents, variants, command), indent=1))
         print(f"exported {args.export}")
 
 
