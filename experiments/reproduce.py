@@ -41,7 +41,7 @@ from scots_core.evaluate import evaluate_checkpoint
 from scots_core.experiment import eval_seed, train_checkpoint, write_eval
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.hyperparams import hd_controller, hd_step_budget
-from scots_core.provenance import git_commit
+from scots_core.provenance import git_commit, run_commit
 
 # success rates (%) the papers report: the SCoTS paper's main table (HD), its GCRL table and rebuttal (HIQL/CRL
 # + SCoTS, the refinement ablation) and OGBench's paper (the GCRL agents on the original data)
@@ -339,6 +339,7 @@ def export(
                         "eval_seconds": imported.get("eval_seconds") if imported else eval_seconds,
                         "train_seconds": meta.get("train_seconds"),
                         "config_hash": meta.get("config_hash"),
+                        "trained_at": meta.get("commit"),  # the code that trained the cell (since session 14)
                         "config": meta.get("config"),
                         "controller": meta.get("controller"),
                         "record": {k: v for k, v in ev.items() if k != "imported"},  # eval-ENV.json as written
@@ -405,7 +406,7 @@ def main(argv: list[str] | None = None) -> None:
         parse_dataset_name(dataset_name(key))  # fail on an unknown name before any work
     variants = tuple(v for v in VARIANTS if v in args.data or v in ("original", "scots"))
     command = "python experiments/reproduce.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    commit = git_commit()  # the tree this run started from, not whatever is checked out when a cell ends
+    commit = run_commit()  # the tree this run started from, not whatever is checked out when a cell ends
 
     def write_export() -> None:  # after every cell too, so a run stopped midway leaves its cells exported
         if args.export is not None:

@@ -27,6 +27,7 @@ from scots_core.config import config_hash
 from scots_core.datasets import Dataset, load_npz
 from scots_core.device import DeviceLike
 from scots_core.evaluate import EpisodeResult, summarize, write_report
+from scots_core.provenance import run_commit
 
 EVAL_SEED_OFFSET = 1000
 # the fields of an evaluation summary that describe how it was run, not what it measured
@@ -42,13 +43,15 @@ def checkpoint_meta(
     cfg: AnyAgentConfig, datasets: Sequence[Path], seed: int, trained: Trained, controller: Path | None = None
 ) -> dict[str, Any]:
     """What a checkpoint's config.json records beside the resolved config: the dataset file names (not their
-    location), the seed, the config hash, the training time and, for HD driven by a trained controller, that
-    controller's agent, config hash and seed."""
+    location), the seed, the config hash, the training time, the commit of the code that trained it
+    (`provenance.run_commit`) and, for HD driven by a trained controller, that controller's agent, config hash
+    and seed."""
     meta: dict[str, Any] = {
         "datasets": [Path(p).name for p in datasets],
         "seed": int(seed),
         "config_hash": config_hash(cfg),
         "train_seconds": trained.seconds,
+        "commit": run_commit(),
     }
     if controller is not None:
         saved = json.loads((Path(controller) / "config.json").read_text())
@@ -69,6 +72,7 @@ def train_checkpoint(
     """Train `cfg` on the concatenated `datasets` (npz paths; `loaded`: the same files already read) with `seed`
     (HD: driven by the GCRL checkpoint directory `controller`, else its own controller) and write the
     checkpoint directory `out`."""
+    run_commit()  # taken before training, not after it
     ctrl = None
     if controller is not None:
         ctrl = load_trained(controller, device).agent

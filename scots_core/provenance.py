@@ -6,6 +6,7 @@ with uncommitted changes is marked `+dirty`, so a result is never attributed to 
 
 from __future__ import annotations
 
+import functools
 import subprocess
 import sys
 import time
@@ -26,6 +27,13 @@ def git_commit(short: bool = False) -> str:
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("+dirty" if dirty == 1 else "")
+
+
+@functools.cache
+def run_commit() -> str:
+    """The commit of the tree this process runs: `git_commit()` at the first call, which a long run makes when it
+    starts, so a commit made while it trains is not recorded as the code it ran."""
+    return git_commit()
 
 
 def stamp(argv: list[str] | None = None) -> dict[str, Any]:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from scots_core import provenance
 from scots_core.cli import app
 from scots_core.envs import make_env
 from scots_core.evaluate import OraclePolicy, episode_plan, evaluate_checkpoint, parse_tasks, run_episodes, summarize
@@ -106,6 +107,7 @@ def test_every_agent_trains_and_evaluates_through_the_cli(tmp_path, stitch_small
     assert res.exit_code == 0, res.output
     config = json.loads((ck / "config.json").read_text())
     assert config["agent"] == agent and config["seed"] == 1 and len(config["datasets"]) == 2
+    assert config["commit"] == provenance.run_commit() != "unknown"  # the code that trained it
     history = json.loads((ck / "train_metrics.json").read_text())
     assert history and all(np.isfinite(v) for row in history for v in row.values() if isinstance(v, float))
     res = runner.invoke(

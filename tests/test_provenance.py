@@ -36,3 +36,15 @@ def test_uncommitted_changes_mark_the_commit_dirty(tmp_path, monkeypatch):
     assert re.fullmatch(r"[0-9a-f]{40}", clean)
     (tmp_path / "f.txt").write_text("b")
     assert provenance.git_commit() == clean + "+dirty"
+
+
+def test_run_commit_is_taken_once_per_process(monkeypatch):
+    """A long run records the commit it started from, not one committed while it trains."""
+    provenance.run_commit.cache_clear()
+    try:
+        monkeypatch.setattr(provenance, "git_commit", lambda short=False: "a" * 40)
+        assert provenance.run_commit() == "a" * 40
+        monkeypatch.setattr(provenance, "git_commit", lambda short=False: "b" * 40)
+        assert provenance.run_commit() == "a" * 40
+    finally:
+        provenance.run_commit.cache_clear()
