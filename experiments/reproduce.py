@@ -312,8 +312,8 @@ def export(
     """Every finished cell's record in one self-describing dict: the commit (`commit`: the tree the run started
     from, default the current one) and command that wrote the export, and
     per cell and seed the success, the per-task successes, the evaluation's seed, budget and planning settings,
-    the resolved training config and its hash, the training and evaluation seconds, and the augmentation's
-    config hash for SCoTS data."""
+    the resolved training config and its hash, the training and evaluation seconds, and for SCoTS data the
+    augmentation's config hash, spec, stage timings, data metrics and file hashes."""
     cells: dict[str, Any] = {}
     augmentations: dict[str, Any] = {}
     for maze in mazes:
@@ -322,7 +322,11 @@ def export(
             manifest = out / maze / variant / "manifest.json"
             if manifest.exists():
                 m = json.loads(manifest.read_text())
-                augmentations[f"{maze}/{variant}"] = {"config_hash": m["config_hash"], "spec": m["spec"]}
+                augmentations[f"{maze}/{variant}"] = {
+                    "config_hash": m["config_hash"],
+                    "spec": m["spec"],
+                    **{k: m[k] for k in ("timings_s", "metrics", "files") if k in m},  # what it made, how fast
+                }
         for agent in agents:
             for data in variants:
                 per_seed: dict[str, Any] = {}
