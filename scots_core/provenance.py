@@ -2,7 +2,8 @@
 
 Every results file an experiment or benchmark writes carries these (`stamp`), so a number in the docs can be
 traced to the code and the invocation that made it. Outside a git checkout the commit reads "unknown"; a tree
-with uncommitted changes is marked `+dirty`, so a result is never attributed to a commit it did not run."""
+with uncommitted changes to its code is marked `+dirty`, so a result is never attributed to a commit it did not
+run."""
 
 from __future__ import annotations
 
@@ -16,13 +17,18 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 
 
+# results and prose: an uncommitted results file (a run's own export, written as it goes) is not other code
+NOT_CODE = (":(exclude)bench/results", ":(exclude)docs", ":(exclude)*.md")
+
+
 def git_commit(short: bool = False) -> str:
-    """HEAD of the checkout this package runs from (`+dirty` when tracked files differ from it)."""
+    """HEAD of the checkout this package runs from (`+dirty` when tracked files other than results and docs,
+    `NOT_CODE`, differ from it)."""
     try:
         args = ["git", "-C", str(ROOT), "rev-parse", *(["--short"] if short else []), "HEAD"]
         head = subprocess.check_output(args, text=True, stderr=subprocess.DEVNULL).strip()
         dirty = subprocess.run(
-            ["git", "-C", str(ROOT), "diff", "--quiet", "HEAD", "--"], stderr=subprocess.DEVNULL
+            ["git", "-C", str(ROOT), "diff", "--quiet", "HEAD", "--", ".", *NOT_CODE], stderr=subprocess.DEVNULL
         ).returncode
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

@@ -34,6 +34,15 @@ def test_uncommitted_changes_mark_the_commit_dirty(tmp_path, monkeypatch):
     monkeypatch.setattr(provenance, "ROOT", tmp_path)
     clean = provenance.git_commit()
     assert re.fullmatch(r"[0-9a-f]{40}", clean)
+    (tmp_path / "bench" / "results").mkdir(parents=True)
+    (tmp_path / "bench" / "results" / "r.json").write_text("{}")
+    (tmp_path / "notes.md").write_text("a")
+    git("add", ".")
+    git("-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "two")
+    clean = provenance.git_commit()
+    (tmp_path / "bench" / "results" / "r.json").write_text('{"cell": 1}')  # a run's own results, as it goes
+    (tmp_path / "notes.md").write_text("b")
+    assert provenance.git_commit() == clean
     (tmp_path / "f.txt").write_text("b")
     assert provenance.git_commit() == clean + "+dirty"
 
