@@ -8,8 +8,9 @@ trajectories per step with one batched search and precomputed pool embeddings.
 
 Both use the same pool and the same φ (the paper's 512-512-512 -> 32 MLP, untrained). Its weights do not change
 faiss's cost (a flat scan), but they do change the k-d tree's: an untrained φ's embeddings fill their 32
-dimensions, a trained φ's have a low intrinsic dimension, where the tree prunes well (on the antmaze pool: 122
-segment steps/s here, ~1600 in the `cpu` profile's own run with its trained φ); `--phi phi.pt` times a trained one.
+dimensions, a trained φ's have a low intrinsic dimension, where the tree prunes better (on the 875k antmaze pool: 122
+segment steps/s with the untrained φ, 962 with the `cpu` run's trained one, against faiss's 859);
+`--phi phi.pt` times a trained one.
 The baseline is timed on a subset of trajectories (it would take hours on all), so both are reported as
 segment steps per second. Usage:
     .venv/bin/python bench/bench_stitch.py [--pools 100000 300000 1000000] [--trajs 100 1000 5500]
