@@ -139,6 +139,23 @@ def _without_threads(config: Any) -> Any:
     return config
 
 
+def same_cell(cfg: Any, saved: Any) -> tuple[Any, bool]:
+    """A saved cell's config validated as `cfg`'s model (so a field added since, whose default is the old
+    behaviour, does not make it another cell; raises ValidationError when it cannot be read), and whether it is
+    `cfg` with the thread counts aside."""
+    saved_cfg = type(cfg).model_validate(saved)
+    return saved_cfg, _without_threads(saved_cfg.model_dump(mode="json")) == _without_threads(
+        cfg.model_dump(mode="json")
+    )
+
+
+def _write_json(path: Path, obj: Any, **dumps: Any) -> None:
+    """Write `path` whole or not at all (a stopped run never leaves half a file)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, **dumps))
+    tmp.replace(path)
+
+
 def cell_config(agent: str, data: Path, args: argparse.Namespace, controller_agent: str | None) -> Any:
     """The config `--profile` resolves to for a cell (HD: driven by a `controller_agent` checkpoint)."""
     over: dict[str, Any] = {"threads": args.threads}
@@ -168,15 +185,13 @@ def run_cell(
         log(f"{ck} was imported without weights and drives HD: training it anew")
         out.unlink()
     if (ck / "config.json").exists():  # resuming: a cell trained with another config is not this cell
-        # validated first, so a field added since (its default = the old behaviour) does not make it another cell
         try:
-            saved_cfg = type(cfg).model_validate(json.loads((ck / "config.json").read_text())["config"])
+            saved_cfg, same = same_cell(cfg, json.loads((ck / "config.json").read_text())["config"])
         except ValidationError as e:
             raise SystemExit(
                 f"{ck} holds a config this code cannot read ({e}): move it away or use another --out"
             ) from e
-        saved = saved_cfg.model_dump(mode="json")
-        if _without_threads(saved) != _without_threads(cfg.model_dump(mode="json")):
+        if not same:
             raise SystemExit(
                 f"{ck} was trained with another config than `--profile {args.profile}` resolves to now"
                 f" ({config_hash(saved_cfg)[:10]} vs {config_hash(cfg)[:10]}):"
@@ -233,11 +248,11 @@ def import_cells(
                     ctrl = (cell.get("controller") or {}).get("agent") if agent == "hd" else None
                     cfg = cell_config(agent, files[data], args, ctrl)
                     try:
-                        theirs_cfg = type(cfg).model_validate(cell["config"]).model_dump(mode="json")
+                        theirs, same = same_cell(cfg, cell["config"])
                     except (ValidationError, KeyError, TypeError) as e:
                         log(f"import {path}: {name} left out (its config cannot be read: {e})")
                         continue
-                    if _without_threads(theirs_cfg) != _without_threads(cfg.model_dump(mode="json")):
+                    if not same:
                         log(f"import {path}: {name} left out (trained with another config than --profile's)")
                         continue
                     record = cell.get("record") or {
@@ -251,7 +266,7 @@ def import_cells(
                     }
                     meta = {
                         "agent": agent,
-                        "config": theirs_cfg,
+                        "config": theirs.model_dump(mode="json"),
                         "config_hash": cell.get("config_hash"),
                         "train_seconds": cell.get("train_seconds"),
                         "seed": seed,
@@ -259,10 +274,8 @@ def import_cells(
                         "imported": {**source, "eval_seconds": cell.get("eval_seconds")},
                     }
                     ck.mkdir(parents=True, exist_ok=True)
-                    for fname, obj in (("config.json", meta), (f"eval-{env}.json", {**record, "imported": source})):
-                        tmp = ck / f".{fname}.tmp"
-                        tmp.write_text(json.dumps(obj, indent=2, sort_keys=fname == "config.json"))
-                        tmp.replace(ck / fname)
+                    _write_json(ck / "config.json", meta, indent=2, sort_keys=True)
+                    _write_json(ck / f"eval-{env}.json", {**record, "imported": source}, indent=2)
                     done.append(name)
     if done:
         log(f"imported {len(done)} finished cells of {key}: {', '.join(done)}")
@@ -414,11 +427,7 @@ def main(argv: list[str] | None = None) -> None:
 
     def write_export() -> None:  # after every cell too, so a run stopped midway leaves its cells exported
         if args.export is not None:
-            tmp = args.export.with_name(f".{args.export.name}.tmp")
-            tmp.write_text(
-                json.dumps(export(args.out, args.datasets, args.agents, variants, command, commit), indent=1)
-            )
-            tmp.replace(args.export)
+            _write_json(args.export, export(args.out, args.datasets, args.agents, variants, command, commit), indent=1)
 
     if not args.table_only:
         for key in args.datasets:
