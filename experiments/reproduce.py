@@ -24,6 +24,7 @@ explore), every other agent with OGBench's 1000 unless `--max-steps` is given.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -34,8 +35,10 @@ import numpy as np
 from pydantic import ValidationError
 
 from scots_core.agents import agent_config
+from scots_core.agents.hd import HDConfig, fitted_config
 from scots_core.augment import augment
 from scots_core.config import augment_spec, config_hash
+from scots_core.datasets import load_npz
 from scots_core.envs import parse_dataset_name
 from scots_core.evaluate import evaluate_checkpoint
 from scots_core.experiment import eval_seed, train_checkpoint, write_eval
@@ -163,7 +166,14 @@ def cell_config(agent: str, data: Path, args: argparse.Namespace, controller_age
         over["controller"] = {"threads": args.threads}
         if controller_agent is not None:  # the controller's agent, so the HD config records what drives it
             over["controller"]["agent"] = controller_agent
-    return agent_config(agent, args.profile, data, over)
+    cfg = agent_config(agent, args.profile, data, over)
+    # training lowers HD's high horizon to what the data's episodes hold, and the checkpoint records that
+    return fitted_config(cfg, _longest_episode(data)) if isinstance(cfg, HDConfig) else cfg
+
+
+@functools.cache
+def _longest_episode(data: Path) -> int:
+    return int(load_npz(data).episode_lengths.max())
 
 
 def run_cell(

@@ -131,7 +131,7 @@ def test_reproduce_augments_with_the_runs_thread_count(tmp_path, monkeypatch, st
     assert files["scots"].name == "pointmaze-medium-stitch-v0-augmented.npz"
 
 
-def test_reproduce_resumes_a_cell_whose_config_lacks_a_field_added_since_and_refuses_another(tmp_path):
+def test_reproduce_resumes_a_cell_whose_config_lacks_a_field_added_since_and_refuses_another(tmp_path, stitch_small):
     import argparse
 
     import pytest
@@ -140,11 +140,14 @@ def test_reproduce_resumes_a_cell_whose_config_lacks_a_field_added_since_and_ref
 
     reproduce = _script("reproduce")
     args = argparse.Namespace(threads=1, profile="smoke", max_steps=None, episodes=1, workers=1)
-    data = tmp_path / "pointmaze-medium-stitch-v0.npz"
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
     ck = tmp_path / "medium" / "original" / "hd-s0"
     ck.mkdir(parents=True)
     over = {"threads": 1, "controller": {"threads": 1}}
     cfg = agent_config("hd", "smoke", data, over).model_dump(mode="json")
+    # training records the high horizon it fitted to the 201-row episodes: (201 - 1) // 25 + 1 subgoals, not 21
+    assert cfg["high"]["horizon"] == 21 and set(stitch_small[1].episode_lengths) == {201}
+    cfg["high"]["horizon"] = 9
     record = {"success": 0.5}
     (ck / "eval-pointmaze-medium-v0.json").write_text(json.dumps(record))
 

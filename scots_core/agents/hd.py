@@ -115,8 +115,16 @@ def xy_dataset(dataset: Dataset) -> Dataset:
 
 def fitted_high_horizon(dataset: Dataset, cfg: HDConfig) -> int:
     """The configured high horizon, lowered to the most subgoals one episode holds."""
-    longest = int(dataset.episode_lengths.max())
-    return min(cfg.high.horizon, (longest - 1) // cfg.subgoal_stride + 1)
+    return fitted_config(cfg, int(dataset.episode_lengths.max())).high.horizon
+
+
+def fitted_config(cfg: HDConfig, longest_episode: int) -> HDConfig:
+    """`cfg` as training resolves it on data whose longest episode has `longest_episode` rows: the high horizon
+    lowered to the most subgoals such an episode holds (what a trained checkpoint's config records)."""
+    h = min(cfg.high.horizon, (longest_episode - 1) // cfg.subgoal_stride + 1)
+    if h == cfg.high.horizon:
+        return cfg
+    return cfg.model_copy(update={"high": cfg.high.model_copy(update={"horizon": h})})
 
 
 def train_hd_diffusers(
@@ -130,11 +138,9 @@ def train_hd_diffusers(
     dev = resolve_device(device)
     torch.set_num_threads(cfg.threads)
     xy = xy_dataset(dataset)
-    h = fitted_high_horizon(xy, cfg)
-    if h < 3:
+    cfg = fitted_config(cfg, int(xy.episode_lengths.max()))
+    if cfg.high.horizon < 3:
         raise ValueError(f"episodes too short for the high level: need >= {2 * cfg.subgoal_stride + 1} rows")
-    if h != cfg.high.horizon:
-        cfg = cfg.model_copy(update={"high": cfg.high.model_copy(update={"horizon": h})})
     norm = Normalizer.fit(xy.observations)
     high_stride = cfg.high_strides or cfg.subgoal_stride
     high = train_stitcher(xy, norm, cfg.high, seed, on_log, stride=high_stride, prefix="hd_high", device=dev).model
