@@ -413,6 +413,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--data-dir", type=Path, default=Path("runs/data"))
     p.add_argument("--table-only", action="store_true", help="only print the table of what is done")
     p.add_argument(
+        "--prepare-only",
+        action="store_true",
+        help="only generate and augment the data the cells need (e.g. on another machine, or before a slice)",
+    )
+    p.add_argument(
         "--export",
         type=Path,
         default=None,
@@ -445,6 +450,9 @@ def main(argv: list[str] | None = None) -> None:
             ctrl_agent = hd_controller(kind)
             order = [a for a in ("gciql", "gcbc", "hiql", "crl", "qrl", "hd") if a in args.agents]
             files = dataset_files(key, args.data_dir, args.out / key, args.augment_profile, args.data, args.threads)
+            if args.prepare_only:
+                log(f"{key}: data ready: " + ", ".join(f"{d} {f}" for d, f in files.items()))
+                continue
             if args.import_cells:
                 import_cells(args.import_cells, args.out, key, files, args)
             for seed in args.seeds:

@@ -131,6 +131,30 @@ def test_reproduce_augments_with_the_runs_thread_count(tmp_path, monkeypatch, st
     assert files["scots"].name == "pointmaze-medium-stitch-v0-augmented.npz"
 
 
+def test_reproduce_prepare_only_makes_the_data_and_trains_no_cell(tmp_path, monkeypatch, stitch_small, capsys):
+    reproduce = _script("reproduce")
+    save_npz(tmp_path / "data" / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
+    made = []
+
+    def fake_augment(original, out_dir, spec, checkpoints=None):
+        made.append(out_dir.name)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / f"{Path(original).stem}-augmented.npz").write_bytes(b"")
+
+    def no_cell(*a, **k):
+        raise AssertionError("--prepare-only trained a cell")
+
+    monkeypatch.setattr(reproduce, "augment", fake_augment)
+    monkeypatch.setattr(reproduce, "run_cell", no_cell)
+    out = tmp_path / "out"
+    reproduce.main(
+        ["--datasets", "medium", "--data", "original", "scots", "--prepare-only", "--out", str(out)]
+        + ["--data-dir", str(tmp_path / "data")]
+    )
+    assert made == ["augmented"] and (out / "medium" / "augmented" / "pointmaze-medium-stitch-v0-augmented.npz").exists()
+    assert not list(out.glob("medium/original/*")) and "data ready" in capsys.readouterr().out
+
+
 def test_reproduce_resumes_a_cell_whose_config_lacks_a_field_added_since_and_refuses_another(tmp_path, stitch_small):
     import argparse
 
