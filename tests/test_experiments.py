@@ -147,11 +147,22 @@ def test_reproduce_prepare_only_makes_the_data_and_trains_no_cell(tmp_path, monk
     monkeypatch.setattr(reproduce, "augment", fake_augment)
     monkeypatch.setattr(reproduce, "run_cell", no_cell)
     out = tmp_path / "out"
+    data_dir = str(tmp_path / "data")
     reproduce.main(
-        ["--datasets", "medium", "--data", "original", "scots", "--prepare-only", "--out", str(out)]
-        + ["--data-dir", str(tmp_path / "data")]
+        [
+            "--datasets",
+            "medium",
+            "--data",
+            "original",
+            "scots",
+            "--prepare-only",
+            "--out",
+            str(out),
+            "--data-dir",
+            data_dir,
+        ]
     )
-    assert made == ["augmented"] and (out / "medium" / "augmented" / "pointmaze-medium-stitch-v0-augmented.npz").exists()
+    assert made == ["augmented"] and (out / "medium/augmented/pointmaze-medium-stitch-v0-augmented.npz").exists()
     assert not list(out.glob("medium/original/*")) and "data ready" in capsys.readouterr().out
 
 
