@@ -45,7 +45,7 @@ from scots_core.agents.hd import HDConfig, fitted_high_horizon, xy_dataset
 from scots_core.agents.registry import agent_config
 from scots_core.checkpoints import load_stitcher, save_stitcher
 from scots_core.config import StitcherConfig, parse_overrides
-from scots_core.datasets import Normalizer, load_npz
+from scots_core.datasets import Dataset, Normalizer, load_npz
 from scots_core.diffusion import StitcherModel, train_stitcher
 from scots_core.envs import maze_geometry
 from scots_core.mazes import MazeGeometry
@@ -78,6 +78,28 @@ def polyline_metrics(per: list[dict[str, float]]) -> dict[str, float]:
     }
 
 
+def task_bfs(geo: MazeGeometry) -> dict[str, int]:
+    """Each OGBench task's BFS distance in cells, start cell to goal cell."""
+    d = geo.distances
+    return {str(t.task_id): int(d[geo.cell_index[t.init_ij], geo.cell_index[t.goal_ij]]) for t in geo.tasks}
+
+
+def data_span(ds: Dataset, geo: MazeGeometry, rows: int, n: int, seed: int) -> dict[str, Any]:
+    """How far the high level's training windows (`rows` rows of one episode) reach: the BFS distance in cells
+    from each of `n` windows' first state to its last, as percentiles, and per task the share of windows that
+    span at least the task's distance (what a plan from its start to its goal must cover)."""
+    pick = np.random.default_rng(seed).choice(ds.window_starts(rows), n)
+    a, b = geo.xy_to_cell(ds.observations[pick, :2]), geo.xy_to_cell(ds.observations[pick + rows - 1, :2])
+    ok = (a >= 0) & (b >= 0)  # an end state rounded into a wall cell has no BFS distance
+    d = geo.distances[a[ok], b[ok]]
+    return {
+        "rows": rows,
+        "windows": int(ok.sum()),
+        "bfs": {f"p{q}": float(np.percentile(d, q)) for q in (50, 90, 99)} | {"max": int(d.max())},
+        "per_task": {k: {"bfs": v, "windows_at_least": float((d >= v).mean())} for k, v in task_bfs(geo).items()},
+    }
+
+
 def judge_high(model: StitcherModel, geo: MazeGeometry, plans_per_task: int, seed: int) -> dict[str, Any]:
     """Subgoal plans [5·plans_per_task, H, 2] from each task's start cell centre to its goal cell centre."""
     rng = np.random.default_rng(seed)
@@ -101,6 +123,13 @@ def judge_high(model: StitcherModel, geo: MazeGeometry, plans_per_task: int, see
     n = plans_per_task
     out["per_task_walk_valid"] = {
         str(t.task_id): polyline_metrics(walks[k * n : (k + 1) * n])["walk/valid_fraction"]
+        for k, t in enumerate(geo.tasks)
+    }
+    out["per_task"] = {  # whether the plans fail where the task is longer than the training windows reach
+        str(t.task_id): {
+            "subgoal_wall_fraction": path_metrics(sub[k * n : (k + 1) * n], geo)["plan/wall_point_fraction"],
+            **polyline_metrics(walks[k * n : (k + 1) * n]),
+        }
         for k, t in enumerate(geo.tasks)
     }
     return out
@@ -142,6 +171,7 @@ def main(argv: list[str] | None = None) -> None:
     data_steps = ds.windows(span, starts=pick)[:, :: base.subgoal_stride]
     step = np.linalg.norm(np.diff(data_steps, axis=1), axis=-1)
     results["data_subgoal_step"] = {"mean": float(step.mean()), "max": float(step.max())}
+    results["data_span"] = data_span(ds, geo, span, 5000, args.seed)
     for spec in args.variant or ["cpu="]:
         name, _, text = spec.partition("=")
         over = parse_overrides([x for x in re.split(r",(?![^\[]*\])", text) if x.strip()])  # not inside [..]
@@ -196,6 +226,23 @@ def main(argv: list[str] | None = None) -> None:
         )
     Console(width=200).print(table)
     print(f"data: subgoal step mean {step.mean():.2f}, max {step.max():.2f}")
+    ds_span = results["data_span"]
+    per = ds_span["per_task"]
+    tasks = Table(title=f"tasks against the training windows ({span} rows): BFS cells spanned, {ds_span['bfs']}")
+    for col in (
+        "task",
+        "BFS cells",
+        "windows spanning >= it",
+        *(f"{k}: subgoals / walk in wall" for k in results["variants"]),
+    ):
+        tasks.add_column(col)
+    for t, v in per.items():
+        cells = [
+            f"{r['per_task'][t]['subgoal_wall_fraction']:.3f} / {r['per_task'][t]['walk/wall_point_fraction']:.3f}"
+            for r in results["variants"].values()
+        ]
+        tasks.add_row(t, str(v["bfs"]), f"{v['windows_at_least']:.3f}", *cells)
+    Console(width=200).print(tasks)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=2))

@@ -105,6 +105,21 @@ def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, sti
         assert r["subgoals"]["plan/paths"] == 40 and 0 <= r["walk/valid_fraction"] <= 1
         assert 0 <= r["best_of_8"]["outside_support"] <= r["outside_support"] <= 1  # the best of 8 is no worse
     assert res["variants"]["mlp (temperature=1.0)"]["sampling"] == {"temperature": 1.0}
+    # medium's tasks are 10, 10, 6, 10 and 8 BFS cells long; HD's 9 subgoals fitted to 201-row episodes span 201 rows
+    span = res["data_span"]
+    assert span["rows"] == 201 and {k: v["bfs"] for k, v in span["per_task"].items()} == {
+        "1": 10,
+        "2": 10,
+        "3": 6,
+        "4": 10,
+        "5": 8,
+    }
+    assert all(0 <= v["windows_at_least"] <= 1 for v in span["per_task"].values())
+    assert span["per_task"]["3"]["windows_at_least"] >= span["per_task"]["1"]["windows_at_least"]  # shorter task
+    for r in res["variants"].values():
+        assert set(r["per_task"]) == {"1", "2", "3", "4", "5"}
+        walls = [v["subgoal_wall_fraction"] for v in r["per_task"].values()]
+        assert np.isclose(np.mean(walls), r["subgoal_wall_fraction"])  # 8 plans per task: the mean of the tasks
     first = res["variants"]["mlp"]["train_seconds"]
     hd_levels.main(argv)  # the trained models are reused, not retrained
     assert json.loads(out.read_text())["variants"]["mlp"]["train_seconds"] == first
