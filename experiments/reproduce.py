@@ -36,6 +36,7 @@ from pydantic import ValidationError
 
 from scots_core.agents import agent_config
 from scots_core.agents.hd import HDConfig, fitted_config
+from scots_core.atomic import atomic_write_json, atomic_write_text
 from scots_core.augment import augment
 from scots_core.config import augment_spec, config_hash
 from scots_core.datasets import load_npz
@@ -150,13 +151,6 @@ def same_cell(cfg: Any, saved: Any) -> tuple[Any, bool]:
     return saved_cfg, _without_threads(saved_cfg.model_dump(mode="json")) == _without_threads(
         cfg.model_dump(mode="json")
     )
-
-
-def _write_json(path: Path, obj: Any, **dumps: Any) -> None:
-    """Write `path` whole or not at all (a stopped run never leaves half a file)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, **dumps))
-    tmp.replace(path)
 
 
 def cell_config(agent: str, data: Path, args: argparse.Namespace, controller_agent: str | None) -> Any:
@@ -284,8 +278,8 @@ def import_cells(
                         "imported": {**source, "eval_seconds": cell.get("eval_seconds")},
                     }
                     ck.mkdir(parents=True, exist_ok=True)
-                    _write_json(ck / "config.json", meta, indent=2, sort_keys=True)
-                    _write_json(ck / f"eval-{env}.json", {**record, "imported": source}, indent=2)
+                    atomic_write_json(ck / "config.json", meta, indent=2, sort_keys=True)
+                    atomic_write_json(ck / f"eval-{env}.json", {**record, "imported": source}, indent=2)
                     done.append(name)
     if done:
         log(f"imported {len(done)} finished cells of {key}: {', '.join(done)}")
@@ -323,9 +317,9 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
             paper = [PAPER.get((maze, d, agent), "–") for d in variants]
             name = dataset_name(maze).removesuffix("-v0")
             lines.append(f"| {name} | {agent} | {' | '.join(row)} | {n} | {' | '.join(paper)} |")
-    (out / "table.json").write_text(json.dumps(cells, indent=2))
+    atomic_write_json(out / "table.json", cells, indent=2)
     text = "\n".join(lines)
-    (out / "table.md").write_text(text + "\n")
+    atomic_write_text(out / "table.md", text + "\n")
     return text
 
 
@@ -442,7 +436,9 @@ def main(argv: list[str] | None = None) -> None:
 
     def write_export() -> None:  # after every cell too, so a run stopped midway leaves its cells exported
         if args.export is not None:
-            _write_json(args.export, export(args.out, args.datasets, args.agents, variants, command, commit), indent=1)
+            atomic_write_json(
+                args.export, export(args.out, args.datasets, args.agents, variants, command, commit), indent=1
+            )
 
     if not args.table_only:
         for key in args.datasets:

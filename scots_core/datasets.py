@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import io
 import os
-import tempfile
 import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scots_core.atomic import atomic_write, fsync_path  # noqa: F401  (fsync_path: datasets' own, moved)
 from scots_core.errors import (
     CorruptFileError,
     DatasetError,
@@ -354,23 +354,12 @@ def load_npz(path: str | os.PathLike[str]) -> Dataset:
     return Dataset.from_arrays(arrays, source)
 
 
-def fsync_path(path: str | os.PathLike[str]) -> None:
-    """Flush a file's (or a folder's entries') data to the disk."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save_npz(path: str | os.PathLike[str], dataset: Dataset, compress: bool = False) -> Path:
     """Write atomically (temp file + rename) and deterministically (fixed member timestamps)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
-    try:
-        with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w", compression=method, allowZip64=True) as zf:
+
+    def write(tmp: Path) -> None:
+        with zipfile.ZipFile(tmp, "w", compression=method, allowZip64=True) as zf:
             for key, arr in dataset.arrays().items():
                 buf = io.BytesIO()
                 np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
@@ -378,12 +367,8 @@ def save_npz(path: str | os.PathLike[str], dataset: Dataset, compress: bool = Fa
                 info.compress_type = method
                 info.external_attr = 0o644 << 16
                 zf.writestr(info, buf.getbuffer())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+
+    return atomic_write(path, write)
 
 
 def val_path(train_path: str | os.PathLike[str]) -> Path:

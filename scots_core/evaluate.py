@@ -249,17 +249,10 @@ def write_report(
 ) -> None:
     """The evaluation's files: JSON (summary + one row per episode) and the rollout PNG, each written to a
     temp file and renamed into place."""
-    import json
-    import os
-
+    from scots_core.atomic import atomic_write, atomic_write_json
     from scots_core.envs import maze_geometry
     from scots_core.plots import plot_rollouts
 
-    tmp_png = png_path.with_name(f".{png_path.stem}.tmp.png")
-    plot_rollouts(
-        rollout_paths(results), maze_geometry(env), tmp_png, title=f"{title}: success {summary['success']:.2f}"
-    )
-    os.replace(tmp_png, png_path)
-    tmp_json = json_path.with_name(f".{json_path.name}.tmp")
-    tmp_json.write_text(json.dumps({**summary, "episodes_detail": results_json(results)}, indent=2))
-    os.replace(tmp_json, json_path)
+    title = f"{title}: success {summary['success']:.2f}"
+    atomic_write(png_path, lambda p: plot_rollouts(rollout_paths(results), maze_geometry(env), p, title=title), ".png")
+    atomic_write_json(json_path, {**summary, "episodes_detail": results_json(results)}, indent=2)

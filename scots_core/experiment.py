@@ -15,7 +15,6 @@ seed, evaluation settings) gives the same `eval-ENV.json` bytes whichever way it
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ from typing import Any
 from scots_core.agents.checkpoint import load_trained, save_checkpoint
 from scots_core.agents.registry import AnyAgentConfig
 from scots_core.agents.trained import Trained, train
+from scots_core.atomic import atomic_write_json
 from scots_core.config import config_hash
 from scots_core.datasets import Dataset, load_npz
 from scots_core.device import DeviceLike
@@ -103,7 +103,4 @@ def write_eval(
     write_report(record, sorted(results, key=lambda r: (r.task_id, r.index)), json_path, png_path, title, record["env"])
     run = {k: summary[k] for k in RUN_FIELDS if k in summary}
     if run:
-        run_path = json_path.with_name(f"{json_path.stem}.run.json")
-        tmp = run_path.with_name(f".{run_path.name}.tmp")
-        tmp.write_text(json.dumps(run, indent=2))
-        os.replace(tmp, run_path)
+        atomic_write_json(json_path.with_name(f"{json_path.stem}.run.json"), run, indent=2)

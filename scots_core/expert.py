@@ -25,6 +25,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
+from scots_core.atomic import atomic_write, atomic_write_json
 from scots_core.errors import ExpertError
 
 EXPERT_OBS_DIM = 29  # qpos[2:] (13) + qvel (14) + unit direction (2)
@@ -69,10 +70,7 @@ def save_expert(path: str | Path, expert: AntExpert) -> Path:
         arrays[f"w{i}"] = w.astype(np.float32)
         arrays[f"b{i}"] = b.astype(np.float32)
     arrays["meta"] = np.array(json.dumps(expert.meta, sort_keys=True))
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(path)
-    return path
+    return atomic_write(path, lambda p: np.savez(p, **arrays), suffix=".npz")
 
 
 def load_expert(path: str | Path | None = None) -> AntExpert:
@@ -376,7 +374,7 @@ def write_curve(out: Path, curve: list[dict[str, float]]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    (out / "learning_curve.json").write_text(json.dumps(curve, indent=1))
+    atomic_write_json(out / "learning_curve.json", curve, indent=1)
     if not curve:
         return
     steps = [p["step"] for p in curve]

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from scots_core.atomic import atomic_write
 from scots_core.augment import (
     CHECKPOINT_FILES,
     finalize,
@@ -84,14 +85,7 @@ def _publish(stage: Path, dest: Path, names: list[str]) -> list[Path]:
 
 
 def _save_array(path: Path, arr: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "wb") as fh:
-        np.save(fh, arr, allow_pickle=False)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    fsync_path(path.parent)
+    atomic_write(path, lambda p: np.save(p, arr, allow_pickle=False), suffix=".npy", fsync=True)
 
 
 def _file_entry(path: Path) -> dict[str, Any]:

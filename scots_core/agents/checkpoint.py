@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +13,7 @@ from scots_core.agents.hd import HDConfig, with_planning
 from scots_core.agents.policy import Policy
 from scots_core.agents.registry import GC_AGENTS, build_agent
 from scots_core.agents.trained import Trained
+from scots_core.atomic import atomic_write, atomic_write_json
 from scots_core.checkpoints import stitcher_from_state, stitcher_state
 from scots_core.device import DeviceLike, cpu_state, load_file, resolve_device
 
@@ -42,17 +42,11 @@ def save_checkpoint(out: Path, trained: Trained, meta: dict[str, Any] | None = N
         payload.update(_gc_state(trained.agent))
     config = {"agent": trained.cfg.agent, "config": trained.cfg.model_dump(mode="json"), **(meta or {})}
     history = [{"step": s, **i} for s, i in trained.history]
-    written = []
-    for name, write in (
-        ("agent.pt", lambda p: torch.save(payload, p)),
-        ("config.json", lambda p: p.write_text(json.dumps(config, indent=2, sort_keys=True))),
-        ("train_metrics.json", lambda p: p.write_text(json.dumps(history))),
-    ):
-        tmp = out / f".{name}.tmp"
-        write(tmp)
-        os.replace(tmp, out / name)
-        written.append(out / name)
-    return written
+    return [
+        atomic_write(out / "agent.pt", lambda p: torch.save(payload, p)),
+        atomic_write_json(out / "config.json", config, indent=2, sort_keys=True),
+        atomic_write_json(out / "train_metrics.json", history),
+    ]
 
 
 def load_trained(path: Path, device: DeviceLike = None, planning: dict[str, Any] | None = None) -> Trained:
