@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from scots_core.atomic import atomic_write_text
 from scots_core.provenance import git_commit
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -26,5 +27,5 @@ def save(out: Path, result: Any) -> None:
         stamp = {"commit": commit(), "command": " ".join(sys.argv), "date": time.strftime("%Y-%m-%d")}
         result = {**{k: v for k, v in stamp.items() if k not in result}, **result}
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out, json.dumps(result, indent=2) + "\n")
     print(f"wrote {out}")

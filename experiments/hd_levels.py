@@ -43,6 +43,7 @@ from rich.table import Table
 
 from scots_core.agents.hd import HDConfig, fitted_high_horizon, xy_dataset
 from scots_core.agents.registry import agent_config
+from scots_core.atomic import atomic_write_json
 from scots_core.checkpoints import load_stitcher, save_stitcher
 from scots_core.config import StitcherConfig, parse_overrides
 from scots_core.datasets import Dataset, Normalizer, load_npz
@@ -189,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
             path.parent.mkdir(parents=True, exist_ok=True)
             save_stitcher(path, model, 2)
             meta = {"cfg": cfg.model_dump(mode="json"), "strides": strides, "train_seconds": seconds}
-            meta_path.write_text(json.dumps(meta))
+            atomic_write_json(meta_path, meta)
         print(f"{name}: trained in {seconds:.0f} s", flush=True)
         for samp in args.sampling or [""]:
             s_over = parse_overrides([x for x in samp.split(",") if x.strip()])
@@ -245,7 +246,7 @@ def main(argv: list[str] | None = None) -> None:
     Console(width=200).print(tasks)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=2))
+        atomic_write_json(args.out, results, indent=2)
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ from rich.table import Table
 
 from scots_core.agents.checkpoint import load_trained
 from scots_core.agents.hd import HDConfig, HDPlanner
+from scots_core.atomic import atomic_write_text
 from scots_core.config import parse_overrides
 from scots_core.datasets import Dataset, concat, load_npz
 from scots_core.envs import maze_geometry
@@ -251,7 +252,7 @@ def main(argv: list[str] | None = None) -> None:
             "lookahead": args.lookahead,
             "seed": args.seed,
         }
-        args.out.write_text(json.dumps({**provenance, "meta": meta, "checkpoints": results}, indent=2) + "\n")
+        atomic_write_text(args.out, json.dumps({**provenance, "meta": meta, "checkpoints": results}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import time
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from rich.console import Console
 from rich.table import Table
 from scipy.spatial import cKDTree
 
+from scots_core.atomic import atomic_write_json
 from scots_core.config import augment_spec
 from scots_core.datasets import load_npz
 from scots_core.embedding import embed, train_embedding
@@ -89,7 +89,7 @@ def main() -> None:
         )
     Console().print(table)
     if args.out is not None:
-        args.out.write_text(json.dumps({"dataset": args.dataset.stem, "profile": args.profile, "rows": rows}, indent=1))
+        atomic_write_json(args.out, {"dataset": args.dataset.stem, "profile": args.profile, "rows": rows}, indent=1)
 
 
 if __name__ == "__main__":

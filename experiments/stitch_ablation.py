@@ -15,7 +15,6 @@ maze's median pair distance, so that is the scale to read start→end against.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
+from scots_core.atomic import atomic_write_json
 from scots_core.augment import load_models, make_pool, stitch_part
 from scots_core.config import augment_spec, parse_overrides
 from scots_core.datasets import load_npz
@@ -119,7 +119,7 @@ def main() -> None:
     )
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"dataset": name, "maze": scale, "rows": rows}, indent=1))
+        atomic_write_json(args.out, {"dataset": name, "maze": scale, "rows": rows}, indent=1)
 
 
 if __name__ == "__main__":

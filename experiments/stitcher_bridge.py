@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import shutil
 from pathlib import Path
 from typing import Any
@@ -43,6 +42,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
+from scots_core.atomic import atomic_write_json
 from scots_core.checkpoints import load_invdyn, load_stitcher, save_stitcher
 from scots_core.config import ANT_TORSO_QUATERNION, augment_spec, parse_overrides
 from scots_core.datasets import Dataset, Normalizer, load_npz
@@ -217,7 +217,7 @@ def main() -> None:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         meta = {"dataset": name, "min_xy_displacement": args.min_xy_displacement, "data_step": real_step}
-        args.out.write_text(json.dumps(meta | {"rows": rows}, indent=1))
+        atomic_write_json(args.out, meta | {"rows": rows}, indent=1)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from scots_core.atomic import atomic_write_json
 from scots_core.datasets import load_npz
 from scots_core.envs import make_env, parse_env_id
 from scots_core.errors import DatasetError, ExpertError, UnknownNameError
@@ -140,7 +141,7 @@ def metrics(
     results = {name: dataset_metrics(ds, maze_env, cfg) for name, ds in datasets.items()}
     console.print(metrics_table(results, title=f"dataset metrics on {maze_env.env_id}"))
     json_out = json_out or path[0].with_suffix(".metrics.json")
-    json_out.write_text(json.dumps(results, indent=2))
+    atomic_write_json(json_out, results, indent=2)
     plot = plot or path[0].with_suffix(".png")
     plot_trajectories(datasets, maze_env.geometry, plot, n=plot_trajectories_n)
     console.print(f"metrics: {json_out}\nplot: {plot}")

@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from scots_core.atomic import atomic_write_json
 from scots_core.cli import _fail, app, console, stage_bars
 
 expert_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Train and evaluate the ant expert")
@@ -108,4 +109,4 @@ def evaluate(
     print(json.dumps(figures, indent=2))
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(figures, indent=2))
+        atomic_write_json(json_out, figures, indent=2)
