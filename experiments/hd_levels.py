@@ -101,8 +101,12 @@ def data_span(ds: Dataset, geo: MazeGeometry, rows: int, n: int, seed: int) -> d
     }
 
 
-def judge_high(model: StitcherModel, geo: MazeGeometry, plans_per_task: int, seed: int) -> dict[str, Any]:
-    """Subgoal plans [5·plans_per_task, H, 2] from each task's start cell centre to its goal cell centre."""
+def judge_high(
+    model: StitcherModel, geo: MazeGeometry, plans_per_task: int, seed: int, best_of: tuple[int, ...] = (8,)
+) -> dict[str, Any]:
+    """Subgoal plans [5·plans_per_task, H, 2] from each task's start cell centre to its goal cell centre; for each
+    N of `best_of` that divides `plans_per_task`, the plans `plan_samples = N` would follow (the least outside
+    the data's support of each group of N draws of one task)."""
     rng = np.random.default_rng(seed)
     plans = []
     with torch.inference_mode():
@@ -117,10 +121,19 @@ def judge_high(model: StitcherModel, geo: MazeGeometry, plans_per_task: int, see
     if model.support is not None:
         outside = model.support.path_outside_fraction(sub)
         out["outside_support"] = float(outside.mean())
-        # what plan_samples = 8 follows: the best of each group of 8 draws (same task)
-        groups = outside[: len(outside) // 8 * 8].reshape(-1, 8)
-        best = sub[: len(outside) // 8 * 8].reshape(-1, 8, *sub.shape[1:])[np.arange(len(groups)), groups.argmin(1)]
-        out["best_of_8"] = {"outside_support": float(groups.min(1).mean()), **polyline_metrics(walk_metrics(best, geo))}
+        out["best_of"] = {}
+        for n in sorted({8, *best_of}):
+            if plans_per_task % n:
+                continue  # a group must hold draws of one task only
+            groups = outside.reshape(-1, n)  # task-major: plans_per_task / n groups per task
+            best = sub.reshape(-1, n, *sub.shape[1:])[np.arange(len(groups)), groups.argmin(1)]
+            out["best_of"][str(n)] = {
+                "outside_support": float(groups.min(1).mean()),
+                "subgoal_wall_fraction": path_metrics(best, geo)["plan/wall_point_fraction"],
+                **polyline_metrics(walk_metrics(best, geo)),
+            }
+        if "8" in out["best_of"]:
+            out["best_of_8"] = out["best_of"]["8"]  # the key earlier results files carry
     n = plans_per_task
     out["per_task_walk_valid"] = {
         str(t.task_id): polyline_metrics(walks[k * n : (k + 1) * n])["walk/valid_fraction"]
@@ -148,6 +161,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--sampling", action="append", default=None, help="KEY=V,...: sampling fields (repeatable)")
     p.add_argument("--plans", type=int, default=16, help="plans per task")
+    p.add_argument(
+        "--best-of",
+        type=int,
+        nargs="+",
+        default=[8],
+        help="judge the plans plan_samples = N would follow, for each N dividing --plans",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--work", type=Path, default=Path("runs/hd-levels"))
@@ -196,7 +216,7 @@ def main(argv: list[str] | None = None) -> None:
             s_over = parse_overrides([x for x in samp.split(",") if x.strip()])
             m = replace(model, cfg=model.cfg.model_copy(update=s_over))
             key = name + (f" ({samp})" if samp else "")
-            r = judge_high(m, geo, args.plans, args.seed)
+            r = judge_high(m, geo, args.plans, args.seed, tuple(args.best_of))
             r.update({"overrides": over, "strides": strides, "sampling": s_over, "train_seconds": seconds})
             results["variants"][key] = r
     table = Table(title=f"HD high level on {args.data.name}: {args.plans} subgoal plans per task x 5, {args.env}")
@@ -244,6 +264,20 @@ def main(argv: list[str] | None = None) -> None:
         ]
         tasks.add_row(t, str(v["bfs"]), f"{v['windows_at_least']:.3f}", *cells)
     Console(width=200).print(tasks)
+    best = Table(title="the plans best of N follows (least outside the data's support of N draws)")
+    for col in ("variant", "N", "subgoals in wall", "walk in wall", "walk valid", "outside support"):
+        best.add_column(col)
+    for key, r in results["variants"].items():
+        for n, b in r.get("best_of", {}).items():
+            best.add_row(
+                key,
+                n,
+                f"{b['subgoal_wall_fraction']:.3f}",
+                f"{b['walk/wall_point_fraction']:.3f}",
+                f"{b['walk/valid_fraction']:.2f}",
+                f"{b['outside_support']:.3f}",
+            )
+    Console(width=200).print(best)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(args.out, results, indent=2)

@@ -97,13 +97,15 @@ def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, sti
     argv = [str(data), "--env", "pointmaze-medium-v0", "--plans", "8", "--work", str(tmp_path / "work"),
             "--variant", "dit=steps=3,d_model=16,depth=1,heads=2",
             "--variant", "mlp=denoiser=mlp,d_model=16,depth=1,steps=3",
-            "--sampling", "", "--sampling", "temperature=1.0", "--out", str(out)]  # fmt: skip
+            "--sampling", "", "--sampling", "temperature=1.0", "--best-of", "3", "4", "--out", str(out)]  # fmt: skip
     hd_levels.main(argv)
     res = json.loads(out.read_text())
     assert list(res["variants"]) == ["dit", "dit (temperature=1.0)", "mlp", "mlp (temperature=1.0)"]
     for r in res["variants"].values():
         assert r["subgoals"]["plan/paths"] == 40 and 0 <= r["walk/valid_fraction"] <= 1
         assert 0 <= r["best_of_8"]["outside_support"] <= r["outside_support"] <= 1  # the best of 8 is no worse
+        assert list(r["best_of"]) == ["4", "8"]  # --best-of 3 does not divide 8 plans per task: left out
+        assert r["best_of"]["8"]["outside_support"] <= r["best_of"]["4"]["outside_support"]  # best of more draws
     assert res["variants"]["mlp (temperature=1.0)"]["sampling"] == {"temperature": 1.0}
     # medium's tasks are 10, 10, 6, 10 and 8 BFS cells long; HD's 9 subgoals fitted to 201-row episodes span 201 rows
     span = res["data_span"]
