@@ -2,8 +2,8 @@
 
 A file is written to a temporary name in its own folder (unique per writer, so two processes writing the same
 path never share a temp file), optionally flushed to the disk, then renamed over the target. A reader sees the
-old file or the new one, never half of one; a writer that fails or is killed leaves no temp file behind
-(killed: a `.NAME.*.tmp` that nothing reads).
+old file or the new one, never half of one. A writer that fails leaves no temp file behind; one killed outright
+may leave a hidden `.NAME.*` temp file, which nothing reads.
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scots_core.atomic import atomic_write, fsync_path  # noqa: F401  (fsync_path: datasets' own, moved)
+from scots_core.atomic import atomic_write
 from scots_core.errors import (
     CorruptFileError,
     DatasetError,

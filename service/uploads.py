@@ -21,7 +21,8 @@ import numpy as np
 from python_multipart.multipart import MultipartParser, parse_options_header
 from sqlalchemy.orm import Session
 
-from scots_core.datasets import fsync_path, load_npz
+from scots_core.atomic import fsync_path
+from scots_core.datasets import load_npz
 from scots_core.envs import parse_env_id
 from scots_core.errors import DatasetError, UnknownNameError
 from service import repo

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from scots_core.atomic import atomic_write
+from scots_core.atomic import atomic_write, fsync_path
 from scots_core.augment import (
     CHECKPOINT_FILES,
     finalize,
@@ -45,7 +45,7 @@ from scots_core.augment import (
     write_manifest,
 )
 from scots_core.config import AugmentSpec
-from scots_core.datasets import concat, fsync_path, load_npz, save_npz, val_path
+from scots_core.datasets import concat, load_npz, save_npz, val_path
 from scots_core.envs import make_env
 from scots_core.generate import GenerateConfig, generate_episodes
 from scots_core.metrics import MetricsConfig, dataset_metrics
