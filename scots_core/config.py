@@ -142,6 +142,16 @@ class StitchConfig(_Frozen):
         "faiss", description="Exact KNN: faiss IndexFlatL2 (swap in a GPU index) or a k-d tree (fast on CPU)"
     )
     rerank_margin: int = Field(10, ge=0, description="Extra faiss candidates re-ranked in float64 (determinism)")
+    max_junction_gap: float = Field(
+        0.0,
+        ge=0,
+        description="Largest xy distance (maze units) from a trajectory's current end to the next window's first "
+        "state: of the gap_candidates x k_neighbours nearest windows in φ, the k_neighbours nearest within it are "
+        "scored (where none is, the one nearest in xy is taken). 0 = off (the paper: the K nearest in φ). For a φ "
+        "that does not resolve xy at the scale of a step (antmaze's 29-d state: the 10 nearest in φ start 0.44 "
+        "away at the median, a step is 0.17)",
+    )
+    gap_candidates: int = Field(4, ge=1, description="With max_junction_gap: windows retrieved, x k_neighbours")
 
 
 class RefineConfig(_Frozen):

@@ -159,6 +159,24 @@ def shape_stats(dataset: Dataset) -> dict[str, float]:
     return out
 
 
+def xy_jumps(dataset: Dataset, reference: Dataset) -> dict[str, float]:
+    """Steps no real transition makes: the share of transitions whose xy step is longer than the `reference`
+    data's longest (0 for the reference itself), and the share of trajectories holding at least one. A stitched
+    junction whose next window starts away from the current state shows up here wherever refinement moved it."""
+    rows = transition_rows(dataset)
+    step = np.linalg.norm(dataset.observations[rows + 1, :2] - dataset.observations[rows, :2], axis=1)
+    ref_rows = transition_rows(reference)
+    ref = reference.observations
+    longest = float(np.linalg.norm(ref[ref_rows + 1, :2] - ref[ref_rows, :2], axis=1).max()) if len(ref_rows) else 0.0
+    jump = step > longest
+    per_traj = np.zeros(dataset.num_episodes, dtype=bool)
+    per_traj[dataset.episode_ids[rows[jump]]] = True
+    return {
+        "data/xy_jump_fraction": float(jump.mean()) if len(jump) else 0.0,
+        "data/xy_jump_trajectories": float(per_traj.mean()),
+    }
+
+
 ANT_OBS_DIM = 29  # qpos 15 (xy, torso z, torso quaternion w x y z, 8 joints) + qvel 14
 
 
@@ -194,7 +212,8 @@ def dataset_metrics(
     replay: bool = True,
     reference: Dataset | None = None,
 ) -> dict[str, float]:
-    """All metrics above, one flat dict; `reference` (the original data) for the antmaze support check."""
+    """All metrics above, one flat dict; `reference` (the original data) for the xy jumps and the antmaze
+    support check."""
     cfg = cfg or MetricsConfig()
     geo = env.geometry
     cells = trajectory_cells(dataset, geo)
@@ -202,6 +221,8 @@ def dataset_metrics(
     out.update(coverage(dataset, geo, cells))
     out.update(horizons(dataset, geo, cells))
     out.update(task_reachability(dataset, geo, cells))
+    if reference is not None:
+        out.update(xy_jumps(dataset, reference))
     if getattr(env, "robot", "point") == "ant" and dataset.obs_dim == ANT_OBS_DIM:
         out.update(ant_posture(dataset, reference))
     if replay:

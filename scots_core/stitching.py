@@ -166,11 +166,18 @@ def make_index(
     raise ValueError(f"unknown knn backend '{backend}' (expected faiss or kdtree)")
 
 
-def standardise(x: np.ndarray) -> np.ndarray:
-    """Per row over the last axis: (x - mean) / std, all zeros where std < 1e-8."""
-    mean = x.mean(axis=-1, keepdims=True)
-    std = x.std(axis=-1, keepdims=True)
-    return np.where(std < 1e-8, 0.0, (x - mean) / np.where(std < 1e-8, 1.0, std))
+def standardise(x: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Per row over the last axis: (x - mean) / std, all zeros where std < 1e-8. With `mask` (same shape), the
+    mean and std are those of the row's entries where it is True (the others come out 0)."""
+    if mask is None:
+        mean = x.mean(axis=-1, keepdims=True)
+        std = x.std(axis=-1, keepdims=True)
+        return np.where(std < 1e-8, 0.0, (x - mean) / np.where(std < 1e-8, 1.0, std))
+    n = np.maximum(mask.sum(axis=-1, keepdims=True), 1)
+    mean = np.where(mask, x, 0.0).sum(axis=-1, keepdims=True) / n
+    std = np.sqrt(np.where(mask, (x - mean) ** 2, 0.0).sum(axis=-1, keepdims=True) / n)
+    out = np.where(std < 1e-8, 0.0, (x - mean) / np.where(std < 1e-8, 1.0, std))
+    return np.where(mask, out, 0.0)
 
 
 def novelty(ends: np.ndarray, memory: np.ndarray, k_density: int) -> np.ndarray:
@@ -188,9 +195,13 @@ def novelty(ends: np.ndarray, memory: np.ndarray, k_density: int) -> np.ndarray:
     return dist.mean(axis=-1)
 
 
-def score_candidates(progress: np.ndarray, novel: np.ndarray, alpha: float, beta: float) -> np.ndarray:
-    """S = α·standardise(P) + β·standardise(N), [B, K]."""
-    return alpha * standardise(progress) + beta * standardise(novel)
+def score_candidates(
+    progress: np.ndarray, novel: np.ndarray, alpha: float, beta: float, mask: np.ndarray | None = None
+) -> np.ndarray:
+    """S = α·standardise(P) + β·standardise(N), [B, K]; with `mask`, standardised over the allowed candidates
+    only and -inf elsewhere."""
+    score = alpha * standardise(progress, mask) + beta * standardise(novel, mask)
+    return score if mask is None else np.where(mask, score, -np.inf)
 
 
 @dataclass
@@ -241,23 +252,56 @@ def stitch_chunk(
     memory[:, 0] = beg_all[w0]
     filled = 1
     query = pool.phi_first[w0]
+    here = pool.observations[pool.starts[w0], :2]  # xy of each trajectory's current end (the gap gate's origin)
     chosen = np.empty((b, n_seg), dtype=np.int64)
     rows = np.arange(b)
+    fallbacks = 0
     for n in range(n_seg):
-        cand = index.search(query, cfg.k_neighbours)  # [B, K]
+        if cfg.max_junction_gap > 0:
+            cand, inside = gated_candidates(pool, index, query, here, cfg)
+        else:
+            cand, inside = index.search(query, cfg.k_neighbours), None  # [B, K]
         end = end_all[cand]
         progress = np.einsum("bkd,bd->bk", end.astype(np.float64) - beg_all[cand], z)
         novel = novelty(end, memory[:, :filled], cfg.k_density)
-        pick = cand[rows, np.argmax(score_candidates(progress, novel, cfg.alpha, cfg.beta), axis=1)]
+        allowed = None
+        if inside is not None:
+            none = ~inside.any(axis=1)  # gated_candidates put the window starting nearest in xy first there
+            fallbacks += int(none.sum())
+            allowed = inside | (none[:, None] & (np.arange(cand.shape[1]) == 0))
+        score = score_candidates(progress, novel, cfg.alpha, cfg.beta, allowed)
+        pick = cand[rows, np.argmax(score, axis=1)]
         chosen[:, n] = pick
         query = pool.phi_last[pick]
+        here = pool.observations[pool.starts[pick] + h - 1, :2]
         if cfg.novelty_memory == "endpoints":
             memory[:, filled] = end_all[pick]
         else:
             states = pool.states(pick, np.arange(1, h)).reshape(b * (h - 1), -1)
             memory[:, filled : filled + h - 1] = (embed_fn(states) if latent else states).reshape(b, h - 1, dim)  # type: ignore[misc]
         filled += per_step
-    return StitchResult(first=first, initial_window=w0, windows=chosen, info={"stitch/steps": float(b * n_seg)})
+    info = {"stitch/steps": float(b * n_seg)}
+    if cfg.max_junction_gap > 0:
+        info["stitch/gap_fallbacks"] = float(fallbacks)  # steps where no candidate started within the gap
+    return StitchResult(first=first, initial_window=w0, windows=chosen, info=info)
+
+
+def gated_candidates(
+    pool: WindowPool, index: KnnIndex, query: np.ndarray, here: np.ndarray, cfg: StitchConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """`stitch.max_junction_gap`: of the gap_candidates·K nearest windows in φ, the K nearest (in φ order) whose
+    first state lies within the gap of `here` [B, 2] in xy, and a mask of which do, [B, K] each. A row with fewer
+    than K inside is filled with the nearest in φ outside it; a row with none inside gets its candidates in xy
+    order (the first is the window starting nearest, taken by the caller)."""
+    k = cfg.k_neighbours
+    wide = index.search(query, k * cfg.gap_candidates)  # [B, K'] nearest first
+    gap = np.linalg.norm(pool.observations[pool.starts[wide], :2] - here[:, None, :], axis=-1)
+    inside = gap <= cfg.max_junction_gap
+    order = np.argsort(~inside, axis=1, kind="stable")  # inside first, each group in φ order
+    none = ~inside.any(axis=1)
+    order[none] = np.argsort(gap[none], axis=1, kind="stable")
+    order = order[:, :k]
+    return np.take_along_axis(wide, order, axis=1), np.take_along_axis(inside, order, axis=1)
 
 
 def compose(pool: WindowPool, windows: np.ndarray) -> np.ndarray:

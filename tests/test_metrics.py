@@ -127,3 +127,21 @@ def test_path_metrics_on_a_shortest_path_a_wall_crossing_and_a_teleport():
     # a detour: (1,2) -> (1,1) -> (1,2) -> (1,3): 3 moves for 1 BFS cell
     detour = path_metrics(dense(geo, [(1, 2), (1, 1), (1, 2), (1, 3)])[None], geo)
     assert detour["plan/detour_median"] == 3.0
+
+
+def test_xy_jumps_count_steps_longer_than_any_real_one():
+    from scots_core.metrics import xy_jumps
+
+    def ds(*episodes):
+        obs = np.concatenate([np.asarray(e, np.float32) for e in episodes])
+        term = np.zeros(len(obs), bool)
+        term[np.cumsum([len(e) for e in episodes]) - 1] = True
+        return Dataset(observations=obs, actions=np.zeros_like(obs), terminals=term)
+
+    ref = ds([[0, 0], [0.3, 0], [0.5, 0]], [[5, 5], [5, 5.1]])  # longest real step 0.3
+    assert xy_jumps(ref, ref) == {"data/xy_jump_fraction": 0.0, "data/xy_jump_trajectories": 0.0}
+    # 2 episodes, 5 transitions; one step of 1.0 in the second (the 0.3 one is as long as the reference's: no jump)
+    aug = ds([[0, 0], [0.3, 0], [0.6, 0]], [[1, 1], [1.2, 1], [2.2, 1], [2.3, 1]])
+    # the boundary between the episodes (0.6, 0) -> (1, 1) is not a transition
+    got = xy_jumps(aug, ref)
+    assert got["data/xy_jump_fraction"] == 1 / 5 and got["data/xy_jump_trajectories"] == 0.5

@@ -10,6 +10,7 @@ from scots_core.stitching import (
     WindowPool,
     build_pool,
     compose,
+    gated_candidates,
     make_index,
     novelty,
     score_candidates,
@@ -25,6 +26,71 @@ def test_standardise_and_score_by_hand():
     np.testing.assert_array_equal(z[1], [0.0, 0.0, 0.0])  # std < 1e-8 -> zeros
     s = score_candidates(p, np.array([[3.0, 2.0, 1.0], [0.0, 1.0, 0.0]]), alpha=1.0, beta=2.0)
     np.testing.assert_allclose(s[0], [1.224744871, 0.0, -1.224744871])
+
+
+def test_standardise_and_score_over_the_allowed_candidates_only():
+    x = np.array([[1.0, 2.0, 3.0, 100.0]])
+    mask = np.array([[True, True, True, False]])
+    np.testing.assert_allclose(standardise(x, mask), [[-1.224744871, 0.0, 1.224744871, 0.0]])  # 100 ignored
+    s = score_candidates(x, -x, alpha=1.0, beta=0.5, mask=mask)
+    np.testing.assert_allclose(s[0, :3], 0.5 * np.array([-1.224744871, 0.0, 1.224744871]))
+    assert s[0, 3] == -np.inf
+    np.testing.assert_array_equal(standardise(x, np.ones_like(mask)), standardise(x))  # all allowed: as before
+
+
+def _blind_phi_pool(seed: int = 0) -> tuple[WindowPool, Dataset]:
+    """Random walks whose third coordinate is noise; φ sees mostly that noise, barely the xy: its nearest
+    windows start anywhere in xy (antmaze's φ on the 29-d state, in miniature)."""
+    rng = np.random.default_rng(seed)
+    ep, length = 40, 50
+    xy = np.cumsum(rng.normal(0, 0.2, size=(ep, length, 2)), axis=1)
+    noise = rng.normal(0, 1.0, size=(ep, length, 1))
+    obs = np.concatenate([xy, noise], axis=2).reshape(-1, 3).astype(np.float32)
+    terminals = np.zeros(len(obs), bool)
+    terminals[length - 1 :: length] = True
+    ds = Dataset(observations=obs, actions=np.zeros((len(obs), 2), np.float32), terminals=terminals)
+    cfg = StitchConfig(min_xy_displacement=0.0)
+    pool = build_pool(ds, lambda x: x * np.array([0.05, 0.05, 1.0], np.float32), 6, cfg, seed=0)
+    return pool, ds
+
+
+def test_the_junction_gap_gate_keeps_every_junction_within_the_gap_or_takes_the_nearest():
+    pool, _ = _blind_phi_pool()
+    index = make_index("faiss", pool.phi_first, margin=0)
+    gap_of = lambda prev_end, w: float(np.linalg.norm(pool.observations[pool.starts[w], :2] - prev_end))  # noqa: E731
+    off = StitchConfig(min_xy_displacement=0.0, segments=8, k_neighbours=5, rerank_margin=0)
+    on = off.model_copy(update={"max_junction_gap": 0.3, "gap_candidates": 8})
+    res_off = stitch_chunk(pool, index, off, 3, 0, 20)
+    res_on = stitch_chunk(pool, index, on, 3, 0, 20)
+    assert "stitch/gap_fallbacks" in res_on.info and "stitch/gap_fallbacks" not in res_off.info
+
+    def gaps(res: object) -> list[float]:
+        out = []
+        for r in range(20):
+            end = pool.observations[pool.starts[res.initial_window[r]], :2]  # type: ignore[attr-defined]
+            for w in res.windows[r]:  # type: ignore[attr-defined]
+                out.append(gap_of(end, w))
+                end = pool.observations[pool.starts[w] + pool.horizon - 1, :2]
+        return out
+
+    g_off, g_on = np.array(gaps(res_off)), np.array(gaps(res_on))
+    assert np.median(g_off) > 0.3  # φ alone picks windows that start away from the current end
+    fallbacks = int(res_on.info["stitch/gap_fallbacks"])
+    assert (g_on > 0.3).sum() == fallbacks < len(g_on) // 4  # only steps with no candidate inside jump
+    # a fallback takes, of the gap_candidates x K nearest in φ, the one starting nearest in xy
+    q = pool.phi_first[res_on.initial_window]
+    here = pool.observations[pool.starts[res_on.initial_window], :2]
+    cand, inside = gated_candidates(pool, index, q, here, on)
+    wide = index.search(q, 5 * 8)
+    wide_gap = np.linalg.norm(pool.observations[pool.starts[wide], :2] - here[:, None], axis=-1)
+    for r in range(20):
+        ok = wide_gap[r] <= 0.3
+        if ok.any():  # the K nearest in φ among those inside, in φ order
+            k = min(5, int(ok.sum()))
+            np.testing.assert_array_equal(cand[r, :k], wide[r, ok][:k])
+            assert inside[r, :k].all() and not inside[r, k:].any()
+        else:
+            assert cand[r, 0] == wide[r, np.argmin(wide_gap[r])] and not inside[r].any()
 
 
 def test_novelty_is_mean_distance_to_k_nearest_visited():
