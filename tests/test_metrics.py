@@ -138,10 +138,10 @@ def test_xy_jumps_count_steps_longer_than_any_real_one():
         term[np.cumsum([len(e) for e in episodes]) - 1] = True
         return Dataset(observations=obs, actions=np.zeros_like(obs), terminals=term)
 
-    ref = ds([[0, 0], [0.3, 0], [0.5, 0]], [[5, 5], [5, 5.1]])  # longest real step 0.3
+    ref = ds([[0, 0], [0.3, 0], [0.5, 0]], [[5, 5], [5, 5.1]])  # longest real step 0.3: a jump is > 0.6
     assert xy_jumps(ref, ref) == {"data/xy_jump_fraction": 0.0, "data/xy_jump_trajectories": 0.0}
-    # 2 episodes, 5 transitions; one step of 1.0 in the second (the 0.3 one is as long as the reference's: no jump)
-    aug = ds([[0, 0], [0.3, 0], [0.6, 0]], [[1, 1], [1.2, 1], [2.2, 1], [2.3, 1]])
+    # 2 episodes, 5 transitions; one step of 1.0 in the second (0.5 overshoots the longest real step, no jump)
+    aug = ds([[0, 0], [0.5, 0], [0.6, 0]], [[1, 1], [1.2, 1], [2.2, 1], [2.3, 1]])
     # the boundary between the episodes (0.6, 0) -> (1, 1) is not a transition
     got = xy_jumps(aug, ref)
     assert got["data/xy_jump_fraction"] == 1 / 5 and got["data/xy_jump_trajectories"] == 0.5
