@@ -121,19 +121,55 @@ def dataset_files(
     aug_dir = aug_root / "augmented"
     if "scots" in variants or "scots-norefine" in variants:
         files["scots"] = aug_dir / f"{name}-augmented.npz"
+        spec = augment_spec(augment_profile, 0, {"threads": threads}, original.name)  # type: ignore[arg-type]
         if not files["scots"].exists():
             log(f"augmenting {name} with the {augment_profile} profile")
-            spec = augment_spec(augment_profile, 0, {"threads": threads}, original.name)  # type: ignore[arg-type]
             augment(original, aug_dir, spec)
+        check_augmentation(aug_dir, spec)
     if "scots-norefine" in variants:
         nr_dir = aug_root / "augmented-norefine"
         files["scots-norefine"] = nr_dir / f"{name}-augmented.npz"
+        spec = augment_spec(augment_profile, 0, {"refine": {"enabled": False}, "threads": threads}, original.name)  # type: ignore[arg-type]
         if not files["scots-norefine"].exists():
             log(f"stitching {name} without refinement (the scots run's φ and inverse dynamics)")
-            spec = augment_spec(augment_profile, 0, {"refine": {"enabled": False}, "threads": threads}, original.name)  # type: ignore[arg-type]
             ck = {k: aug_dir / "checkpoints" / f"{k}.pt" for k in ("phi", "invdyn", "stitcher")}
             augment(original, nr_dir, spec, checkpoints=ck)
+        check_augmentation(nr_dir, spec)
     return files
+
+
+def check_augmentation(aug_dir: Path, spec: Any) -> None:
+    """Refuse an augmented folder made with another spec than the one this run resolves to (a profile changed
+    since it was made, or a folder copied in from another experiment): its cells would be mislabelled. Thread
+    counts aside, as for cells: a folder made on more or fewer cores is the same data."""
+    manifest = aug_dir / "manifest.json"
+    if not manifest.exists():
+        raise SystemExit(f"{aug_dir}: an augmented file without manifest.json; remove the folder to augment again")
+    saved = json.loads(manifest.read_text()).get("spec")
+    try:
+        _, same = same_cell(spec, saved)
+    except (ValidationError, TypeError) as e:
+        raise SystemExit(
+            f"{aug_dir}: its manifest's spec cannot be read ({e}); remove the folder to augment again"
+        ) from e
+    if not same:
+        ours = _without_threads(spec.model_dump(mode="json"))
+        theirs = _without_threads(type(spec).model_validate(saved).model_dump(mode="json"))
+        diff = sorted(_diff_keys(theirs, ours))
+        raise SystemExit(
+            f"{aug_dir}: made with another augmentation spec than --augment-profile resolves to (differs in "
+            f"{', '.join(diff[:6])}); move the folder aside, or pass the --out it belongs to, to augment again"
+        )
+
+
+def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Dotted keys where two nested dicts differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff_keys(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [prefix.rstrip(".")]
 
 
 def _without_threads(config: Any) -> Any:

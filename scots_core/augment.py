@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from scots_core.atomic import atomic_write_json
 from scots_core.checkpoints import (
     load_embedding,
     load_invdyn,
@@ -328,7 +329,7 @@ def write_manifest(
         **(extra or {}),
     }
     path = out_dir / "manifest.json"
-    path.write_text(json.dumps(manifest, indent=2))
+    atomic_write_json(path, manifest, indent=2)
     return path
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from types import ModuleType
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from scots_core.cli import app
@@ -127,6 +128,13 @@ def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, sti
     assert json.loads(out.read_text())["variants"]["mlp"]["train_seconds"] == first
 
 
+def _fake_augmented(out_dir, original, spec):
+    """What an augmentation leaves for the runner to find: the augmented file and its manifest's spec."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / f"{Path(original).stem}-augmented.npz").write_bytes(b"")
+    (out_dir / "manifest.json").write_text(json.dumps({"spec": spec.model_dump(mode="json")}))
+
+
 def test_reproduce_augments_with_the_runs_thread_count(tmp_path, monkeypatch, stitch_small):
     """`--threads 1` (a run pinned to one core) reaches the augmentation too: two torch threads time-sharing one
     core ran the cpu augmentation several times slower (session 11)."""
@@ -137,8 +145,7 @@ def test_reproduce_augments_with_the_runs_thread_count(tmp_path, monkeypatch, st
 
     def fake_augment(original, out_dir, spec, checkpoints=None):  # records the spec the runner asks for
         specs.append(spec)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / f"{Path(original).stem}-augmented.npz").write_bytes(b"")
+        _fake_augmented(out_dir, original, spec)
 
     monkeypatch.setattr(reproduce, "augment", fake_augment)
     files = reproduce.dataset_files(
@@ -148,6 +155,29 @@ def test_reproduce_augments_with_the_runs_thread_count(tmp_path, monkeypatch, st
     assert files["scots"].name == "pointmaze-medium-stitch-v0-augmented.npz"
 
 
+def test_reproduce_refuses_an_augmented_folder_made_with_another_spec(tmp_path, monkeypatch, stitch_small):
+    """An existing augmented file is reused only when its manifest's spec is the one the run resolves to (threads
+    aside): a folder made with another profile, or copied in from an experiment, would mislabel every cell."""
+    reproduce = _script("reproduce")
+    save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
+    calls = []
+    monkeypatch.setattr(reproduce, "augment", lambda original, out_dir, spec, checkpoints=None: calls.append(spec))
+    aug = tmp_path / "out" / "augmented"
+    spec = reproduce.augment_spec("smoke", 0, {"threads": 3}, "pointmaze-medium-stitch-v0.npz")
+    _fake_augmented(aug, tmp_path / "pointmaze-medium-stitch-v0.npz", spec)
+    files = reproduce.dataset_files("medium", tmp_path, tmp_path / "out", "smoke", ["original", "scots"], 1)
+    assert files["scots"].exists() and calls == []  # made on 3 threads, asked on 1: the same data, reused
+
+    gated = reproduce.augment_spec("smoke", 0, {"stitch": {"max_junction_gap": 0.5}}, "pointmaze-medium-stitch-v0.npz")
+    _fake_augmented(aug, tmp_path / "pointmaze-medium-stitch-v0.npz", gated)
+    with pytest.raises(SystemExit, match=r"stitch\.max_junction_gap"):
+        reproduce.dataset_files("medium", tmp_path, tmp_path / "out", "smoke", ["original", "scots"], 1)
+    (aug / "manifest.json").unlink()
+    with pytest.raises(SystemExit, match=r"without manifest\.json"):
+        reproduce.dataset_files("medium", tmp_path, tmp_path / "out", "smoke", ["original", "scots"], 1)
+    assert calls == []  # nothing was augmented over the folder
+
+
 def test_reproduce_prepare_only_makes_the_data_and_trains_no_cell(tmp_path, monkeypatch, stitch_small, capsys):
     reproduce = _script("reproduce")
     save_npz(tmp_path / "data" / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
@@ -155,8 +185,7 @@ def test_reproduce_prepare_only_makes_the_data_and_trains_no_cell(tmp_path, monk
 
     def fake_augment(original, out_dir, spec, checkpoints=None):
         made.append(out_dir.name)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / f"{Path(original).stem}-augmented.npz").write_bytes(b"")
+        _fake_augmented(out_dir, original, spec)
 
     def no_cell(*a, **k):
         raise AssertionError("--prepare-only trained a cell")
