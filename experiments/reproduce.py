@@ -38,7 +38,7 @@ from scots_core.agents import agent_config
 from scots_core.agents.hd import HDConfig, fitted_config
 from scots_core.atomic import atomic_write_json, atomic_write_text
 from scots_core.augment import augment
-from scots_core.config import augment_spec, config_hash
+from scots_core.config import augment_spec, config_hash, parse_overrides
 from scots_core.datasets import load_npz
 from scots_core.envs import parse_dataset_name
 from scots_core.evaluate import evaluate_checkpoint
@@ -108,10 +108,18 @@ def log(msg: str) -> None:
 
 
 def dataset_files(
-    key: str, data_dir: Path, aug_root: Path, augment_profile: str, variants: list[str], threads: int = 2
+    key: str,
+    data_dir: Path,
+    aug_root: Path,
+    augment_profile: str,
+    variants: list[str],
+    threads: int = 2,
+    augment_overrides: dict[str, Any] | None = None,
 ) -> dict[str, Path]:
     """The original file (generated if missing) and each asked-for augmented variant (augmented if missing), the
-    augmentation with `threads` torch threads (`--threads`: a run pinned to one core must not run two)."""
+    augmentation with `threads` torch threads (`--threads`: a run pinned to one core must not run two) and the
+    profile changed by `augment_overrides` (`--augment-set`, e.g. an ablation of one switch in its own --out)."""
+    over = {**(augment_overrides or {}), "threads": threads}
     name = dataset_name(key)
     original = data_dir / f"{name}.npz"
     if not original.exists():
@@ -121,7 +129,7 @@ def dataset_files(
     aug_dir = aug_root / "augmented"
     if "scots" in variants or "scots-norefine" in variants:
         files["scots"] = aug_dir / f"{name}-augmented.npz"
-        spec = augment_spec(augment_profile, 0, {"threads": threads}, original.name)  # type: ignore[arg-type]
+        spec = augment_spec(augment_profile, 0, over, original.name)  # type: ignore[arg-type]
         if not files["scots"].exists():
             log(f"augmenting {name} with the {augment_profile} profile")
             augment(original, aug_dir, spec)
@@ -129,7 +137,8 @@ def dataset_files(
     if "scots-norefine" in variants:
         nr_dir = aug_root / "augmented-norefine"
         files["scots-norefine"] = nr_dir / f"{name}-augmented.npz"
-        spec = augment_spec(augment_profile, 0, {"refine": {"enabled": False}, "threads": threads}, original.name)  # type: ignore[arg-type]
+        no_refine = {**over, "refine": {**over.get("refine", {}), "enabled": False}}
+        spec = augment_spec(augment_profile, 0, no_refine, original.name)  # type: ignore[arg-type]
         if not files["scots-norefine"].exists():
             log(f"stitching {name} without refinement (the scots run's φ and inverse dynamics)")
             ck = {k: aug_dir / "checkpoints" / f"{k}.pt" for k in ("phi", "invdyn", "stitcher")}
@@ -425,6 +434,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--datasets", nargs="+", default=["medium", "large"], help="OGBench dataset names, or medium/large/giant"
     )
+    p.add_argument(
+        "--augment-set",
+        action="append",
+        default=[],
+        metavar="STAGE.FIELD=VALUE",
+        help="change one field of the augmentation profile (repeatable), e.g. stitch.max_junction_gap=0.5; "
+        "use its own --out: an augmented folder made with another spec is refused",
+    )
     p.add_argument("--agents", nargs="+", default=["hd", "hiql", "gciql", "crl"])
     p.add_argument("--data", nargs="+", default=["original", "scots"], choices=list(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
@@ -464,6 +481,11 @@ def main(argv: list[str] | None = None) -> None:
         "config, and SCoTS augmentation config hash, match this run's; each keeps its export's commit and command",
     )
     args = p.parse_args(argv)
+    try:
+        augment_overrides = parse_overrides(args.augment_set)
+        augment_spec(args.augment_profile, 0, augment_overrides)  # fail on a bad field before any work
+    except (ValueError, ValidationError) as e:
+        p.error(f"--augment-set: {e}")
     for key in args.datasets:
         parse_dataset_name(dataset_name(key))  # fail on an unknown name before any work
     variants = tuple(v for v in VARIANTS if v in args.data or v in ("original", "scots"))
@@ -481,7 +503,9 @@ def main(argv: list[str] | None = None) -> None:
             kind = parse_dataset_name(dataset_name(key))
             ctrl_agent = hd_controller(kind)
             order = [a for a in ("gciql", "gcbc", "hiql", "crl", "qrl", "hd") if a in args.agents]
-            files = dataset_files(key, args.data_dir, args.out / key, args.augment_profile, args.data, args.threads)
+            files = dataset_files(
+                key, args.data_dir, args.out / key, args.augment_profile, args.data, args.threads, augment_overrides
+            )
             if args.prepare_only:
                 log(f"{key}: data ready: " + ", ".join(f"{d} {f}" for d, f in files.items()))
                 continue

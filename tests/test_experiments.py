@@ -178,6 +178,30 @@ def test_reproduce_refuses_an_augmented_folder_made_with_another_spec(tmp_path, 
     assert calls == []  # nothing was augmented over the folder
 
 
+def test_reproduce_augment_set_changes_the_profile_for_both_variants_and_rejects_a_bad_field(
+    tmp_path, monkeypatch, stitch_small, capsys
+):
+    reproduce = _script("reproduce")
+    save_npz(tmp_path / "data" / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
+    specs = []
+
+    def fake_augment(original, out_dir, spec, checkpoints=None):
+        specs.append(spec)
+        _fake_augmented(out_dir, original, spec)
+
+    monkeypatch.setattr(reproduce, "augment", fake_augment)
+    base = ["--datasets", "medium", "--prepare-only", "--out", str(tmp_path / "out"), "--data-dir"]
+    base += [str(tmp_path / "data"), "--data", "scots", "scots-norefine", "--augment-profile", "smoke"]
+    reproduce.main([*base, "--augment-set", "stitch.max_junction_gap=0.5", "--augment-set", "refine.bf16=false"])
+    assert [s.stitch.max_junction_gap for s in specs] == [0.5, 0.5]
+    assert [(s.refine.enabled, s.refine.bf16) for s in specs] == [(True, False), (False, False)]
+    for bad in ("stitch.no_such_field=1", "stitch.max_junction_gap=-1", "nodot"):
+        with pytest.raises(SystemExit) as e:
+            reproduce.main([*base, "--augment-set", bad])
+        assert e.value.code == 2 and "--augment-set" in capsys.readouterr().err
+    assert len(specs) == 2  # the bad runs made nothing
+
+
 def test_reproduce_prepare_only_makes_the_data_and_trains_no_cell(tmp_path, monkeypatch, stitch_small, capsys):
     reproduce = _script("reproduce")
     save_npz(tmp_path / "data" / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
