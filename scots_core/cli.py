@@ -275,12 +275,19 @@ def evaluate(
         list[str] | None,
         typer.Option("--set", help="hd only: a planning setting, e.g. plan_samples=8 (repeatable)"),
     ] = None,
+    controller: Annotated[
+        Path | None,
+        typer.Option(
+            help="hd only: follow the plans with this GCIQL/CRL checkpoint instead of the HD's own controller "
+            "(pointer_step and goal_tol stay the HD's; --set them for another controller agent)"
+        ),
+    ] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write JSON here (default DIR/eval-ENV.json)")] = None,
     plot: Annotated[Path | None, typer.Option(help="Rollout PNG (default DIR/eval-ENV.png)")] = None,
     device: DeviceOption = None,
 ) -> None:
     """MuJoCo success rate on OGBench's evaluation tasks; prints JSON (per task and overall) + a PNG."""
-    from scots_core.agents.checkpoint import check_planning
+    from scots_core.agents.checkpoint import check_controller, check_planning
     from scots_core.config import parse_overrides
     from scots_core.envs import maze_geometry
     from scots_core.evaluate import ORACLE, evaluate_checkpoint, parse_tasks
@@ -302,6 +309,17 @@ def evaluate(
             check_planning(checkpoint, planning)
         except ValueError as exc:
             _fail(f"--set: {exc}")
+    if controller is not None:
+        if oracle:
+            _fail("--controller: the oracle has no controller to replace")
+        try:
+            check_controller(checkpoint, controller)
+        except ValueError as exc:
+            _fail(str(exc))
+        if json_out is None and plot is None:
+            # the HD's own eval-ENV.json is the cell's record: another controller's run goes beside it
+            json_out = checkpoint / f"eval-{env}-controller-{controller.parent.name}-{controller.name}.json"
+            plot = checkpoint / f"eval-{env}-controller-{controller.parent.name}-{controller.name}.png"
     if episodes < 1 or max_steps < 1 or workers < 1:
         _fail("--episodes, --max-steps and --workers must be >= 1")
     if seed is None:  # the cell's evaluation seed, as the reproduction and the service's pipeline use it
@@ -319,6 +337,7 @@ def evaluate(
             progress=lambda d, t: progress("evaluate", d, t),
             device=dev,
             planning=planning or None,
+            controller=controller,
         )
     summary["checkpoint"] = str(checkpoint)
     base = Path(".") if oracle else checkpoint

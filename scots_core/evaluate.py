@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from scots_core.agents import Policy, load_policy
-from scots_core.agents.checkpoint import check_planning
+from scots_core.agents.checkpoint import check_controller, check_planning
 from scots_core.device import DeviceLike, resolve_device
 from scots_core.envs import MazeEnv, make_env
 from scots_core.expert import AntExpert, load_expert
@@ -157,6 +157,7 @@ def _worker_init(
     threads: int,
     device: str | None = None,
     planning: dict[str, Any] | None = None,
+    controller: str | None = None,
 ) -> None:
     import torch
 
@@ -167,7 +168,7 @@ def _worker_init(
         expert = load_expert() if getattr(env, "robot", "point") == "ant" else None
         _WORKER["policy"] = OraclePolicy(env, expert=expert)
     else:
-        _WORKER["policy"] = load_policy(Path(checkpoint), device, planning)
+        _WORKER["policy"] = load_policy(Path(checkpoint), device, planning, Path(controller) if controller else None)
 
 
 def _worker_run(args: tuple[list[Episode], int, int, int]) -> list[EpisodeResult]:
@@ -187,18 +188,24 @@ def evaluate_checkpoint(
     progress: Callable[[int, int], None] | None = None,
     device: DeviceLike = None,
     planning: dict[str, Any] | None = None,
+    controller: Path | None = None,
 ) -> tuple[dict[str, Any], list[EpisodeResult]]:
     """Evaluate a checkpoint directory; `workers` > 1 runs episode chunks in that many processes. The policy
     runs on `device` (`scots_core.device`, resolved here so a missing GPU fails before any process starts);
-    `planning` overrides an HD checkpoint's planning-time settings (checked here, before any episode)."""
+    `planning` overrides an HD checkpoint's planning-time settings and `controller` (a GCIQL or CRL checkpoint
+    directory) its low-level controller, both checked here, before any episode."""
     dev = str(resolve_device(device))
     if planning and checkpoint != Path(ORACLE):
         check_planning(checkpoint, planning)  # a bad key or value fails now, not in every worker
+    if controller is not None and checkpoint == Path(ORACLE):
+        raise ValueError("--controller: the oracle has no controller to replace")
+    ctrl_record = check_controller(checkpoint, controller) if controller is not None else None
+    ctrl = str(controller) if controller is not None else None
     plan = episode_plan(tasks, episodes)
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
     if workers <= 1:
-        _worker_init(str(checkpoint), env_name, max_steps, 1, dev, planning)
+        _worker_init(str(checkpoint), env_name, max_steps, 1, dev, planning, ctrl)
         try:
             for k, ep in enumerate(plan):
                 results += _worker_run(([ep], seed, max_steps, keep_paths))
@@ -209,7 +216,7 @@ def evaluate_checkpoint(
     else:
         chunks = [plan[i::workers] for i in range(workers)]
         ctx = mp.get_context("spawn")  # MuJoCo envs and torch threads do not survive fork
-        with ctx.Pool(workers, _worker_init, (str(checkpoint), env_name, max_steps, 1, dev, planning)) as pool:
+        with ctx.Pool(workers, _worker_init, (str(checkpoint), env_name, max_steps, 1, dev, planning, ctrl)) as pool:
             for part in pool.imap_unordered(_worker_run, [(c, seed, max_steps, keep_paths) for c in chunks]):
                 results += part
                 if progress is not None:
@@ -228,6 +235,8 @@ def evaluate_checkpoint(
     )
     if planning:
         summary["planning"] = dict(planning)  # part of the record: it changes what the cell measures
+    if ctrl_record is not None:
+        summary["controller"] = ctrl_record  # so is who followed the plans
     return summary, results
 
 

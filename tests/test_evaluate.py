@@ -152,3 +152,50 @@ def test_train_and_evaluate_errors_name_the_problem(tmp_path):
     res = runner.invoke(app, ["evaluate", str(tmp_path), "--env", "pointmaze-medium-v0", "--tasks", "7"])
     assert res.exit_code == 2 and "outside 1..5" in _said(res)
     assert not (tmp_path / "o").exists()
+
+
+def test_hd_evaluates_with_another_controller_and_refuses_one_that_cannot_drive_it(tmp_path, stitch_small):
+    """`scots evaluate HD --controller GCRL`: the trained plans followed by another GCIQL/CRL checkpoint (does the
+    planner or the controller limit HD?), recorded in the JSON and written beside the HD's own record."""
+    import torch
+
+    from scots_core.agents.checkpoint import load_trained
+    from scots_core.datasets import save_npz
+
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    hd, low = tmp_path / "hd", tmp_path / "other" / "gciql-s3"
+    for agent, out, seed in (("hd", hd, "0"), ("gciql", low, "3")):
+        cmd = ["train", agent, "--dataset", str(data), "--out", str(out), "--profile", "smoke", "--seed", seed]
+        res = runner.invoke(app, cmd)
+        assert res.exit_code == 0, res.output
+    swapped = load_trained(hd, "cpu", controller=low)
+    own, theirs = load_trained(hd, "cpu").hd[2].state_dict(), load_trained(low, "cpu").agent.state_dict()
+    got = swapped.hd[2].state_dict()
+    assert all(torch.equal(got[k], theirs[k]) for k in theirs) and not all(torch.equal(got[k], own[k]) for k in own)
+    assert swapped.cfg.controller.agent == "gciql"
+
+    base = ["evaluate", str(hd), "--env", "pointmaze-medium-v0", "--episodes", "1", "--tasks", "2", "--max-steps", "20"]
+    res = runner.invoke(app, [*base, "--controller", str(low)])
+    assert res.exit_code == 0, res.output
+    record = json.loads((hd / "eval-pointmaze-medium-v0-controller-other-gciql-s3.json").read_text())
+    assert record["controller"]["path"] == str(low) and record["controller"]["agent"] == "gciql"
+    assert record["controller"]["seed"] == 3 and not (hd / "eval-pointmaze-medium-v0.json").exists()
+
+    moved = tmp_path / "wide"
+    moved.mkdir()
+    (moved / "config.json").write_text((low / "config.json").read_text())
+    ck = torch.load(low / "agent.pt", weights_only=True)
+    torch.save({**ck, "dims": [29, 8]}, moved / "agent.pt")  # an antmaze-sized agent
+    for bad, said in (
+        (hd, "not GCIQL or CRL"),
+        (moved, "sizes (29, 8)"),
+        (tmp_path / "nowhere", "no agent.pt"),
+    ):
+        res = runner.invoke(app, [*base, "--controller", str(bad), "--json", str(tmp_path / "bad.json")])
+        assert res.exit_code == 2 and said in _said(res), res.output
+    res = runner.invoke(app, ["evaluate", str(low), "--env", "pointmaze-medium-v0", "--controller", str(low)])
+    assert res.exit_code == 2 and "only HD has a controller" in _said(res)
+    res = runner.invoke(app, ["evaluate", "oracle", "--env", "pointmaze-medium-v0", "--controller", str(low)])
+    assert res.exit_code == 2 and "oracle has no controller" in _said(res)
+    assert not (tmp_path / "bad.json").exists()

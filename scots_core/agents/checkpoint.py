@@ -49,9 +49,16 @@ def save_checkpoint(out: Path, trained: Trained, meta: dict[str, Any] | None = N
     ]
 
 
-def load_trained(path: Path, device: DeviceLike = None, planning: dict[str, Any] | None = None) -> Trained:
+def load_trained(
+    path: Path,
+    device: DeviceLike = None,
+    planning: dict[str, Any] | None = None,
+    controller: Path | None = None,
+) -> Trained:
     """A checkpoint directory's agent (or HD's three parts), its tensors mapped onto `device`; `planning`
-    overrides an HD checkpoint's planning-time settings (`hd.PLANNING_FIELDS`, e.g. plan_samples)."""
+    overrides an HD checkpoint's planning-time settings (`hd.PLANNING_FIELDS`, e.g. plan_samples), and
+    `controller` (a GCRL checkpoint directory) replaces an HD checkpoint's low-level controller: the plans stay
+    the trained planner's, only who follows them changes (`check_controller` says when it cannot)."""
     ck_path = Path(path) / "agent.pt"
     if not ck_path.is_file():
         raise FileNotFoundError(f"{path} is not a checkpoint directory: no agent.pt")
@@ -61,15 +68,19 @@ def load_trained(path: Path, device: DeviceLike = None, planning: dict[str, Any]
     config = json.loads((Path(path) / "config.json").read_text())
     if planning and ck["agent"] != "hd":
         raise ValueError(f"{', '.join(sorted(planning))}: planning settings apply to HD checkpoints only")
+    if controller is not None:
+        check_controller(path, controller)
     if ck["agent"] == "hd":
         cfg = HDConfig.model_validate(config["config"])
         if planning:
             cfg = with_planning(cfg, planning)
-        hd = (
-            stitcher_from_state(ck["high"], dev),
-            stitcher_from_state(ck["low"], dev),
-            _gc_from_state(ck["controller"], dims, dev),
-        )
+        if controller is not None:
+            low = load_file(Path(controller) / "agent.pt", dev)
+            ctrl = _gc_from_state(low, dims, dev)
+            cfg = cfg.model_copy(update={"controller": ctrl.cfg})
+        else:
+            ctrl = _gc_from_state(ck["controller"], dims, dev)
+        hd = (stitcher_from_state(ck["high"], dev), stitcher_from_state(ck["low"], dev), ctrl)
         return Trained(cfg, dims, hd=hd)
     agent = _gc_from_state(ck, dims, dev)
     return Trained(agent.cfg, dims, agent=agent)
@@ -84,5 +95,30 @@ def check_planning(path: Path, planning: dict[str, Any]) -> None:
     with_planning(HDConfig.model_validate(config["config"]), planning)
 
 
-def load_policy(path: Path, device: DeviceLike = None, planning: dict[str, Any] | None = None) -> Policy:
-    return load_trained(path, device, planning).policy()
+def check_controller(path: Path, controller: Path) -> dict[str, Any]:
+    """Raise ValueError unless the GCRL checkpoint directory `controller` can drive the HD checkpoint at `path`
+    (an HD checkpoint; a GCIQL or CRL agent on states and actions of the same sizes); reads both config.json
+    files and the controller's weights' header only. Returns what an evaluation record keeps of it."""
+    hd_config = json.loads((Path(path) / "config.json").read_text())
+    if hd_config.get("agent") != "hd":
+        raise ValueError(f"--controller: {path} is a {hd_config.get('agent')} checkpoint; only HD has a controller")
+    ck_path = Path(controller) / "agent.pt"
+    if not ck_path.is_file():
+        raise ValueError(f"--controller: {controller} is not a checkpoint directory (no agent.pt)")
+    saved = json.loads((Path(controller) / "config.json").read_text())
+    if saved.get("agent") not in ("gciql", "crl"):
+        raise ValueError(f"--controller: {controller} is a {saved.get('agent')} checkpoint, not GCIQL or CRL")
+    low = load_file(ck_path, torch.device("cpu"))
+    hd_dims = tuple(load_file(Path(path) / "agent.pt", torch.device("cpu"))["dims"])
+    if tuple(low["dims"]) != hd_dims:
+        raise ValueError(
+            f"--controller: {controller} acts on (state, action) sizes {tuple(low['dims'])}, the HD checkpoint on "
+            f"{hd_dims}"
+        )
+    return {"path": str(controller), **{k: saved.get(k) for k in ("agent", "config_hash", "seed", "datasets")}}
+
+
+def load_policy(
+    path: Path, device: DeviceLike = None, planning: dict[str, Any] | None = None, controller: Path | None = None
+) -> Policy:
+    return load_trained(path, device, planning, controller).policy()
