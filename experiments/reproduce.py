@@ -38,7 +38,7 @@ from scots_core.agents import agent_config
 from scots_core.agents.hd import HDConfig, fitted_config
 from scots_core.atomic import atomic_write_json, atomic_write_text
 from scots_core.augment import augment
-from scots_core.config import augment_spec, config_hash, parse_overrides
+from scots_core.config import AugmentSpec, augment_spec, config_hash, parse_overrides
 from scots_core.datasets import load_npz
 from scots_core.envs import parse_dataset_name
 from scots_core.evaluate import evaluate_checkpoint
@@ -171,6 +171,19 @@ def check_augmentation(aug_dir: Path, spec: Any) -> None:
         )
 
 
+def same_augmentation(theirs: dict[str, Any], ours: dict[str, Any]) -> bool:
+    """Whether two augmentation records (an export's `augmentations` entry, a manifest) hold the same spec:
+    each validated as today's AugmentSpec, so a field added since whose default is the old behaviour does not
+    make it another augmentation, and thread counts aside. Records without a spec compare by config hash."""
+    if "spec" in theirs and "spec" in ours:
+        try:
+            a, b = (AugmentSpec.model_validate(r["spec"]).model_dump(mode="json") for r in (theirs, ours))
+        except (ValidationError, TypeError):
+            return False
+        return bool(_without_threads(a) == _without_threads(b))
+    return theirs.get("config_hash") is not None and theirs.get("config_hash") == ours.get("config_hash")
+
+
 def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
     """Dotted keys where two nested dicts differ."""
     if isinstance(a, dict) and isinstance(b, dict):
@@ -279,12 +292,15 @@ def import_cells(
         for data in args.data:
             variant = {"scots": "augmented", "scots-norefine": "augmented-norefine"}.get(data)
             if variant is not None:
-                theirs = exp.get("augmentations", {}).get(f"{key}/{variant}", {}).get("config_hash")
+                theirs = exp.get("augmentations", {}).get(f"{key}/{variant}", {})
                 manifest = out / key / variant / "manifest.json"
-                ours = json.loads(manifest.read_text())["config_hash"] if manifest.exists() else None
-                if theirs is None or theirs != ours:
+                ours = json.loads(manifest.read_text()) if manifest.exists() else {}
+                if not same_augmentation(theirs, ours):
                     if any(c.startswith(f"{key}/{data}/") for c in exp.get("cells", {})):
-                        log(f"import {path}: {key}/{data} left out (augmentation {theirs} here {ours})")
+                        log(
+                            f"import {path}: {key}/{data} left out (augmentation {theirs.get('config_hash')} here "
+                            f"{ours.get('config_hash')})"
+                        )
                     continue
             for agent in args.agents:
                 seeds = exp.get("cells", {}).get(f"{key}/{data}/{agent}", {}).get("seeds", {})

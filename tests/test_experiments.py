@@ -295,16 +295,23 @@ def test_reproduce_imports_matching_cells_of_an_export_and_retrains_a_controller
         ev = {"success": success, "episodes": 5, "tasks": {"1": {"success": success, "episodes": 5}}, "env": env}
         (ck / f"eval-{env}.json").write_text(json.dumps({**ev, "seed": 1000 + seed, "max_steps": 1000}))
         (ck / "config.json").write_text(json.dumps({"agent": agent, "config": cfg, "config_hash": "h", "seed": seed}))
-    for variant, h in (("augmented", "a"), ("augmented-norefine", "b")):
+    spec = reproduce.augment_spec("smoke", 0, {"threads": 2}).model_dump(mode="json")
+    older = {**spec, "stitch": {k: v for k, v in spec["stitch"].items() if k != "max_junction_gap"}}
+    norefine = {**spec, "refine": {**spec["refine"], "enabled": False}}
+    for variant, h, sp in (("augmented", "a", older), ("augmented-norefine", "b", norefine)):
         (old / "medium" / variant).mkdir()
-        (old / "medium" / variant / "manifest.json").write_text(json.dumps({"config_hash": h, "spec": {}}))
+        (old / "medium" / variant / "manifest.json").write_text(json.dumps({"config_hash": h, "spec": sp}))
     exported = reproduce.export(old, ["medium"], ["gciql"], reproduce.VARIANTS, "python experiments/reproduce.py")
     (tmp_path / "export.json").write_text(json.dumps(exported))
 
     new = tmp_path / "new"
-    for variant, h in (("augmented", "a"), ("augmented-norefine", "other")):
+    # made since on one thread (another hash), by code with a field whose default is the old behaviour: the
+    # same augmentation; the no-refinement data here was stitched with another beta: not the export's
+    ours = {**spec, "threads": 1}
+    other = {**norefine, "stitch": {**norefine["stitch"], "beta": 4.0}}
+    for variant, h, sp in (("augmented", "c", ours), ("augmented-norefine", "b", other)):
         (new / "medium" / variant).mkdir(parents=True)
-        (new / "medium" / variant / "manifest.json").write_text(json.dumps({"config_hash": h, "spec": {}}))
+        (new / "medium" / variant / "manifest.json").write_text(json.dumps({"config_hash": h, "spec": sp}))
     args = argparse.Namespace(
         threads=1, profile="smoke", max_steps=None, episodes=1, workers=1, data=list(reproduce.VARIANTS),
         agents=["gciql"], seeds=[0, 1],
