@@ -45,7 +45,7 @@ from scots_core.evaluate import evaluate_checkpoint
 from scots_core.experiment import eval_seed, train_checkpoint, write_eval
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.hyperparams import hd_controller, hd_step_budget
-from scots_core.provenance import git_commit, run_commit
+from scots_core.provenance import git_commit, run_commit, sha256_file
 
 # success rates (%) the papers report: the SCoTS paper's main table (HD), its GCRL table and rebuttal (HIQL/CRL
 # + SCoTS, the refinement ablation) and OGBench's paper (the GCRL agents on the original data)
@@ -224,6 +224,11 @@ def cell_config(agent: str, data: Path, args: argparse.Namespace, controller_age
 
 
 @functools.cache
+def _sha256(path: Path, mtime_ns: int) -> str:  # the export is rewritten after every cell: hash a file once
+    return sha256_file(path)
+
+
+@functools.cache
 def _longest_episode(data: Path) -> int:
     return int(load_npz(data).episode_lengths.max())
 
@@ -289,6 +294,18 @@ def import_cells(
     for path in exports:
         exp = json.loads(path.read_text())
         source = {"file": str(path), "commit": exp.get("commit"), "command": exp.get("command")}
+        # the original data the export's run had (exports since session 17 say): a dataset regenerated on another
+        # machine can differ in its bytes (another draw of the same protocol); its cells still count, with the
+        # digest they were trained on kept under `imported`
+        theirs_sha = exp.get("data", {}).get(key, {}).get("original", {}).get("sha256")
+        original = files.get("original")
+        ours_sha = _sha256(original, original.stat().st_mtime_ns) if original and original.exists() else None
+        source["original_sha256"] = theirs_sha
+        if ours_sha is not None and theirs_sha != ours_sha:
+            log(
+                f"import {path}: its run's {dataset_name(key)} was {theirs_sha[:12] if theirs_sha else 'not recorded'}"
+                f", here {ours_sha[:12]}: imported cells keep theirs under `imported`"
+            )
         for data in args.data:
             variant = {"scots": "augmented", "scots-norefine": "augmented-norefine"}.get(data)
             if variant is not None:
@@ -335,6 +352,7 @@ def import_cells(
                         "config_hash": cell.get("config_hash"),
                         "train_seconds": cell.get("train_seconds"),
                         "seed": seed,
+                        **({"dataset_sha256": cell["dataset_sha256"]} if cell.get("dataset_sha256") else {}),
                         **({"controller": cell["controller"]} if cell.get("controller") else {}),
                         "imported": {**source, "eval_seconds": cell.get("eval_seconds")},
                     }
@@ -385,10 +403,17 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
 
 
 def export(
-    out: Path, mazes: list[str], agents: list[str], variants: tuple[str, ...], command: str, commit: str | None = None
+    out: Path,
+    mazes: list[str],
+    agents: list[str],
+    variants: tuple[str, ...],
+    command: str,
+    commit: str | None = None,
+    data_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Every finished cell's record in one self-describing dict: the commit (`commit`: the tree the run started
-    from, default the current one) and command that wrote the export, and
+    from, default the current one) and command that wrote the export, the sha256 of each original dataset file
+    found in `data_dir` (`data`: a dataset generated on another machine can differ in its bytes), and
     per cell and seed the success, the per-task successes, the evaluation's seed, budget and planning settings,
     the resolved training config and its hash, the training and evaluation seconds, and for SCoTS data the
     augmentation's config hash, spec, stage timings, data metrics and file hashes."""
@@ -403,7 +428,8 @@ def export(
                 augmentations[f"{maze}/{variant}"] = {
                     "config_hash": m["config_hash"],
                     "spec": m["spec"],
-                    **{k: m[k] for k in ("timings_s", "metrics", "files") if k in m},  # what it made, how fast
+                    # what it made from which file, how fast
+                    **{k: m[k] for k in ("input", "timings_s", "metrics", "files") if k in m},
                 }
         for agent in agents:
             for data in variants:
@@ -421,6 +447,7 @@ def export(
                         "eval_seconds": imported.get("eval_seconds") if imported else eval_seconds,
                         "train_seconds": meta.get("train_seconds"),
                         "config_hash": meta.get("config_hash"),
+                        "dataset_sha256": meta.get("dataset_sha256"),  # the bytes it trained on (since session 17)
                         "trained_at": meta.get("commit"),  # the code that trained the cell (since session 14)
                         "config": meta.get("config"),
                         "controller": meta.get("controller"),
@@ -434,10 +461,17 @@ def export(
                         "std": float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0,
                         "seeds": per_seed,
                     }
+    digests: dict[str, Any] = {}
+    for maze in mazes if data_dir is not None else []:
+        original = data_dir / f"{dataset_name(maze)}.npz"  # type: ignore[operator]
+        if original.exists():
+            digest = _sha256(original, original.stat().st_mtime_ns)
+            digests[maze] = {"original": {"file": original.name, "sha256": digest}}
     return {
         "commit": commit or git_commit(),
         "date": time.strftime("%Y-%m-%d"),
         "command": command,
+        "data": digests,
         "augmentations": augmentations,
         "cells": cells,
     }
@@ -511,7 +545,9 @@ def main(argv: list[str] | None = None) -> None:
     def write_export() -> None:  # after every cell too, so a run stopped midway leaves its cells exported
         if args.export is not None:
             atomic_write_json(
-                args.export, export(args.out, args.datasets, args.agents, variants, command, commit), indent=1
+                args.export,
+                export(args.out, args.datasets, args.agents, variants, command, commit, args.data_dir),
+                indent=1,
             )
 
     if not args.table_only:
@@ -544,4 +580,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

@@ -14,7 +14,6 @@ and moves it into place at the end: a failure leaves no partial artefact.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -50,6 +49,7 @@ from scots_core.invdyn import InverseDynamics, train_inverse_dynamics
 from scots_core.metrics import MetricsConfig, dataset_metrics, replay_error
 from scots_core.nets import MLP
 from scots_core.plots import plot_trajectories
+from scots_core.provenance import sha256_file  # re-exported: service and workers import it from here
 from scots_core.refine import refine_trajectories, refine_windows, to_dataset
 from scots_core.stitching import (
     KnnIndex,
@@ -67,14 +67,6 @@ log = logging.getLogger(__name__)
 ProgressFn = Callable[[str, int, int], None]  # (stage, done, total)
 MetricFn = Callable[[int, dict[str, float]], None]  # (step, {key: value})
 CHECKPOINT_FILES = {"phi": "phi.pt", "invdyn": "invdyn.pt", "stitcher": "stitcher.pt"}
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def package_versions() -> dict[str, str]:

@@ -8,6 +8,7 @@ run."""
 from __future__ import annotations
 
 import functools
+import hashlib
 import subprocess
 import sys
 import time
@@ -15,6 +16,15 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file's bytes, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 # results and prose: an uncommitted results file (a run's own export, written as it goes) is not other code

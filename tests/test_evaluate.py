@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -108,6 +109,8 @@ def test_every_agent_trains_and_evaluates_through_the_cli(tmp_path, stitch_small
     config = json.loads((ck / "config.json").read_text())
     assert config["agent"] == agent and config["seed"] == 1 and len(config["datasets"]) == 2
     assert config["commit"] == provenance.run_commit() != "unknown"  # the code that trained it
+    digest = hashlib.sha256(data.read_bytes()).hexdigest()
+    assert config["dataset_sha256"] == [digest, digest]  # the bytes it trained on
     history = json.loads((ck / "train_metrics.json").read_text())
     assert history and all(np.isfinite(v) for row in history for v in row.values() if isinstance(v, float))
     res = runner.invoke(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 from pathlib import Path
@@ -48,21 +49,29 @@ def test_reproduce_export_records_each_cell_with_its_config_and_the_command(tmp_
         (ck / "eval-pointmaze-medium-v0.json").write_text(json.dumps(ev))
         (ck / "eval-pointmaze-medium-v0.run.json").write_text(json.dumps({"seconds": 3.0}))
         meta = {"config_hash": f"h{seed}", "config": {"agent": "hiql", "steps": 5}, "train_seconds": 7.5}
+        meta["dataset_sha256"] = [f"d{seed}"]
         (ck / "config.json").write_text(json.dumps(meta))
     (tmp_path / "medium" / "augmented").mkdir(parents=True)
     (tmp_path / "medium" / "augmented" / "manifest.json").write_text(json.dumps({"config_hash": "a", "spec": {}}))
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    (data_dir / "pointmaze-medium-stitch-v0.npz").write_bytes(b"rows")
     out = tmp_path / "export.json"
     reproduce.main(
-        ["--table-only", "--datasets", "medium", "--agents", "hiql", "--out", str(tmp_path), "--export", str(out)]
-    )
+        ["--table-only", "--datasets", "medium", "--agents", "hiql", "--out", str(tmp_path), "--export", str(out),
+         "--data-dir", str(data_dir)]
+    )  # fmt: skip
     res = json.loads(out.read_text())
-    assert res["command"].endswith(f"--export {out}") and res["commit"] and res["date"]
+    assert res["command"].endswith(f"--data-dir {data_dir}") and res["commit"] and res["date"]
+    digest = hashlib.sha256(b"rows").hexdigest()  # the original file's bytes, as found when exporting
+    assert res["data"] == {"medium": {"original": {"file": "pointmaze-medium-stitch-v0.npz", "sha256": digest}}}
     assert res["augmentations"] == {"medium/augmented": {"config_hash": "a", "spec": {}}}
     cell = res["cells"]["medium/original/hiql"]
     assert cell["mean"] == 30.0 and abs(cell["std"] - 14.142) < 1e-3
     s1 = cell["seeds"]["s1"]
     assert s1["success"] == 40.0 and s1["per_task"] == {"1": 40.0} and s1["eval"]["seed"] == 1001
     assert (s1["config_hash"], s1["train_seconds"], s1["eval_seconds"], s1["config"]["steps"]) == ("h1", 7.5, 3.0, 5)
+    assert s1["dataset_sha256"] == ["d1"]
     assert "medium/scots/hiql" not in res["cells"]  # no finished cell, no entry
 
 
@@ -301,8 +310,16 @@ def test_reproduce_imports_matching_cells_of_an_export_and_retrains_a_controller
     for variant, h, sp in (("augmented", "a", older), ("augmented-norefine", "b", norefine)):
         (old / "medium" / variant).mkdir()
         (old / "medium" / variant / "manifest.json").write_text(json.dumps({"config_hash": h, "spec": sp}))
-    exported = reproduce.export(old, ["medium"], ["gciql"], reproduce.VARIANTS, "python experiments/reproduce.py")
+    data_dir = tmp_path / "data-then"
+    data_dir.mkdir()
+    (data_dir / data.name).write_bytes(b"drawn on another machine")
+    exported = reproduce.export(
+        old, ["medium"], ["gciql"], reproduce.VARIANTS, "python experiments/reproduce.py", data_dir=data_dir
+    )
+    theirs_sha = hashlib.sha256(b"drawn on another machine").hexdigest()
+    assert exported["data"]["medium"]["original"]["sha256"] == theirs_sha
     (tmp_path / "export.json").write_text(json.dumps(exported))
+    data.write_bytes(b"drawn here")  # the same dataset regenerated with other bytes: its cells still count
 
     new = tmp_path / "new"
     # made since on one thread (another hash), by code with a field whose default is the old behaviour: the
@@ -325,6 +342,7 @@ def test_reproduce_imports_matching_cells_of_an_export_and_retrains_a_controller
     s0 = again["medium/scots/gciql"]["seeds"]["s0"]
     assert s0["success"] == 60.0 and s0["per_task"] == {"1": 60.0} and s0["eval"]["seed"] == 1000
     assert s0["imported"]["commit"] == exported["commit"] and s0["record"]["episodes"] == 5
+    assert s0["imported"]["original_sha256"] == theirs_sha  # the bytes its run had, not the ones here
     row = reproduce.table(new, ["medium"], ["gciql"]).splitlines()[2]
     assert row.startswith("| pointmaze-medium-stitch | gciql | 20±0 | 60±0 | 1 |")
 
