@@ -45,7 +45,7 @@ from scots_core.evaluate import evaluate_checkpoint
 from scots_core.experiment import eval_seed, train_checkpoint, write_eval
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.hyperparams import hd_controller, hd_step_budget
-from scots_core.provenance import git_commit, run_commit, sha256_file
+from scots_core.provenance import git_commit, machine, run_commit, sha256_file
 
 # success rates (%) the papers report: the SCoTS paper's main table (HD), its GCRL table and rebuttal (HIQL/CRL
 # + SCoTS, the refinement ablation) and OGBench's paper (the GCRL agents on the original data)
@@ -429,7 +429,7 @@ def export(
                     "config_hash": m["config_hash"],
                     "spec": m["spec"],
                     # what it made from which file, how fast
-                    **{k: m[k] for k in ("input", "timings_s", "metrics", "files") if k in m},
+                    **{k: m[k] for k in ("input", "timings_s", "metrics", "files", "machine") if k in m},
                 }
         for agent in agents:
             for data in variants:
@@ -449,6 +449,7 @@ def export(
                         "config_hash": meta.get("config_hash"),
                         "dataset_sha256": meta.get("dataset_sha256"),  # the bytes it trained on (since session 17)
                         "trained_at": meta.get("commit"),  # the code that trained the cell (since session 14)
+                        "machine": meta.get("machine"),  # the CPU that trained it (since session 18)
                         "config": meta.get("config"),
                         "controller": meta.get("controller"),
                         "record": {k: v for k, v in ev.items() if k != "imported"},  # eval-ENV.json as written
@@ -471,6 +472,7 @@ def export(
         "commit": commit or git_commit(),
         "date": time.strftime("%Y-%m-%d"),
         "command": command,
+        "machine": machine(),  # the CPU writing the export (its data digests are this machine's)
         "data": digests,
         "augmentations": augmentations,
         "cells": cells,

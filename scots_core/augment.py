@@ -49,7 +49,9 @@ from scots_core.invdyn import InverseDynamics, train_inverse_dynamics
 from scots_core.metrics import MetricsConfig, dataset_metrics, replay_error
 from scots_core.nets import MLP
 from scots_core.plots import plot_trajectories
-from scots_core.provenance import sha256_file  # re-exported: service and workers import it from here
+
+# sha256_file is re-exported: service and workers import it from here
+from scots_core.provenance import machine, sha256_file
 from scots_core.refine import refine_trajectories, refine_windows, to_dataset
 from scots_core.stitching import (
     KnnIndex,
@@ -301,7 +303,7 @@ def write_manifest(
     timings: dict[str, float],
     extra: dict[str, Any] | None = None,
 ) -> Path:
-    """manifest.json: sha256 and size of every file under out_dir, shapes, spec, config hash, versions."""
+    """manifest.json: sha256 and size of every file under out_dir, shapes, spec, config hash, versions, CPU."""
     files = sorted(p for p in out_dir.rglob("*") if p.is_file() and p.name != "manifest.json")
     shapes = {}
     for p in files:
@@ -318,6 +320,7 @@ def write_manifest(
         "metrics": metrics,
         "timings_s": timings,
         "versions": package_versions(),
+        "machine": machine(),
         **(extra or {}),
     }
     path = out_dir / "manifest.json"

@@ -27,7 +27,7 @@ from scots_core.config import config_hash
 from scots_core.datasets import Dataset, load_npz
 from scots_core.device import DeviceLike
 from scots_core.evaluate import EpisodeResult, summarize, write_report
-from scots_core.provenance import run_commit, sha256_file
+from scots_core.provenance import machine, run_commit, sha256_file
 
 EVAL_SEED_OFFSET = 1000
 # the fields of an evaluation summary that describe how it was run, not what it measured
@@ -44,8 +44,9 @@ def checkpoint_meta(
 ) -> dict[str, Any]:
     """What a checkpoint's config.json records beside the resolved config: the dataset file names (not their
     location) and the sha256 of each (a dataset regenerated on another machine can differ in its bytes), the
-    seed, the config hash, the training time, the commit of the code that trained it (`provenance.run_commit`)
-    and, for HD driven by a trained controller, that controller's agent, config hash and seed."""
+    seed, the config hash, the training time, the commit of the code that trained it (`provenance.run_commit`), the
+    CPU it ran on (`provenance.machine`) and, for HD driven by a trained controller, that controller's agent,
+    config hash and seed."""
     meta: dict[str, Any] = {
         "datasets": [Path(p).name for p in datasets],
         "dataset_sha256": [sha256_file(Path(p)) for p in datasets],
@@ -53,6 +54,7 @@ def checkpoint_meta(
         "config_hash": config_hash(cfg),
         "train_seconds": trained.seconds,
         "commit": run_commit(),
+        "machine": machine(),
     }
     if controller is not None:
         saved = json.loads((Path(controller) / "config.json").read_text())

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import os
+import platform
 import subprocess
 import sys
 import time
@@ -52,7 +54,44 @@ def run_commit() -> str:
     return git_commit()
 
 
+# the vector extensions that change which float kernels numpy (OpenBLAS), torch and MuJoCo's compiler pick
+_ISA_FLAGS = ("avx512f", "avx512_bf16", "amx_bf16", "avx2", "fma")
+
+
+@functools.cache
+def machine() -> dict[str, Any]:
+    """The CPU a result was computed on: its model, core count, vector extensions and torch's kernel level.
+
+    Float results (a generated dataset's bytes, a trained network) are deterministic on one machine but can
+    differ across CPUs whose kernels round differently, so results files record it beside the commit."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+                break
+    except OSError:  # not Linux
+        pass
+    out: dict[str, Any] = {"cpu": model, "cores": os.cpu_count(), "isa": [f for f in _ISA_FLAGS if f in flags]}
+    try:
+        import torch
+
+        out["torch_cpu"] = torch.backends.cpu.get_cpu_capability()
+    except ImportError:
+        pass
+    return out
+
+
 def stamp(argv: list[str] | None = None) -> dict[str, Any]:
-    """{"commit", "command", "date"} for a results file; `argv` defaults to this process's command line."""
+    """{"commit", "command", "date", "machine"} for a results file; `argv` defaults to this process's command
+    line."""
     args = sys.argv if argv is None else argv
-    return {"commit": git_commit(), "command": "python " + " ".join(args), "date": time.strftime("%Y-%m-%d")}
+    return {
+        "commit": git_commit(),
+        "command": "python " + " ".join(args),
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": machine(),
+    }

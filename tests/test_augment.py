@@ -8,6 +8,7 @@ import ogbench
 import pytest
 from typer.testing import CliRunner
 
+from scots_core import provenance
 from scots_core.cli import app
 from scots_core.config import augment_spec, config_hash, parse_overrides
 from scots_core.datasets import save_npz
@@ -60,6 +61,7 @@ def test_augment_smoke_through_the_cli(tmp_path, stitch_small):
     assert (out / "pointmaze-medium-stitch-v0-augmented-val.npz").exists()
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["config_hash"] == config_hash(spec)
+    assert manifest["machine"] == provenance.machine()  # the CPU whose float kernels made these bytes
     for rel, entry in manifest["files"].items():
         assert hashlib.sha256((out / rel).read_bytes()).hexdigest() == entry["sha256"], rel
     assert {"checkpoints/phi.pt", "checkpoints/invdyn.pt", "checkpoints/stitcher.pt"} <= set(manifest["files"])

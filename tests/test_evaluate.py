@@ -111,6 +111,7 @@ def test_every_agent_trains_and_evaluates_through_the_cli(tmp_path, stitch_small
     assert config["commit"] == provenance.run_commit() != "unknown"  # the code that trained it
     digest = hashlib.sha256(data.read_bytes()).hexdigest()
     assert config["dataset_sha256"] == [digest, digest]  # the bytes it trained on
+    assert config["machine"] == provenance.machine()  # and the CPU that trained it
     history = json.loads((ck / "train_metrics.json").read_text())
     assert history and all(np.isfinite(v) for row in history for v in row.values() if isinstance(v, float))
     res = runner.invoke(

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from scots_core import provenance
 from scots_core.cli import app
 from scots_core.datasets import save_npz
 
@@ -50,6 +51,7 @@ def test_reproduce_export_records_each_cell_with_its_config_and_the_command(tmp_
         (ck / "eval-pointmaze-medium-v0.run.json").write_text(json.dumps({"seconds": 3.0}))
         meta = {"config_hash": f"h{seed}", "config": {"agent": "hiql", "steps": 5}, "train_seconds": 7.5}
         meta["dataset_sha256"] = [f"d{seed}"]
+        meta["machine"] = {"cpu": f"cpu{seed}"}
         (ck / "config.json").write_text(json.dumps(meta))
     (tmp_path / "medium" / "augmented").mkdir(parents=True)
     (tmp_path / "medium" / "augmented" / "manifest.json").write_text(json.dumps({"config_hash": "a", "spec": {}}))
@@ -71,7 +73,8 @@ def test_reproduce_export_records_each_cell_with_its_config_and_the_command(tmp_
     s1 = cell["seeds"]["s1"]
     assert s1["success"] == 40.0 and s1["per_task"] == {"1": 40.0} and s1["eval"]["seed"] == 1001
     assert (s1["config_hash"], s1["train_seconds"], s1["eval_seconds"], s1["config"]["steps"]) == ("h1", 7.5, 3.0, 5)
-    assert s1["dataset_sha256"] == ["d1"]
+    assert s1["dataset_sha256"] == ["d1"] and s1["machine"] == {"cpu": "cpu1"}
+    assert res["machine"] == provenance.machine()  # the CPU whose data digests these are
     assert "medium/scots/hiql" not in res["cells"]  # no finished cell, no entry
 
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
+from pathlib import Path
 
 import scots_core.provenance as provenance
 
@@ -14,6 +16,7 @@ def test_stamp_names_this_checkout_commit_and_the_command():
     assert s["command"] == "python experiments/x.py --seeds 0"
     assert s["commit"].removesuffix("+dirty") == head
     assert re.fullmatch(r"\d{4}-\d{2}-\d{2}", s["date"])
+    assert s["machine"] == provenance.machine()
     short = provenance.git_commit(short=True).removesuffix("+dirty")
     assert 7 <= len(short) < 40 and head.startswith(short)
 
@@ -57,3 +60,13 @@ def test_run_commit_is_taken_once_per_process(monkeypatch):
         assert provenance.run_commit() == "a" * 40
     finally:
         provenance.run_commit.cache_clear()
+
+
+def test_machine_names_the_cpu_its_cores_and_vector_extensions():
+    m = provenance.machine()
+    assert isinstance(m["cpu"], str) and m["cpu"]
+    assert m["cores"] == os.cpu_count()
+    assert set(m["isa"]) <= set(provenance._ISA_FLAGS)
+    flags = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), "")
+    assert ("avx2" in m["isa"]) == (" avx2" in flags)  # read from the kernel's list, not guessed
+    assert m["torch_cpu"] in {"DEFAULT", "VSX", "ZVECTOR", "AVX2", "AVX512", "SVE256", "SVE128"}
