@@ -19,6 +19,8 @@ HD's low-level controller is trained on the original data with the same seed, as
 on pointmaze and antmaze explore, CRL on antmaze stitch (`scots_core.hyperparams.hd_controller`); HD is
 evaluated with the SCoTS code's step budget (`hd_step_budget`: 1000, or 2000 on giant, antmaze large and
 explore), every other agent with OGBench's 1000 unless `--max-steps` is given.
+`--hd-controllers scots` also evaluates each HD cell with the same seed's controller trained on the SCoTS data
+(beside the cell's record, and a table row of its own).
 """
 
 from __future__ import annotations
@@ -280,6 +282,47 @@ def run_cell(
     return summary
 
 
+def controller_record(hd_ck: Path, env: str, data: str, ctrl_agent: str, seed: int) -> Path:
+    """Where an HD cell's evaluation with another controller goes: beside the cell's own record, named as
+    `scots evaluate --controller` names it (the controller checkpoint's data variant and directory)."""
+    return hd_ck / f"eval-{env}-controller-{data}-{ctrl_agent}-s{seed}.json"
+
+
+def run_controller_swap(
+    hd_ck: Path, controller: Path, env: str, args: argparse.Namespace, seed: int, data: str
+) -> dict[str, Any] | None:
+    """`--hd-controllers`: the HD cell's trained plans followed by `controller` (the same seed's GCRL cell on
+    another data variant), evaluated as the cell is (its seed, episodes and step budget), or its record when done.
+    None when the HD cell was imported without weights (nothing to plan with)."""
+    out = controller_record(hd_ck, env, data, controller.name.rsplit("-", 1)[0], seed)
+    if out.exists():
+        return dict(json.loads(out.read_text()))
+    if not (hd_ck / "agent.pt").exists():
+        log(f"{hd_ck} was imported without weights: no evaluation with the {data} controller")
+        return None
+    kind = parse_dataset_name(dataset_name(hd_ck.parent.parent.name))
+    budget = args.max_steps or hd_step_budget(kind)
+    summary, results = evaluate_checkpoint(
+        hd_ck, env, args.episodes, seed=eval_seed(seed), max_steps=budget, workers=args.workers, controller=controller
+    )
+    title = f"{hd_ck.parent.name}/{hd_ck.name} with {data}/{controller.name} on {env}"
+    write_eval(summary, results, out, out.with_suffix(".png"), title)
+    log(f"  {hd_ck.name} with {data}/{controller.name}: success {summary['success']:.3f}")
+    return summary
+
+
+def _controller_runs(hd_ck: Path, env: str) -> dict[str, Path]:
+    """An HD cell's evaluations with other controllers: {"<data>/<agent>": record path}."""
+    runs = {}
+    prefix = f"eval-{env}-controller-"
+    for f in sorted(hd_ck.glob(f"{prefix}*.json")):
+        stem = f.name.removeprefix(prefix).removesuffix(".json")  # DATA-AGENT-sSEED
+        parts = stem.rsplit("-", 2)
+        if len(parts) == 3 and parts[0] in VARIANTS and parts[2] == hd_ck.name.rsplit("-", 1)[1]:
+            runs[f"{parts[0]}/{parts[1]}"] = f
+    return runs
+
+
 def import_cells(
     exports: list[Path], out: Path, key: str, files: dict[str, Path], args: argparse.Namespace
 ) -> list[str]:
@@ -359,6 +402,10 @@ def import_cells(
                     ck.mkdir(parents=True, exist_ok=True)
                     atomic_write_json(ck / "config.json", meta, indent=2, sort_keys=True)
                     atomic_write_json(ck / f"eval-{env}.json", {**record, "imported": source}, indent=2)
+                    for run, swap in (cell.get("controllers") or {}).items():  # --hd-controllers' evaluations
+                        cdata, cagent = run.split("/")
+                        target = controller_record(ck, env, cdata, cagent, seed)
+                        atomic_write_json(target, {**swap["record"], "imported": source}, indent=2)
                     done.append(name)
     if done:
         log(f"imported {len(done)} finished cells of {key}: {', '.join(done)}")
@@ -396,6 +443,26 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
             paper = [PAPER.get((maze, d, agent), "–") for d in variants]
             name = dataset_name(maze).removesuffix("-v0")
             lines.append(f"| {name} | {agent} | {' | '.join(row)} | {n} | {' | '.join(paper)} |")
+            if agent == "hd":  # --hd-controllers: a row per controller data variant, HD cells in the columns
+                swaps: dict[str, dict[str, dict[str, float]]] = {}
+                for data in variants:
+                    for ck in sorted((out / maze / data).glob("hd-s*")):
+                        for run, path in _controller_runs(ck, env).items():
+                            seed_name = ck.name.rsplit("-", 1)[1]
+                            success = 100 * json.loads(path.read_text())["success"]
+                            swaps.setdefault(run, {}).setdefault(data, {})[seed_name] = success
+                for run, by_data in sorted(swaps.items()):
+                    cells[f"{maze}/hd-controller-{run.replace('/', '-')}"] = by_data
+                    row = []
+                    for data in variants:
+                        vals = list(by_data.get(data, {}).values())
+                        std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+                        row.append(f"{np.mean(vals):.0f}±{std:.0f}" if vals else "–")
+                    ns = "/".join(str(len(by_data.get(d, {}))) for d in variants)
+                    label = f"hd, {run.replace('/', ' ')} controller"
+                    lines.append(
+                        f"| {name} | {label} | {' | '.join(row)} | {ns} | {' | '.join('–' for _ in variants)} |"
+                    )
     atomic_write_json(out / "table.json", cells, indent=2)
     text = "\n".join(lines)
     atomic_write_text(out / "table.md", text + "\n")
@@ -455,6 +522,16 @@ def export(
                         "record": {k: v for k, v in ev.items() if k != "imported"},  # eval-ENV.json as written
                         **({"imported": imported} if imported else {}),
                     }
+                    swaps = {}  # --hd-controllers: the same plans followed by the controller trained on other data
+                    for run, path in _controller_runs(f.parent, env).items():
+                        rec = json.loads(path.read_text())
+                        swaps[run] = {
+                            "success": 100 * rec["success"],
+                            "per_task": {k: 100 * v["success"] for k, v in rec.get("tasks", {}).items()},
+                            "record": {k: v for k, v in rec.items() if k != "imported"},
+                        }
+                    if swaps:
+                        per_seed[f.parent.name.rsplit("-", 1)[1]]["controllers"] = swaps
                 if per_seed:
                     vals = [c["success"] for c in per_seed.values()]
                     cells[f"{maze}/{data}/{agent}"] = {
@@ -496,6 +573,16 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--agents", nargs="+", default=["hd", "hiql", "gciql", "crl"])
     p.add_argument("--data", nargs="+", default=["original", "scots"], choices=list(VARIANTS))
+    p.add_argument(
+        "--hd-controllers",
+        nargs="+",
+        default=[],
+        choices=[v for v in VARIANTS if v != "original"],
+        metavar="DATA",
+        help="also evaluate every HD cell with the same seed's controller agent trained on DATA (trained here if "
+        "missing; a --data variant), written beside the cell's record as eval-ENV-controller-DATA-AGENT-sSEED.json "
+        "and as an extra table row; the cell's own record keeps the original-data controller",
+    )
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task (OGBench: 50)")
     p.add_argument(
@@ -540,6 +627,11 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"--augment-set: {e}")
     for key in args.datasets:
         parse_dataset_name(dataset_name(key))  # fail on an unknown name before any work
+    if args.hd_controllers and "hd" not in args.agents:
+        p.error("--hd-controllers: evaluates HD cells, so --agents must include hd")
+    missing = [d for d in args.hd_controllers if d not in args.data]
+    if missing:
+        p.error(f"--hd-controllers {' '.join(missing)}: also pass it to --data (its controller trains on that data)")
     variants = tuple(v for v in VARIANTS if v in args.data or v in ("original", "scots"))
     command = "python experiments/reproduce.py " + " ".join(sys.argv[1:] if argv is None else argv)
     commit = run_commit()  # the tree this run started from, not whatever is checked out when a cell ends
@@ -575,6 +667,12 @@ def main(argv: list[str] | None = None) -> None:
                             run_cell(controller, ctrl_agent, files["original"], kind.env_id, args, seed, None, True)
                         run_cell(ck, agent, files[data], kind.env_id, args, seed, controller)
                         write_export()
+                        for cdata in args.hd_controllers if agent == "hd" else []:
+                            other = args.out / key / cdata / f"{ctrl_agent}-s{seed}"
+                            if not controller_record(ck, kind.env_id, cdata, ctrl_agent, seed).exists():
+                                run_cell(other, ctrl_agent, files[cdata], kind.env_id, args, seed, None, True)
+                            run_controller_swap(ck, other, kind.env_id, args, seed, cdata)
+                            write_export()
     print(table(args.out, args.datasets, args.agents, variants))
     write_export()
     if args.export is not None:

@@ -370,3 +370,93 @@ def test_reproduce_imports_matching_cells_of_an_export_and_retrains_a_controller
     assert calls == []
     assert reproduce.run_cell(ck, "gciql", data, env, args, 0, None, need_weights=True)["success"] == 0.3
     assert calls == [("train", "gciql-s0"), ("eval", "gciql-s0")]
+
+
+def test_reproduce_hd_controllers_follows_each_hd_cells_plans_with_the_controller_trained_on_other_data(
+    tmp_path, monkeypatch, stitch_small, capsys
+):
+    """`--hd-controllers scots`: each HD cell (whose own record keeps the original-data controller) is evaluated
+    again with the same seed's controller trained on SCoTS data, trained here when missing; the runs are written
+    beside the cell, exported under it, tabled as a row of their own, resumed and imported."""
+    import argparse
+
+    reproduce = _script("reproduce")
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    env = "pointmaze-medium-v0"
+    monkeypatch.setattr(reproduce, "dataset_files", lambda *a, **k: {"original": data, "scots": data})
+    calls = []
+    success = {"original/hd-s0": 0.2, "scots/hd-s0": 0.4, "original/hd-s0+scots": 0.5, "scots/hd-s0+scots": 0.9}
+
+    def name(ck):
+        return f"{ck.parent.name}/{ck.name}"
+
+    def fake_train(cfg, datasets, seed, out, controller=None):
+        calls.append(("train", name(out), controller and name(controller)))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "agent.pt").write_bytes(b"w")
+        meta = {"agent": cfg.agent, "config": cfg.model_dump(mode="json"), "seed": seed}
+        (out / "config.json").write_text(json.dumps(meta))
+        return argparse.Namespace(seconds=1.0)
+
+    def fake_eval(ck, env_id, episodes, seed, max_steps, workers, controller=None):
+        key = name(ck) + (f"+{controller.parent.name}" if controller is not None else "")
+        calls.append(("eval", key, seed, max_steps, controller and name(controller)))
+        s = success.get(key, 0.1)
+        return {"success": s, "env": env_id, "seconds": 1.0, "tasks": {"1": {"success": s}}}, []
+
+    monkeypatch.setattr(reproduce, "train_checkpoint", fake_train)
+    monkeypatch.setattr(reproduce, "evaluate_checkpoint", fake_eval)
+    monkeypatch.setattr(reproduce, "write_eval", lambda s, r, out, png, title: out.write_text(json.dumps(s)))
+    out, export = tmp_path / "runs", tmp_path / "export.json"
+    spec = json.dumps({"config_hash": "a", "spec": reproduce.augment_spec("smoke", 0, {}).model_dump(mode="json")})
+    for root in (out, tmp_path / "new"):  # the SCoTS data both runs have (made with the same spec)
+        (root / "medium" / "augmented").mkdir(parents=True)
+        (root / "medium" / "augmented" / "manifest.json").write_text(spec)
+    argv = ["--profile", "smoke", "--datasets", "medium", "--agents", "hd", "--data", "original", "scots",
+            "--seeds", "0", "--episodes", "1", "--out", str(out), "--export", str(export)]  # fmt: skip
+    reproduce.main([*argv, "--hd-controllers", "scots"])
+    assert calls == [
+        ("train", "original/gciql-s0", None),  # the cell's own controller (pointmaze HD: GCIQL)
+        ("eval", "original/gciql-s0", 1000, 1000, None),
+        ("train", "original/hd-s0", "original/gciql-s0"),
+        ("eval", "original/hd-s0", 1000, 1000, None),
+        ("train", "scots/gciql-s0", None),  # the other controller, on SCoTS data, same seed
+        ("eval", "scots/gciql-s0", 1000, 1000, None),
+        ("eval", "original/hd-s0+scots", 1000, 1000, "scots/gciql-s0"),  # the same seed, episodes and budget
+        ("train", "scots/hd-s0", "original/gciql-s0"),
+        ("eval", "scots/hd-s0", 1000, 1000, None),
+        ("eval", "scots/hd-s0+scots", 1000, 1000, "scots/gciql-s0"),
+    ]
+    hd_ck = out / "medium" / "scots" / "hd-s0"
+    assert json.loads((hd_ck / f"eval-{env}.json").read_text())["success"] == 0.4  # the cell's record: unchanged
+    assert json.loads((hd_ck / f"eval-{env}-controller-scots-gciql-s0.json").read_text())["success"] == 0.9
+    cells = json.loads(export.read_text())["cells"]
+    assert cells["medium/scots/hd"]["mean"] == 40.0
+    swap = cells["medium/scots/hd"]["seeds"]["s0"]["controllers"]["scots/gciql"]
+    assert swap["success"] == 90.0 and swap["per_task"] == {"1": 90.0} and swap["record"]["success"] == 0.9
+    assert cells["medium/original/hd"]["seeds"]["s0"]["controllers"]["scots/gciql"]["success"] == 50.0
+    rows = reproduce.table(out, ["medium"], ["hd"]).splitlines()
+    assert rows[2].startswith("| pointmaze-medium-stitch | hd | 20±0 | 40±0 | 1 |")
+    assert rows[3].startswith("| pointmaze-medium-stitch | hd, scots gciql controller | 50±0 | 90±0 | 1/1 |")
+
+    calls.clear()
+    reproduce.main([*argv, "--hd-controllers", "scots"])  # resumed: every run is done
+    assert calls == []
+    new = tmp_path / "new"  # runs/ lost: the export's HD cells come back with their controller runs
+    args = argparse.Namespace(
+        threads=1, profile="smoke", max_steps=None, episodes=1, workers=1, data=["original", "scots"],
+        agents=["hd"], seeds=[0],
+    )  # fmt: skip
+    files = {"original": data, "scots": data}
+    assert reproduce.import_cells([export], new, "medium", files, args) == ["original/hd-s0", "scots/hd-s0"]
+    imported = json.loads(
+        (new / "medium" / "scots" / "hd-s0" / f"eval-{env}-controller-scots-gciql-s0.json").read_text()
+    )
+    assert imported["success"] == 0.9 and imported["imported"]["file"] == str(export)
+    assert reproduce.table(new, ["medium"], ["hd"]).splitlines()[3] == rows[3]
+    assert argv[6:9] == ["--data", "original", "scots"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit):  # its controller trains on SCoTS data: that data must be asked for
+        reproduce.main([*argv[:8], *argv[9:], "--hd-controllers", "scots"])
+    assert "--hd-controllers scots: also pass it to --data" in capsys.readouterr().err
