@@ -248,7 +248,8 @@ def run_cell(
     """Train and evaluate one cell, or return its record when it is done. `need_weights`: the cell's checkpoint
     is needed (HD's controller), so a cell imported without weights is trained and evaluated anew."""
     out = ck / f"eval-{env}.json"
-    ctrl_agent = json.loads((controller / "config.json").read_text())["agent"] if controller is not None else None
+    # the controller's agent (its cell directory is AGENT-sSEED: an HD cell done or imported may not need it trained)
+    ctrl_agent = controller.name.rsplit("-", 1)[0] if controller is not None else None
     cfg = cell_config(agent, data, args, ctrl_agent)
     if need_weights and out.exists() and not (ck / "agent.pt").exists():
         log(f"{ck} was imported without weights and drives HD: training it anew")
@@ -669,7 +670,8 @@ def main(argv: list[str] | None = None) -> None:
                         write_export()
                         for cdata in args.hd_controllers if agent == "hd" else []:
                             other = args.out / key / cdata / f"{ctrl_agent}-s{seed}"
-                            if not controller_record(ck, kind.env_id, cdata, ctrl_agent, seed).exists():
+                            todo = not controller_record(ck, kind.env_id, cdata, ctrl_agent, seed).exists()
+                            if todo and (ck / "agent.pt").exists():  # an HD imported without weights cannot plan
                                 run_cell(other, ctrl_agent, files[cdata], kind.env_id, args, seed, None, True)
                             run_controller_swap(ck, other, kind.env_id, args, seed, cdata)
                             write_export()

@@ -455,6 +455,11 @@ def test_reproduce_hd_controllers_follows_each_hd_cells_plans_with_the_controlle
     )
     assert imported["success"] == 0.9 and imported["imported"]["file"] == str(export)
     assert reproduce.table(new, ["medium"], ["hd"]).splitlines()[3] == rows[3]
+    (new / "medium" / "original" / "hd-s0" / f"eval-{env}-controller-scots-gciql-s0.json").unlink()
+    calls.clear()
+    reproduce.main([*argv[:-4], "--out", str(new), "--hd-controllers", "scots"])
+    assert calls == []  # an HD imported without weights cannot plan: nothing trained or run for it
+    assert "imported without weights: no evaluation with the scots controller" in capsys.readouterr().out
     assert argv[6:9] == ["--data", "original", "scots"]
     capsys.readouterr()
     with pytest.raises(SystemExit):  # its controller trains on SCoTS data: that data must be asked for
