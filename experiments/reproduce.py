@@ -557,6 +557,30 @@ def export(
     }
 
 
+def merge_export(current: dict[str, Any], previous: dict[str, Any]) -> dict[str, Any]:
+    """`current` (this run's export) with the cells of the file it replaces that this run's `--out` does not hold
+    (e.g. seeds done by another run and imported there, not here): an export is rewritten after every cell, and
+    rewriting one from a run over fewer seeds must not drop the others. A carried seed keeps its record and says
+    which export it was carried from (`carried`); a seed this run holds is this run's. Augmentation and data
+    entries this run lacks are carried the same way."""
+    merged = {**current, "cells": dict(current["cells"])}
+    source = {"commit": previous.get("commit"), "command": previous.get("command")}
+    for key, cell in previous.get("cells", {}).items():
+        seeds = dict(merged["cells"].get(key, {}).get("seeds", {}))
+        for seed, record in cell.get("seeds", {}).items():
+            if seed not in seeds:
+                seeds[seed] = {**record, "carried": record.get("carried", source)}
+        vals = [c["success"] for c in seeds.values()]
+        merged["cells"][key] = {
+            "mean": float(np.mean(vals)),
+            "std": float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0,
+            "seeds": dict(sorted(seeds.items())),
+        }
+    for section in ("augmentations", "data"):
+        merged[section] = {**previous.get(section, {}), **current.get(section, {})}
+    return merged
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"], help="agent profile")
@@ -609,7 +633,8 @@ def main(argv: list[str] | None = None) -> None:
         type=Path,
         default=None,
         help="also write every finished cell (per seed and task, with its resolved config) and the commit and "
-        "command to this JSON file (e.g. bench/results/...), rewritten after every cell",
+        "command to this JSON file (e.g. bench/results/...), rewritten after every cell; cells of an existing "
+        "file that this --out does not hold are kept (marked carried)",
     )
     p.add_argument(
         "--import-cells",
@@ -637,13 +662,13 @@ def main(argv: list[str] | None = None) -> None:
     command = "python experiments/reproduce.py " + " ".join(sys.argv[1:] if argv is None else argv)
     commit = run_commit()  # the tree this run started from, not whatever is checked out when a cell ends
 
+    # the file --export replaces: its cells this run does not hold are carried, not dropped
+    previous = json.loads(args.export.read_text()) if args.export is not None and args.export.exists() else None
+
     def write_export() -> None:  # after every cell too, so a run stopped midway leaves its cells exported
         if args.export is not None:
-            atomic_write_json(
-                args.export,
-                export(args.out, args.datasets, args.agents, variants, command, commit, args.data_dir),
-                indent=1,
-            )
+            exported = export(args.out, args.datasets, args.agents, variants, command, commit, args.data_dir)
+            atomic_write_json(args.export, merge_export(exported, previous) if previous else exported, indent=1)
 
     if not args.table_only:
         for key in args.datasets:

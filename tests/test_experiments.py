@@ -465,3 +465,35 @@ def test_reproduce_hd_controllers_follows_each_hd_cells_plans_with_the_controlle
     with pytest.raises(SystemExit):  # its controller trains on SCoTS data: that data must be asked for
         reproduce.main([*argv[:8], *argv[9:], "--hd-controllers", "scots"])
     assert "--hd-controllers scots: also pass it to --data" in capsys.readouterr().err
+
+
+def test_reproduce_export_rewritten_by_a_run_over_other_seeds_keeps_the_cells_it_does_not_hold(tmp_path):
+    """Session 18: a run over seed 2 rewrote the export it had imported seed 1 from (not imported there: other
+    seeds), and seed 1's cells were gone from the file. Cells the run does not hold are carried over now."""
+    reproduce = _script("reproduce")
+    env = "pointmaze-medium-v0"
+
+    def cell(root, agent, seed, success):
+        ck = root / "medium" / "original" / f"{agent}-s{seed}"
+        ck.mkdir(parents=True)
+        (ck / f"eval-{env}.json").write_text(json.dumps({"success": success, "tasks": {}}))
+        (ck / "config.json").write_text(json.dumps({"config_hash": f"h{seed}", "config": {"agent": agent}}))
+
+    first, second, out = tmp_path / "first", tmp_path / "second", tmp_path / "export.json"
+    cell(first, "hiql", 1, 0.5)
+    cell(first, "crl", 1, 0.3)
+    base = ["--table-only", "--datasets", "medium", "--export", str(out), "--data-dir", str(tmp_path)]
+    reproduce.main([*base, "--agents", "hiql", "crl", "--out", str(first)])
+    cell(second, "hiql", 2, 0.1)
+    cell(second, "hiql", 1, 0.7)  # this run's seed 1 is the one exported: what it holds wins
+    reproduce.main([*base, "--agents", "hiql", "--out", str(second)])
+    res = json.loads(out.read_text())
+    hiql = res["cells"]["medium/original/hiql"]
+    assert {s: c["success"] for s, c in hiql["seeds"].items()} == {"s1": 70.0, "s2": 10.0}
+    assert "carried" not in hiql["seeds"]["s1"] and hiql["mean"] == 40.0
+    crl = res["cells"]["medium/original/crl"]["seeds"]["s1"]  # not this run's agent, nor in its --out: kept
+    assert crl["success"] == 30.0 and crl["carried"]["command"].endswith(f"--out {first}")
+    reproduce.main([*base, "--agents", "hiql", "--out", str(tmp_path / "empty")])  # carried again: same source
+    again = json.loads(out.read_text())["cells"]
+    assert again["medium/original/crl"]["seeds"]["s1"]["carried"] == crl["carried"]
+    assert {s: c["success"] for s, c in again["medium/original/hiql"]["seeds"].items()} == {"s1": 70.0, "s2": 10.0}
