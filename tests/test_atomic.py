@@ -56,3 +56,25 @@ def test_two_writers_of_one_path_never_share_a_temp_file(tmp_path):
 
     atomic_write(path, outer)
     assert seen[0] == seen[1] and json.loads(path.read_text()) == "outer"  # the last rename wins, whole
+
+
+def test_a_checkpoint_saved_twice_is_the_same_bytes(tmp_path):
+    """torch.save names its zip's folder after the file it writes: through the atomic writer's random temp name
+    the same weights gave other agent.pt bytes on every save, and the service's rerun checks failed."""
+    import hashlib
+
+    import torch
+
+    from scots_core.agents import agent_config
+    from scots_core.agents.checkpoint import save_checkpoint
+    from scots_core.agents.registry import build_agent
+    from scots_core.agents.trained import Trained
+
+    cfg = agent_config("gciql", "smoke", None, {})
+    torch.manual_seed(0)
+    trained = Trained(cfg, (4, 2), agent=build_agent(cfg, 4, 2))
+    digests = set()
+    for name in ("a", "b"):
+        save_checkpoint(tmp_path / name, trained)
+        digests.add(hashlib.sha256((tmp_path / name / "agent.pt").read_bytes()).hexdigest())
+    assert len(digests) == 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 from typing import Any
@@ -43,10 +44,18 @@ def save_checkpoint(out: Path, trained: Trained, meta: dict[str, Any] | None = N
     config = {"agent": trained.cfg.agent, "config": trained.cfg.model_dump(mode="json"), **(meta or {})}
     history = [{"step": s, **i} for s, i in trained.history]
     return [
-        atomic_write(out / "agent.pt", lambda p: torch.save(payload, p)),
+        atomic_write(out / "agent.pt", lambda p: p.write_bytes(_torch_bytes(payload))),
         atomic_write_json(out / "config.json", config, indent=2, sort_keys=True),
         atomic_write_json(out / "train_metrics.json", history),
     ]
+
+
+def _torch_bytes(obj: Any) -> bytes:
+    """`torch.save` into memory: saved to a path, the zip's folder is named after the file, and the atomic
+    writer's temp name is random, so the same weights would give other bytes on every write."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
 
 
 def load_trained(
