@@ -413,6 +413,21 @@ def import_cells(
     return done
 
 
+def seed_cell(seeds: dict[str, Any]) -> dict[str, Any]:
+    """An export cell: the mean and sample std of its seeds' success, and the seeds' records."""
+    vals = [c["success"] for c in seeds.values()]
+    std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+    return {"mean": float(np.mean(vals)), "std": std, "seeds": seeds}
+
+
+def mean_std(vals: list[float]) -> str:
+    """A table entry: mean ± sample std over seeds, or a dash without any."""
+    if not vals:
+        return "–"
+    std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+    return f"{np.mean(vals):.0f}±{std:.0f}"
+
+
 def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, ...] = ("original", "scots")) -> str:
     head = " | ".join(f"{v} (ours)" for v in variants)
     paper_head = " | ".join(f"{v} (paper)" for v in variants)
@@ -435,11 +450,7 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
                 cells[f"{maze}/{data}/{agent}"] = per_seed  # {"s0": success %, ...}
                 vals = list(per_seed.values())
                 counts.append(len(vals))
-                if vals:
-                    std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0  # sample std over seeds
-                    row.append(f"{np.mean(vals):.0f}±{std:.0f}")
-                else:
-                    row.append("–")
+                row.append(mean_std(vals))
             n = str(counts[0]) if len(set(counts)) == 1 else "/".join(map(str, counts))
             paper = [PAPER.get((maze, d, agent), "–") for d in variants]
             name = dataset_name(maze).removesuffix("-v0")
@@ -454,11 +465,7 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
                             swaps.setdefault(run, {}).setdefault(data, {})[seed_name] = success
                 for run, by_data in sorted(swaps.items()):
                     cells[f"{maze}/hd-controller-{run.replace('/', '-')}"] = by_data
-                    row = []
-                    for data in variants:
-                        vals = list(by_data.get(data, {}).values())
-                        std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
-                        row.append(f"{np.mean(vals):.0f}±{std:.0f}" if vals else "–")
+                    row = [mean_std(list(by_data.get(data, {}).values())) for data in variants]
                     ns = "/".join(str(len(by_data.get(d, {}))) for d in variants)
                     label = f"hd, {run.replace('/', ' ')} controller"
                     lines.append(
@@ -534,12 +541,7 @@ def export(
                     if swaps:
                         per_seed[f.parent.name.rsplit("-", 1)[1]]["controllers"] = swaps
                 if per_seed:
-                    vals = [c["success"] for c in per_seed.values()]
-                    cells[f"{maze}/{data}/{agent}"] = {
-                        "mean": float(np.mean(vals)),
-                        "std": float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0,
-                        "seeds": per_seed,
-                    }
+                    cells[f"{maze}/{data}/{agent}"] = seed_cell(per_seed)
     digests: dict[str, Any] = {}
     for maze in mazes if data_dir is not None else []:
         original = data_dir / f"{dataset_name(maze)}.npz"  # type: ignore[operator]
@@ -570,12 +572,7 @@ def merge_export(current: dict[str, Any], previous: dict[str, Any]) -> dict[str,
         for seed, record in cell.get("seeds", {}).items():
             if seed not in seeds:
                 seeds[seed] = {**record, "carried": record.get("carried", source)}
-        vals = [c["success"] for c in seeds.values()]
-        merged["cells"][key] = {
-            "mean": float(np.mean(vals)),
-            "std": float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0,
-            "seeds": dict(sorted(seeds.items())),
-        }
+        merged["cells"][key] = seed_cell(dict(sorted(seeds.items())))
     for section in ("augmentations", "data"):
         merged[section] = {**previous.get(section, {}), **current.get(section, {})}
     return merged
