@@ -215,14 +215,35 @@ def same_cell(cfg: Any, saved: Any) -> tuple[Any, bool]:
 
 def cell_config(agent: str, data: Path, args: argparse.Namespace, controller_agent: str | None) -> Any:
     """The config `--profile` resolves to for a cell (HD: driven by a `controller_agent` checkpoint)."""
-    over: dict[str, Any] = {"threads": args.threads}
+    agent_set = getattr(args, "agent_overrides", {})
+    over: dict[str, Any] = {**agent_set.get(agent, {}), "threads": args.threads}
     if agent == "hd":
-        over["controller"] = {"threads": args.threads}
+        over["controller"] = {**over.get("controller", {}), "threads": args.threads}
         if controller_agent is not None:  # the controller's agent, so the HD config records what drives it
+            over["controller"] = {**agent_set.get(controller_agent, {}), **over["controller"]}
             over["controller"]["agent"] = controller_agent
     cfg = agent_config(agent, args.profile, data, over)
     # training lowers HD's high horizon to what the data's episodes hold, and the checkpoint records that
     return fitted_config(cfg, _longest_episode(data)) if isinstance(cfg, HDConfig) else cfg
+
+
+def parse_agent_overrides(
+    items: list[str], agents: list[str], profile: str, datasets: list[str]
+) -> dict[str, dict[str, Any]]:
+    """`--agent-set` items as {agent: overrides}, each checked against the config it changes on every dataset
+    (ValueError / ValidationError naming the field): an agent this run trains, HD's controllers included."""
+    over = parse_overrides(items)
+    trained = set(agents) | (
+        {hd_controller(parse_dataset_name(dataset_name(k))) for k in datasets} if "hd" in agents else set()
+    )
+    for agent, fields in over.items():
+        if agent not in trained:
+            raise ValueError(f"'{agent}' is not an agent of this run (--agents {' '.join(agents)})")
+        if not isinstance(fields, dict):
+            raise ValueError(f"'{agent}={fields}' must look like {agent}.field=value")
+        for key in datasets:
+            agent_config(agent, profile, f"{dataset_name(key)}.npz", fields)  # type: ignore[arg-type]
+    return over
 
 
 @functools.cache
@@ -594,6 +615,15 @@ def main(argv: list[str] | None = None) -> None:
         "use its own --out: an augmented folder made with another spec is refused",
     )
     p.add_argument("--agents", nargs="+", default=["hd", "hiql", "gciql", "crl"])
+    p.add_argument(
+        "--agent-set",
+        action="append",
+        default=[],
+        metavar="AGENT.FIELD=VALUE",
+        help="change one field of an agent's profile config (repeatable), e.g. gciql.actor_geom=true or "
+        "hd.plan_samples=8; it applies to every cell of that agent, HD's controller included; use its own --out "
+        "(a cell trained with another config is refused) and --data-dir/a symlinked augmented folder to reuse data",
+    )
     p.add_argument("--data", nargs="+", default=["original", "scots"], choices=list(VARIANTS))
     p.add_argument(
         "--hd-controllers",
@@ -650,6 +680,10 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"--augment-set: {e}")
     for key in args.datasets:
         parse_dataset_name(dataset_name(key))  # fail on an unknown name before any work
+    try:
+        args.agent_overrides = parse_agent_overrides(args.agent_set, args.agents, args.profile, args.datasets)
+    except (ValueError, ValidationError) as e:
+        p.error(f"--agent-set: {e}")
     if args.hd_controllers and "hd" not in args.agents:
         p.error("--hd-controllers: evaluates HD cells, so --agents must include hd")
     missing = [d for d in args.hd_controllers if d not in args.data]

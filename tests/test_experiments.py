@@ -497,3 +497,56 @@ def test_reproduce_export_rewritten_by_a_run_over_other_seeds_keeps_the_cells_it
     again = json.loads(out.read_text())["cells"]
     assert again["medium/original/crl"]["seeds"]["s1"]["carried"] == crl["carried"]
     assert {s: c["success"] for s, c in again["medium/original/hiql"]["seeds"].items()} == {"s1": 70.0, "s2": 10.0}
+
+
+def test_reproduce_agent_set_changes_every_cell_of_that_agent_and_rejects_a_bad_field(
+    tmp_path, monkeypatch, stitch_small, capsys
+):
+    """`--agent-set gciql.actor_geom=true`: the GCIQL cells, HD's GCIQL controller among them, train with the
+    changed config and HD's config records it; other agents keep the profile's; a bad field or an agent the run
+    does not train is refused before any work; a cell trained without the change is not resumed as this one."""
+    import argparse
+
+    reproduce = _script("reproduce")
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    monkeypatch.setattr(reproduce, "dataset_files", lambda *a, **k: {"original": data})
+    trained = {}
+
+    def fake_train(cfg, datasets, seed, out, controller=None):
+        trained[f"{out.parent.name}/{out.name}"] = cfg
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "agent.pt").write_bytes(b"w")
+        (out / "config.json").write_text(json.dumps({"agent": cfg.agent, "config": cfg.model_dump(mode="json")}))
+        return argparse.Namespace(seconds=1.0)
+
+    def fake_eval(ck, env_id, episodes, seed, max_steps, workers, controller=None):
+        return {"success": 0.1, "env": env_id, "seconds": 1.0, "tasks": {"1": {"success": 0.1}}}, []
+
+    monkeypatch.setattr(reproduce, "train_checkpoint", fake_train)
+    monkeypatch.setattr(reproduce, "evaluate_checkpoint", fake_eval)
+    monkeypatch.setattr(reproduce, "write_eval", lambda s, r, out, png, title: out.write_text(json.dumps(s)))
+    out = tmp_path / "runs"
+    argv = ["--profile", "smoke", "--datasets", "medium", "--agents", "hd", "crl", "--data", "original",
+            "--seeds", "0", "--episodes", "1", "--out", str(out)]  # fmt: skip
+    for bad, field in [
+        ("gciql.actor_geom=maybe", "actor_geom"),
+        ("gciql.no_such_field=1", "no_such_field"),
+        ("hiql.alpha=1", "hiql"),  # not an agent of this run
+        ("gciql=1", "gciql"),
+    ]:
+        with pytest.raises(SystemExit):
+            reproduce.main([*argv, "--agent-set", bad])
+        assert field in capsys.readouterr().err
+    assert trained == {} and not out.exists()
+
+    reproduce.main([*argv, "--agent-set", "gciql.actor_geom=true", "--agent-set", "gciql.alpha=0.1"])
+    assert set(trained) == {"original/gciql-s0", "original/hd-s0", "original/crl-s0"}
+    gciql = trained["original/gciql-s0"]
+    assert gciql.actor_geom is True and gciql.alpha == 0.1
+    assert trained["original/hd-s0"].controller.actor_geom is True  # HD records what drives it
+    assert trained["original/hd-s0"].controller.alpha == 0.1
+    default = reproduce.agent_config("crl", "smoke", data)
+    assert trained["original/crl-s0"].actor_geom == default.actor_geom  # another agent: the profile's
+    with pytest.raises(SystemExit, match="another config"):  # the same --out without the change
+        reproduce.main([*argv, "--agents", "gciql"])
