@@ -550,3 +550,50 @@ def test_reproduce_agent_set_changes_every_cell_of_that_agent_and_rejects_a_bad_
     assert trained["original/crl-s0"].actor_geom == default.actor_geom  # another agent: the profile's
     with pytest.raises(SystemExit, match="another config"):  # the same --out without the change
         reproduce.main([*argv, "--agents", "gciql"])
+
+
+def test_relabel_actions_labels_every_episode_as_the_augmentation_does_and_reports_the_label_error(
+    tmp_path, stitch_small
+):
+    """Episodes of different lengths, each labelled as one trajectory (`label_actions`: a state with its successor,
+    the last with itself); states and boundaries kept; the error figures are those of the rows inside episodes;
+    the source file is never overwritten."""
+    from scots_core.checkpoints import save_invdyn
+    from scots_core.config import InvDynConfig
+    from scots_core.datasets import Dataset, Normalizer, load_npz
+    from scots_core.invdyn import label_actions, train_inverse_dynamics
+
+    relabel = _script("relabel_actions")
+    _, ds = stitch_small
+    cut = [ds.episode(k)[: 40 + 15 * k] for k in range(4)]  # 40, 55, 70, 85 rows
+    acts = [ds.actions[ds.episode_starts[k] : ds.episode_starts[k] + len(c)] for k, c in enumerate(cut)]
+    terminals = np.concatenate([np.eye(len(c))[-1] for c in cut]).astype(bool)
+    small = Dataset.from_arrays(
+        {"observations": np.concatenate(cut), "actions": np.concatenate(acts), "terminals": terminals}
+    )
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", small)
+    norm = Normalizer.fit(ds.observations)
+    cfg = InvDynConfig(hidden=32, steps=50, batch_windows=8, log_every=50)
+    model = train_inverse_dynamics(ds, norm, cfg, seed=0).model
+    ck = tmp_path / "invdyn.pt"
+    save_invdyn(ck, model, cfg, norm, (ds.obs_dim, ds.act_dim))
+    out, js = tmp_path / "relabel" / data.name, tmp_path / "label.json"
+    relabel.main([str(data), "--invdyn", str(ck), "--out", str(out), "--json", str(js)])
+
+    got = load_npz(out)
+    np.testing.assert_array_equal(got.observations, small.observations)
+    np.testing.assert_array_equal(got.terminals, small.terminals)
+    for k, c in enumerate(cut):
+        rows = slice(small.episode_starts[k], small.episode_ends[k] + 1)
+        np.testing.assert_allclose(got.actions[rows], label_actions(model, norm, c[None])[0], atol=1e-6)
+    inside = np.ones(len(small.actions), bool)
+    inside[small.episode_ends] = False
+    diff = small.actions[inside].astype(np.float64) - got.actions[inside]
+    err = json.loads(js.read_text())
+    assert err["label_error"]["transitions"] == sum(len(c) - 1 for c in cut) == 246
+    assert err["label_error"]["mse"] == pytest.approx((diff**2).mean(), rel=1e-6)
+    assert err["label_error"]["mae"] == pytest.approx(np.abs(diff).mean(), rel=1e-6)
+    assert err["data_sha256"] == hashlib.sha256(data.read_bytes()).hexdigest()
+    with pytest.raises(SystemExit):
+        relabel.main([str(data), "--invdyn", str(ck), "--out", str(data)])
+    assert load_npz(data).actions.tobytes() == small.actions.tobytes()
