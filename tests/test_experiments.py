@@ -597,3 +597,48 @@ def test_relabel_actions_labels_every_episode_as_the_augmentation_does_and_repor
     with pytest.raises(SystemExit):
         relabel.main([str(data), "--invdyn", str(ck), "--out", str(data)])
     assert load_npz(data).actions.tobytes() == small.actions.tobytes()
+
+
+def test_value_probe_ranks_scores_against_bfs_and_measures_the_actors_goal_sensitivity(tmp_path, stitch_small):
+    """The rank statistics and the sensitivity ratio checked against their definitions, then the whole probe on
+    trained smoke checkpoints of the three agents it reads (a score per pair, the same pairs for each)."""
+    from scots_core.agents import agent_config
+    from scots_core.experiment import train_checkpoint
+
+    vp = _script("value_probe")
+    bfs = np.array([0, 1, 1, 2, 3, 5, 6, 8, 9, 12])
+    exact = vp.probe(-bfs.astype(float), bfs, near=4)
+    assert exact["spearman"] == pytest.approx(1.0) and exact["spearman_near"] == pytest.approx(1.0)
+    assert vp.probe(bfs.astype(float), bfs, near=4)["spearman"] == pytest.approx(-1.0)
+    assert exact["score_by_bfs"][1] == -1.0 and exact["pairs_by_bfs"][1] == 2
+
+    class Linear:  # a = s + 2 g: the goal moves the action twice as far as the state does
+        name = "gciql"
+
+        def act(self, s, g):
+            return s + 2 * g
+
+    rng = np.random.default_rng(0)
+    s, g = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
+    sens = vp.actor_goal_sensitivity(Linear(), s, g, seed=1)
+    perm = np.random.default_rng(1).permutation(500)
+    by_goal = np.linalg.norm(2 * (g - g[perm]), axis=1).mean()
+    by_state = np.linalg.norm(s - s[perm], axis=1).mean()
+    assert sens["action_change_by_goal"] == pytest.approx(by_goal, rel=1e-5)
+    assert sens["actor_goal_sensitivity"] == pytest.approx(by_goal / by_state, rel=1e-5)
+
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    cks = []
+    for agent in ("gciql", "hiql", "crl"):
+        ck = tmp_path / agent
+        train_checkpoint(agent_config(agent, "smoke", data, {"threads": 1}), [data], 0, ck)
+        cks.append(str(ck))
+    out = tmp_path / "probe.json"
+    vp.main([*cks, "--data", str(data), "--env", "pointmaze-medium-v0", "--pairs", "300", "--out", str(out)])
+    rec = json.loads(out.read_text())
+    assert [r["agent"] for r in rec["checkpoints"].values()] == ["gciql", "hiql", "crl"]
+    assert 0 < rec["pairs"] <= 300 and rec["env"] == "pointmaze-medium-v0"
+    for r in rec["checkpoints"].values():
+        assert -1 <= r["spearman"] <= 1 and r["actor_goal_sensitivity"] >= 0
+        assert sum(r["pairs_by_bfs"].values()) == rec["pairs"]
