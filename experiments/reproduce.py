@@ -434,19 +434,20 @@ def import_cells(
     return done
 
 
+def sample_std(vals: list[float]) -> float:
+    """The sample std over seeds (0 for one seed)."""
+    return float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+
+
 def seed_cell(seeds: dict[str, Any]) -> dict[str, Any]:
     """An export cell: the mean and sample std of its seeds' success, and the seeds' records."""
     vals = [c["success"] for c in seeds.values()]
-    std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
-    return {"mean": float(np.mean(vals)), "std": std, "seeds": seeds}
+    return {"mean": float(np.mean(vals)), "std": sample_std(vals), "seeds": seeds}
 
 
 def mean_std(vals: list[float]) -> str:
     """A table entry: mean ± sample std over seeds, or a dash without any."""
-    if not vals:
-        return "–"
-    std = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
-    return f"{np.mean(vals):.0f}±{std:.0f}"
+    return f"{np.mean(vals):.0f}±{sample_std(vals):.0f}" if vals else "–"
 
 
 def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, ...] = ("original", "scots")) -> str:
@@ -622,7 +623,7 @@ def main(argv: list[str] | None = None) -> None:
         metavar="AGENT.FIELD=VALUE",
         help="change one field of an agent's profile config (repeatable), e.g. gciql.actor_geom=true or "
         "hd.plan_samples=8; it applies to every cell of that agent, HD's controller included; use its own --out "
-        "(a cell trained with another config is refused) and --data-dir/a symlinked augmented folder to reuse data",
+        "(a cell trained with another config is refused); symlink KEY/augmented from another --out to reuse its data",
     )
     p.add_argument("--data", nargs="+", default=["original", "scots"], choices=list(VARIANTS))
     p.add_argument(
