@@ -326,6 +326,14 @@ _FAMILY_PROFILES: dict[tuple[str, str], dict[str, dict[str, Any]]] = {
         "stitcher": {"support_dims": ANT_POSTURE_DIMS, "clip_offsets": True},
     },
 }
+# What a profile changes on one dataset type of a family, on top of the family's changes.
+_DATASET_TYPE_PROFILES: dict[tuple[str, str, str], dict[str, dict[str, Any]]] = {
+    # explore data is a drifting random walk (a trajectory reaches 1 cell from its start), so a 3000-step φ
+    # retrieves windows 1.33 xy units from the current state (stitch data: 0.58) and the data replays at 0.069;
+    # 10000 steps: 0.74, replay 0.025, 0.3 % of windows left unbridged instead of 3.1 %
+    # (docs/results/antmaze-reproduction.md, antmaze-large-explore)
+    ("antmaze", "explore", "cpu"): {"embed": {"steps": 10_000}},
+}
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -357,7 +365,7 @@ def augment_spec(
     dataset: str | None = None,
 ) -> AugmentSpec:
     """Resolve the dataset's own defaults (γ, N; `scots_core.hyperparams`), then the profile, then what the profile
-    changes on that dataset's family (antmaze), then overrides."""
+    changes on that dataset's family (antmaze) and on its dataset type (antmaze explore), then overrides."""
     if profile not in _PROFILES:
         raise ValueError(f"unknown profile '{profile}' (expected one of {sorted(_PROFILES)})")
     from scots_core.hyperparams import augment_defaults, dataset_kind
@@ -368,6 +376,7 @@ def augment_spec(
     values = _merge(values, _PROFILES[profile])
     if kind is not None:
         values = _merge(values, _FAMILY_PROFILES.get((kind.family, profile), {}))
+        values = _merge(values, _DATASET_TYPE_PROFILES.get((kind.family, kind.dataset_type, profile), {}))
     values = _merge(values, overrides or {})
     return AugmentSpec.model_validate(values)
 

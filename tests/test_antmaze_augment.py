@@ -70,6 +70,11 @@ def test_profiles_switch_on_the_ant_checks_only_on_antmaze():
     # junction refinement on antmaze's cpu profile only: the stitcher checkpoint is trained on 7-state windows
     assert (ant.refine.junction_horizon, ant.denoiser_config().horizon, ant.stitcher.horizon) == (7, 7, 26)
     assert point.refine.junction_horizon == 0 and paper.refine.junction_horizon == 0
+    # φ trains longer on antmaze explore's random-walk data (cpu only); stitch data and pointmaze keep 3000
+    explore = augment_spec("cpu", 0, None, "antmaze-large-explore-v0.npz")
+    assert (explore.embed.steps, ant.embed.steps, point.embed.steps) == (10_000, 3000, 3000)
+    assert explore.stitcher == ant.stitcher and explore.stitch.episode_steps == 2001  # the rest: the family's
+    assert augment_spec("paper", 0, None, "antmaze-large-explore-v0").embed.steps == 1_000_000
     assert (
         augment_spec("cpu", 0, {"refine": {"unit_quaternion": []}}, "antmaze-medium-stitch-v0").refine.unit_quaternion
         == ()
