@@ -149,6 +149,21 @@ def dataset_files(
     return files
 
 
+def existing_files(key: str, data_dir: Path, aug_root: Path, variants: list[str]) -> dict[str, Path] | None:
+    """The files `dataset_files` would give, where they exist, without generating or augmenting anything (for
+    `--table-only --import-cells`): None without the original file, and only the augmented variants made."""
+    name = dataset_name(key)
+    original = data_dir / f"{name}.npz"
+    if not original.exists():
+        return None
+    files = {"original": original}
+    for data, folder in (("scots", "augmented"), ("scots-norefine", "augmented-norefine")):
+        path = aug_root / folder / f"{name}-augmented.npz"
+        if data in variants and path.exists():
+            files[data] = path
+    return files
+
+
 def check_augmentation(aug_dir: Path, spec: Any) -> None:
     """Refuse an augmented folder made with another spec than the one this run resolves to (a profile changed
     since it was made, or a folder copied in from another experiment): its cells would be mislabelled. Thread
@@ -372,6 +387,9 @@ def import_cells(
                 f", here {ours_sha[:12]}: imported cells keep theirs under `imported`"
             )
         for data in args.data:
+            if data not in files:  # --table-only before this data was made: its cells resolve against it
+                log(f"import {path}: {key}/{data} left out (no {data} data here yet)")
+                continue
             variant = {"scots": "augmented", "scots-norefine": "augmented-norefine"}.get(data)
             if variant is not None:
                 theirs = exp.get("augmentations", {}).get(f"{key}/{variant}", {})
@@ -671,7 +689,9 @@ def main(argv: list[str] | None = None) -> None:
         default=[],
         metavar="EXPORT",
         help="count the finished cells of earlier --export files as done (when runs/ was lost): only cells whose "
-        "config, and SCoTS augmentation config hash, match this run's; each keeps its export's commit and command",
+        "config, and SCoTS augmentation config hash, match this run's; each keeps its export's commit and command; "
+        "with --table-only, imports into --out (where its data is already made) and trains nothing, e.g. to merge "
+        "the exports of slices run on several machines into one --export",
     )
     args = p.parse_args(argv)
     try:
@@ -732,6 +752,16 @@ def main(argv: list[str] | None = None) -> None:
                                 run_cell(other, ctrl_agent, files[cdata], kind.env_id, args, seed, None, True)
                             run_controller_swap(ck, other, kind.env_id, args, seed, cdata)
                             write_export()
+    elif args.import_cells:  # --table-only: import what an earlier run exported, then print and export it all
+        for key in args.datasets:
+            files = existing_files(key, args.data_dir, args.out / key, args.data)
+            if files is None:
+                log(
+                    f"{key}: no {dataset_name(key)}.npz in {args.data_dir}: nothing imported (the cells' configs "
+                    "resolve against the data)"
+                )
+                continue
+            import_cells(args.import_cells, args.out, key, files, args)
     print(table(args.out, args.datasets, args.agents, variants))
     write_export()
     if args.export is not None:

@@ -642,3 +642,47 @@ def test_value_probe_ranks_scores_against_bfs_and_measures_the_actors_goal_sensi
     for r in rec["checkpoints"].values():
         assert -1 <= r["spearman"] <= 1 and r["actor_goal_sensitivity"] >= 0
         assert sum(r["pairs_by_bfs"].values()) == rec["pairs"]
+
+
+def test_reproduce_table_only_with_import_cells_merges_slice_exports_into_one_and_trains_nothing(tmp_path, monkeypatch):
+    """Slices run in parallel each export to their own file; `--table-only --import-cells A B --export C` puts
+    both slices' cells into one file (each with its source) without training anything, once the data exists."""
+    from scots_core.agents import agent_config
+
+    reproduce = _script("reproduce")
+    env = "pointmaze-medium-v0"
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    data = data_dir / "pointmaze-medium-stitch-v0.npz"
+    data.write_bytes(b"the dataset")
+    for name, agent, seed, success in (("a", "gciql", 0, 0.2), ("b", "gciql", 1, 0.4), ("b", "crl", 1, 0.1)):
+        ck = tmp_path / f"slice-{name}" / "medium" / "original" / f"{agent}-s{seed}"
+        ck.mkdir(parents=True)
+        cfg = agent_config(agent, "smoke", data, {"threads": 1}).model_dump(mode="json")
+        ev = {"success": success, "episodes": 5, "tasks": {"1": {"success": success}}, "env": env, "seed": 1000}
+        (ck / f"eval-{env}.json").write_text(json.dumps(ev))
+        (ck / "config.json").write_text(json.dumps({"agent": agent, "config": cfg, "config_hash": "h", "seed": seed}))
+    slices = [tmp_path / "slice-a.json", tmp_path / "slice-b.json"]
+    for name, exp in zip("ab", slices, strict=True):
+        root = tmp_path / f"slice-{name}"
+        exp.write_text(
+            json.dumps(reproduce.export(root, ["medium"], ["gciql", "crl"], reproduce.VARIANTS, f"slice {name}"))
+        )
+
+    def no_training(*a, **k):
+        raise AssertionError("--table-only trains nothing")
+
+    monkeypatch.setattr(reproduce, "train_checkpoint", no_training)
+    monkeypatch.setattr(reproduce, "evaluate_checkpoint", no_training)
+    merged, new = tmp_path / "merged.json", tmp_path / "new"
+    base = ["--table-only", "--profile", "smoke", "--datasets", "medium", "--data", "original", "--out", str(new)]
+    imp = ["--import-cells", str(slices[0]), str(slices[1]), "--agents", "gciql", "crl", "--seeds", "0", "1"]
+    reproduce.main([*base, *imp, "--data-dir", str(tmp_path / "nothing"), "--export", str(merged)])
+    assert json.loads(merged.read_text())["cells"] == {}  # without the data no config resolves: nothing imported
+    reproduce.main([*base, *imp, "--data-dir", str(data_dir), "--export", str(merged)])
+    cells = json.loads(merged.read_text())["cells"]
+    gciql = cells["medium/original/gciql"]["seeds"]
+    assert {s: c["success"] for s, c in gciql.items()} == {"s0": 20.0, "s1": 40.0}
+    assert cells["medium/original/gciql"]["mean"] == 30.0
+    assert gciql["s0"]["imported"]["command"] == "slice a" and gciql["s1"]["imported"]["command"] == "slice b"
+    assert cells["medium/original/crl"]["seeds"]["s1"]["success"] == 10.0
