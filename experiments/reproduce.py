@@ -604,10 +604,19 @@ def merge_export(current: dict[str, Any], previous: dict[str, Any]) -> dict[str,
     (e.g. seeds done by another run and imported there, not here): an export is rewritten after every cell, and
     rewriting one from a run over fewer seeds must not drop the others. A carried seed keeps its record and says
     which export it was carried from (`carried`); a seed this run holds is this run's. Augmentation and data
-    entries this run lacks are carried the same way."""
+    entries this run lacks are carried the same way. Cells on augmented data whose augmentation this run made
+    again with another spec are not carried: they would sit under this run's augmentation record (session 20: a
+    GCIQL cell on the φ 3000 data carried under the φ 10 000 augmentation); the file being replaced keeps them."""
     merged = {**current, "cells": dict(current["cells"])}
     source = {"commit": previous.get("commit"), "command": previous.get("command")}
+    ours_aug, theirs_aug = current.get("augmentations", {}), previous.get("augmentations", {})
+    stale = {k for k in theirs_aug.keys() & ours_aug.keys() if not same_augmentation(theirs_aug[k], ours_aug[k])}
     for key, cell in previous.get("cells", {}).items():
+        dataset, data, _ = key.rsplit("/", 2)
+        variant = {"scots": "augmented", "scots-norefine": "augmented-norefine"}.get(data)
+        if variant is not None and f"{dataset}/{variant}" in stale:
+            log(f"export: {key} not carried (made on another augmentation of {dataset} than this run's)")
+            continue
         seeds = dict(merged["cells"].get(key, {}).get("seeds", {}))
         for seed, record in cell.get("seeds", {}).items():
             if seed not in seeds:

@@ -686,3 +686,44 @@ def test_reproduce_table_only_with_import_cells_merges_slice_exports_into_one_an
     assert cells["medium/original/gciql"]["mean"] == 30.0
     assert gciql["s0"]["imported"]["command"] == "slice a" and gciql["s1"]["imported"]["command"] == "slice b"
     assert cells["medium/original/crl"]["seeds"]["s1"]["success"] == 10.0
+
+
+def test_reproduce_export_does_not_carry_cells_made_on_another_augmentation_than_this_runs(tmp_path):
+    """Session 20: the φ 3000 data's GCIQL cell was carried into an export under the φ 10 000 augmentation's
+    record. A carried SCoTS cell whose augmentation this run made again with another spec is left out now;
+    one made with the same spec (thread counts aside) and the original-data cells are carried."""
+    reproduce = _script("reproduce")
+    env = "pointmaze-medium-v0"
+
+    def cell(root, data, seed, success):
+        ck = root / "medium" / data / f"hiql-s{seed}"
+        ck.mkdir(parents=True)
+        (ck / f"eval-{env}.json").write_text(json.dumps({"success": success, "tasks": {}}))
+        (ck / "config.json").write_text(json.dumps({"config_hash": f"h{seed}", "config": {"agent": "hiql"}}))
+
+    def augmentation(root, spec, h):
+        (root / "medium" / "augmented").mkdir(parents=True, exist_ok=True)
+        (root / "medium" / "augmented" / "manifest.json").write_text(json.dumps({"config_hash": h, "spec": spec}))
+
+    spec = reproduce.augment_spec("smoke", 0, {"threads": 1}).model_dump(mode="json")
+    longer_phi = {**spec, "embed": {**spec["embed"], "steps": spec["embed"]["steps"] + 1}}
+    first, out = tmp_path / "first", tmp_path / "export.json"
+    augmentation(first, spec, "a")
+    cell(first, "original", 0, 0.1)
+    cell(first, "scots", 0, 0.2)
+    base = ["--table-only", "--datasets", "medium", "--agents", "hiql", "--export", str(out)]
+    reproduce.main([*base, "--out", str(first), "--data-dir", str(tmp_path)])
+    same = tmp_path / "same"  # the same spec, made on two threads: its cells and the first run's are one table
+    augmentation(same, {**spec, "threads": 2}, "b")
+    cell(same, "scots", 1, 0.4)
+    reproduce.main([*base, "--out", str(same), "--data-dir", str(tmp_path)])
+    cells = json.loads(out.read_text())["cells"]
+    assert set(cells["medium/scots/hiql"]["seeds"]) == {"s0", "s1"} and "medium/original/hiql" in cells
+    other = tmp_path / "other"  # the profile changed: the SCoTS cells so far belong to the old data
+    augmentation(other, longer_phi, "c")
+    cell(other, "scots", 2, 0.6)
+    reproduce.main([*base, "--out", str(other), "--data-dir", str(tmp_path)])
+    res = json.loads(out.read_text())
+    assert {s: c["success"] for s, c in res["cells"]["medium/scots/hiql"]["seeds"].items()} == {"s2": 60.0}
+    assert res["cells"]["medium/original/hiql"]["seeds"]["s0"]["success"] == 10.0  # original data: carried
+    assert res["augmentations"]["medium/augmented"]["config_hash"] == "c"
