@@ -99,6 +99,7 @@ PAPER: dict[tuple[str, str, str], str] = {
 }
 SHORT = {"medium", "large", "giant"}  # pointmaze-<size>-stitch-v0, the layout of the first reproduction
 VARIANTS = ("original", "scots", "scots-norefine")
+AUG_FOLDERS = {"scots": "augmented", "scots-norefine": "augmented-norefine"}  # each augmented variant's folder
 
 
 def dataset_name(key: str) -> str:
@@ -128,7 +129,7 @@ def dataset_files(
         log(f"generating {name} (OGBench protocol)")
         generate_dataset(default_generate_config(name), data_dir, workers=2)
     files = {"original": original}
-    aug_dir = aug_root / "augmented"
+    aug_dir = aug_root / AUG_FOLDERS["scots"]
     if "scots" in variants or "scots-norefine" in variants:
         files["scots"] = aug_dir / f"{name}-augmented.npz"
         spec = augment_spec(augment_profile, 0, over, original.name)  # type: ignore[arg-type]
@@ -137,7 +138,7 @@ def dataset_files(
             augment(original, aug_dir, spec)
         check_augmentation(aug_dir, spec)
     if "scots-norefine" in variants:
-        nr_dir = aug_root / "augmented-norefine"
+        nr_dir = aug_root / AUG_FOLDERS["scots-norefine"]
         files["scots-norefine"] = nr_dir / f"{name}-augmented.npz"
         no_refine = {**over, "refine": {**over.get("refine", {}), "enabled": False}}
         spec = augment_spec(augment_profile, 0, no_refine, original.name)  # type: ignore[arg-type]
@@ -157,7 +158,7 @@ def existing_files(key: str, data_dir: Path, aug_root: Path, variants: list[str]
     if not original.exists():
         return None
     files = {"original": original}
-    for data, folder in (("scots", "augmented"), ("scots-norefine", "augmented-norefine")):
+    for data, folder in AUG_FOLDERS.items():
         path = aug_root / folder / f"{name}-augmented.npz"
         if data in variants and path.exists():
             files[data] = path
@@ -390,7 +391,7 @@ def import_cells(
             if data not in files:  # --table-only before this data was made: its cells resolve against it
                 log(f"import {path}: {key}/{data} left out (no {data} data here yet)")
                 continue
-            variant = {"scots": "augmented", "scots-norefine": "augmented-norefine"}.get(data)
+            variant = AUG_FOLDERS.get(data)
             if variant is not None:
                 theirs = exp.get("augmentations", {}).get(f"{key}/{variant}", {})
                 manifest = out / key / variant / "manifest.json"
@@ -536,7 +537,7 @@ def export(
     augmentations: dict[str, Any] = {}
     for maze in mazes:
         env = parse_dataset_name(dataset_name(maze)).env_id
-        for variant in ("augmented", "augmented-norefine"):
+        for variant in AUG_FOLDERS.values():
             manifest = out / maze / variant / "manifest.json"
             if manifest.exists():
                 m = json.loads(manifest.read_text())
@@ -613,7 +614,7 @@ def merge_export(current: dict[str, Any], previous: dict[str, Any]) -> dict[str,
     stale = {k for k in theirs_aug.keys() & ours_aug.keys() if not same_augmentation(theirs_aug[k], ours_aug[k])}
     for key, cell in previous.get("cells", {}).items():
         dataset, data, _ = key.rsplit("/", 2)
-        variant = {"scots": "augmented", "scots-norefine": "augmented-norefine"}.get(data)
+        variant = AUG_FOLDERS.get(data)
         if variant is not None and f"{dataset}/{variant}" in stale:
             log(f"export: {key} not carried (made on another augmentation of {dataset} than this run's)")
             continue
