@@ -11,6 +11,13 @@ so the product trains its own with OGBench's recipe:
 What ships is not the SB3 zip but the deterministic actor (tanh of the Gaussian mean) as a small npz of
 float32 weights, evaluated here in numpy (`AntExpert`): a data generator calls it once per env step, where a
 torch module call costs more than the whole 29-256-256-8 forward pass.
+
+Its actions are rounded to a grid of 2^-20 (`ACTION_GRID`) so that one observation gives one action on every CPU.
+The matmuls run in whatever BLAS kernel the machine picks (OpenBLAS: Haswell on AVX2, SkylakeX on AVX-512), and
+kernels sum in other orders, so the float64 result differs in its last bits. MuJoCo's contact dynamics turn such a
+difference into another trajectory within a few hundred steps, so a generated dataset used to be other bytes on
+another CPU. A last-bit difference moves the rounded action only when the exact value lies within ~1e-16 of a grid
+midpoint (about 2e-10 per action entry); 2^-20 (~1e-6) is far below the data's action noise (σ 0.2 or 1.0).
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from scots_core.errors import ExpertError
 EXPERT_OBS_DIM = 29  # qpos[2:] (13) + qvel (14) + unit direction (2)
 EXPERT_ACT_DIM = 8
 DEFAULT_EXPERT_PATH = Path(__file__).resolve().parent / "assets" / "ant_expert.npz"
+ACTION_GRID = 2.0**-20  # actions are multiples of this: the same on every BLAS kernel (module docstring)
 
 
 def gelu_tanh(x: np.ndarray) -> np.ndarray:
@@ -46,13 +54,13 @@ class AntExpert:
     meta: dict[str, Any]
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """obs (..., 29) -> action (..., 8) in [-1, 1], float64."""
+        """obs (..., 29) -> action (..., 8) in [-1, 1], float64, a multiple of `ACTION_GRID`."""
         h = np.asarray(obs, np.float64)
         for i, (w, b) in enumerate(self.weights):
             h = h @ w.T + b
             if i < len(self.weights) - 1:
                 h = gelu_tanh(h)
-        return np.tanh(h)
+        return np.round(np.tanh(h) / ACTION_GRID) * ACTION_GRID
 
     def act_towards(self, qpos: np.ndarray, qvel: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
         """The action that walks from the state (qpos, qvel) towards `target_xy`."""

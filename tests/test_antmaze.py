@@ -15,8 +15,10 @@ from scots_core.envs import make_env, parse_dataset_name
 from scots_core.errors import ExpertError
 from scots_core.evaluate import OraclePolicy, episode_plan, run_episodes
 from scots_core.expert import (
+    ACTION_GRID,
     DEFAULT_EXPERT_PATH,
     AntDirectionEnv,
+    AntExpert,
     ExpertTrainConfig,
     export_actor,
     gelu_tanh,
@@ -68,6 +70,32 @@ def test_shipped_expert_loads_with_its_provenance():
     assert expert.meta["steps"] > 0 and "config" in expert.meta
     a = expert.act(np.zeros((3, 29)))
     assert a.shape == (3, 8) and np.abs(a).max() <= 1.0
+
+
+def test_expert_actions_do_not_depend_on_the_matmul_summation_order():
+    """Another BLAS kernel sums the matmuls in another order (last-bit differences); the grid absorbs them."""
+    expert = load_expert()
+    obs = np.random.default_rng(3).normal(size=(4000, 29))
+    obs[:, -2:] /= np.linalg.norm(obs[:, -2:], axis=1, keepdims=True)
+    a = expert.act(obs)
+    assert np.array_equal(a / ACTION_GRID, np.round(a / ACTION_GRID))  # multiples of the grid
+    # the exact action, to within the grid: rounding moves it by at most half a step
+    h = obs
+    for i, (w, b) in enumerate(expert.weights):
+        h = h @ w.T + b
+        h = gelu_tanh(h) if i < len(expert.weights) - 1 else np.tanh(h)
+    assert np.abs(a - h).max() <= ACTION_GRID / 2 + 1e-15
+    # the same network with its hidden units permuted: every next-layer dot product sums in another order
+    rng = np.random.default_rng(4)
+    (w0, b0), (w1, b1), (w2, b2) = expert.weights
+    p, q = rng.permutation(w0.shape[0]), rng.permutation(w1.shape[0])
+    shuffled = AntExpert(((w0[p], b0[p]), (w1[q][:, p], b1[q]), (w2[:, q], b2)), expert.meta)
+    raw = obs
+    for i, (w, b) in enumerate(shuffled.weights):
+        raw = raw @ w.T + b
+        raw = gelu_tanh(raw) if i < len(shuffled.weights) - 1 else np.tanh(raw)
+    assert 0 < np.abs(raw - h).max() < 1e-12  # the unrounded outputs do differ in their last bits...
+    assert np.array_equal(shuffled.act(obs), a)  # ...the actions do not
 
 
 def test_bad_expert_files_are_named(tmp_path):
