@@ -56,14 +56,38 @@ def _exit_for(job: dict[str, Any]) -> None:
     raise typer.Exit(0 if job["status"] == "SUCCEEDED" else 1)
 
 
+def _progress_line(job: dict[str, Any]) -> str:
+    stages = " ".join(f"{stage} {p['succeeded']}/{p['total']}" for stage, p in job["progress"].items())
+    label = " ".join(str(x) for x in (job["kind"], job["spec"].get("agent", ""), job["id"][:6]) if x)
+    return (
+        f"{label}: {job['status']}"
+        + (f" ({job['message']})" if job.get("message") else "")
+        + (f" [{stages}]" if stages else "")
+    )
+
+
 def follow_job(client: httpx.Client, job_id: str, poll: float = 1.0) -> dict[str, Any]:
-    """Rich progress bars per stage (chunks done / total) until the job is terminal."""
+    """Until the job is terminal: rich progress bars per stage (chunks done / total) on a terminal; where
+    stdout is a file or a pipe (a log, CI), one plain timestamped line per job whose status or progress
+    changed, so a log shows how far a job got."""
     bars: dict[str, Any] = {}
+    last: dict[str, str] = {}
+    live = console.is_terminal
+
+    def plain(job: dict[str, Any]) -> None:
+        line = _progress_line(job)
+        if last.get(job["id"]) != line:
+            last[job["id"]] = line
+            print(f"[{time.strftime('%H:%M:%S')}] {line}", flush=True)
+
     with Progress(
-        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console
-    ) as progress:
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console,
+        disable=not live,
+    ) as progress:  # fmt: skip
         while True:
             job = _check(client.get(f"/v1/jobs/{job_id}"))
+            if not live:
+                plain(job)
             for stage, p in job["progress"].items():
                 if stage not in bars:
                     bars[stage] = progress.add_task(stage, total=p["total"])
@@ -73,7 +97,11 @@ def follow_job(client: httpx.Client, job_id: str, poll: float = 1.0) -> dict[str
                 if "children" not in bars:
                     bars["children"] = progress.add_task("child jobs", total=len(kids))
                 progress.update(bars["children"], completed=sum(k["status"] in TERMINAL for k in kids), total=len(kids))
-                for kid in kids if job["kind"] == "pipeline" else []:
+                for kid in kids:
+                    if not live:
+                        plain(kid)
+                    if job["kind"] != "pipeline":
+                        continue
                     label = " ".join(str(x) for x in (kid["kind"], kid["spec"].get("agent", ""), kid["id"][:6]) if x)
                     for stage, p in kid["progress"].items():
                         name = f"  {label} {stage}"

@@ -10,6 +10,7 @@ that it exits cleanly.
 from __future__ import annotations
 
 import argparse
+import signal
 import subprocess
 import tempfile
 from pathlib import Path
@@ -33,7 +34,13 @@ def client(*args: str, env: dict[str, str]) -> str:
     return out.stdout
 
 
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    # SIGTERM (a timeout, `kill`) unwinds like Ctrl-C, so local_server's `finally` stops the server and its Ray
+    raise SystemExit(128 + signum)
+
+
 def main() -> None:
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--data-dir", type=Path, default=None, help="default: a fresh temp dir")
     parser.add_argument("--spec", type=Path, default=ROOT / "examples" / "demo-pipeline.yaml")

@@ -89,7 +89,9 @@ class Dispatcher:
     def start(self) -> None:
         # whether this dispatcher connected Ray (and its server shuts Ray down), or found it initialised by the
         # process that embeds the app (a notebook, the test suite), which keeps it
-        self.owns_ray = ensure_ray(self.settings.ray_address, self.settings.ray_num_cpus)
+        self.owns_ray = ensure_ray(
+            self.settings.ray_address, self.settings.ray_num_cpus, self.settings.ray_worker_niceness
+        )
         self._thread = threading.Thread(target=self._run, name="scots-dispatcher", daemon=True)
         self._thread.start()
 

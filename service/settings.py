@@ -24,6 +24,13 @@ class Settings(BaseSettings):
         description="Ray cluster to join; unset = start a local Ray with this machine's CPUs",
     )
     ray_num_cpus: float | None = Field(None, description="CPUs of the local Ray (default: all)")
+    ray_worker_niceness: int = Field(
+        0,
+        ge=0,
+        le=19,
+        description="Nice value of the local Ray's worker processes, where the stages run. Ray's own default "
+        "(15) lets any other busy process on the machine starve the service's jobs; 0 shares the cores fairly",
+    )
     host: str = Field("127.0.0.1", description="Bind address of `scots serve`")
     port: int = Field(8000, description="Port of `scots serve`")
     lease_seconds: float = Field(

@@ -4,7 +4,9 @@ then SIGTERM: the server must exit cleanly (Ray's own SIGTERM handler must not s
 from __future__ import annotations
 
 import json
+import re
 import subprocess
+from pathlib import Path
 
 import httpx
 import pytest
@@ -17,6 +19,39 @@ def run_client(*args: str, env: dict[str, str], check: bool = True) -> subproces
     return subprocess.run(
         [str(BIN / "scots-client"), *args], env=env, capture_output=True, text=True, check=check, timeout=600
     )
+
+
+def ray_workers_niceness(root_pid: int) -> list[int]:
+    """Nice values of the Ray worker processes (`default_worker.py`) that descend from `root_pid`, from /proc."""
+    parent: dict[int, int] = {}
+    nice: dict[int, int] = {}
+    workers = set()
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            cmdline = (d / "cmdline").read_bytes()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) ": state ppid ... nice is field 19
+        pid = int(d.name)
+        parent[pid], nice[pid] = int(fields[1]), int(fields[16])
+        argv0 = cmdline.split(b"\0")[0]
+        # a worker renames itself ray::IDLE / ray::run_task; the raylet and the agents are not workers
+        if argv0.startswith(b"ray::") and not argv0.endswith(b"Agent"):
+            workers.add(pid)
+        elif b"default_worker.py" in cmdline and not argv0.endswith(b"raylet"):
+            workers.add(pid)
+
+    def descends(pid: int) -> bool:
+        while pid > 1:
+            pid = parent.get(pid, 0)
+            if pid == root_pid:
+                return True
+        return False
+
+    return [nice[p] for p in workers if descends(p)]
 
 
 @pytest.fixture
@@ -36,6 +71,16 @@ def test_client_against_a_real_server_then_clean_shutdown(server, tmp_path, stit
     res = run_client("submit", str(tmp_path / "aug.yaml"), "--follow", env=env)
     assert "SUCCEEDED" in res.stdout, res.stdout + res.stderr
     job_id = res.stdout.split()[1]
+    # stdout is a pipe here, not a terminal: one plain line per change instead of progress bars, the last one
+    # with every stage complete
+    lines = [ln for ln in res.stdout.splitlines() if f"augment {job_id[:6]}:" in ln]
+    assert lines and re.match(r"\[\d\d:\d\d:\d\d\] ", lines[-1]), res.stdout
+    assert "SUCCEEDED" in lines[-1] and re.findall(r"(\d+)/(\d+)", lines[-1]), lines
+    assert all(a == b for a, b in re.findall(r"(\d+)/(\d+)", lines[-1])), lines[-1]
+    assert len(set(lines)) == len(lines), "a line is printed only when something changed"
+    # the stages ran in Ray workers at nice 0 (the service's default), not Ray's 15
+    niceness = ray_workers_niceness(server.proc.pid)
+    assert niceness and set(niceness) == {0}, niceness
     status = run_client("status", job_id, env=env)
     assert json.loads(status.stdout)["status"] == "SUCCEEDED"
     logs = run_client("logs", job_id, "--follow", env=env)

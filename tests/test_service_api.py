@@ -412,3 +412,16 @@ def test_responses_carry_no_server_paths_or_tracebacks(tmp_path):
             r = c.get(f"/v1/jobs/{job.id}")
         assert r.status_code == 500 and r.json()["detail"].startswith("internal server error")
         assert "secret" not in r.text and "Traceback" not in r.text
+
+
+@pytest.mark.parametrize("raw", ["25", "-1", "low"])
+def test_ray_worker_niceness_out_of_range_names_the_variable(monkeypatch, raw):
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    monkeypatch.setenv("SCOTS_RAY_WORKER_NICENESS", raw)
+    with pytest.raises(ValidationError, match="ray_worker_niceness"):
+        Settings()
+    monkeypatch.setenv("SCOTS_RAY_WORKER_NICENESS", "7")
+    assert Settings().ray_worker_niceness == 7

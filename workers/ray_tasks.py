@@ -32,9 +32,18 @@ run_task_on_node.__name__ = "run_task"  # the worker's process title while busy:
 _remote_run_task = ray.remote(max_retries=0)(run_task_on_node)
 
 
-def ensure_ray(address: str | None, num_cpus: float | None = None) -> bool:
+DEFAULT_WORKER_NICENESS = 0
+
+
+def ensure_ray(
+    address: str | None, num_cpus: float | None = None, worker_niceness: int = DEFAULT_WORKER_NICENESS
+) -> bool:
     """Join `address` (a cluster) or start a local Ray once per process; True when this call connected (so
     its caller owns the connection and shuts it down), False when Ray was already initialised by someone else.
+
+    A local Ray runs its worker processes at `worker_niceness`. Ray's own default is 15, which hands the cores
+    to any other process on the machine: beside two busy training processes the demo's Ray tasks got 4 % of a
+    core each and the job sat in its first stage for minutes. A joined cluster keeps its own setting.
 
     ray.init installs its own SIGTERM handler, which would stop uvicorn from shutting down cleanly: the
     handlers in place before the call are put back."""
@@ -60,6 +69,7 @@ def ensure_ray(address: str | None, num_cpus: float | None = None) -> bool:
         }
         if num_cpus is not None:
             kwargs["num_cpus"] = num_cpus
+        kwargs["_system_config"] = {"worker_niceness": int(worker_niceness)}
         kwargs["runtime_env"] = {"env_vars": {"MUJOCO_GL": "egl", **device_env}}
         ray.init(**kwargs)
     for sig, handler in saved.items():
