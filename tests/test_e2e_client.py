@@ -102,3 +102,25 @@ def test_client_against_a_real_server_then_clean_shutdown(server, tmp_path, stit
     # uvicorn shuts down gracefully, then re-raises the captured SIGTERM (exit -15), as a supervisor expects
     assert server.stopped_cleanly(rc, text), text[-3000:]
     assert "dispatcher stopped" in text, text[-3000:]
+
+
+def test_a_server_that_loses_its_port_during_start_up_is_started_on_another(tmp_path, monkeypatch):
+    """The port is taken between free_port() and the server's bind (by Ray's processes, in the suite): the
+    helper sees "address already in use" and starts the server again on a fresh port."""
+    import socket
+
+    from service import localserver
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    ports = iter([taken.getsockname()[1]])
+    real = localserver.free_port
+    monkeypatch.setattr(localserver, "free_port", lambda: next(ports, None) or real())
+    try:
+        with local_server(tmp_path / "data", token="t", extra_env={"SCOTS_RAY_NUM_CPUS": "1"}) as srv:
+            assert srv.url != f"http://127.0.0.1:{taken.getsockname()[1]}"
+            assert httpx.get(f"{srv.url}/v1/health").status_code == 200
+            assert "address already in use" not in srv.log_path.read_text()
+    finally:
+        taken.close()
