@@ -56,11 +56,14 @@ def _exit_for(job: dict[str, Any]) -> None:
     raise typer.Exit(0 if job["status"] == "SUCCEEDED" else 1)
 
 
+def _job_label(job: dict[str, Any]) -> str:
+    return " ".join(str(x) for x in (job["kind"], job["spec"].get("agent", ""), job["id"][:6]) if x)
+
+
 def _progress_line(job: dict[str, Any]) -> str:
     stages = " ".join(f"{stage} {p['succeeded']}/{p['total']}" for stage, p in job["progress"].items())
-    label = " ".join(str(x) for x in (job["kind"], job["spec"].get("agent", ""), job["id"][:6]) if x)
     return (
-        f"{label}: {job['status']}"
+        f"{_job_label(job)}: {job['status']}"
         + (f" ({job['message']})" if job.get("message") else "")
         + (f" [{stages}]" if stages else "")
     )
@@ -102,9 +105,8 @@ def follow_job(client: httpx.Client, job_id: str, poll: float = 1.0) -> dict[str
                         plain(kid)
                     if job["kind"] != "pipeline":
                         continue
-                    label = " ".join(str(x) for x in (kid["kind"], kid["spec"].get("agent", ""), kid["id"][:6]) if x)
                     for stage, p in kid["progress"].items():
-                        name = f"  {label} {stage}"
+                        name = f"  {_job_label(kid)} {stage}"
                         if name not in bars:
                             bars[name] = progress.add_task(name, total=p["total"])
                         progress.update(bars[name], completed=p["succeeded"], total=p["total"])
