@@ -149,6 +149,31 @@ def judge_high(
     return out
 
 
+def train_high(
+    ds: Dataset,
+    norm: Normalizer,
+    cfg: StitcherConfig,
+    seed: int,
+    strides: Any,
+    snapshots: dict[int, Path],
+    name: str,
+) -> tuple[StitcherModel, float, dict[int, float], list[Any]]:
+    """Train one variant's high level as `train_hd_diffusers` does, saving its EMA model at each step of
+    `snapshots` to that path: (model, seconds, seconds to reach each snapshot, the loss log)."""
+    t0 = time.perf_counter()
+    reached: dict[int, float] = {}
+
+    def keep(step: int, snapshot: StitcherModel) -> None:
+        reached[step] = time.perf_counter() - t0  # the time to reach it (earlier snapshots' saving included)
+        save_stitcher(snapshots[step], snapshot, 2)
+        print(f"{name}: snapshot at step {step} ({reached[step]:.0f} s)", flush=True)
+
+    result = train_stitcher(
+        ds, norm, cfg, seed, stride=strides, prefix="hd_high", snapshot_steps=tuple(snapshots), on_snapshot=keep
+    )
+    return result.model, time.perf_counter() - t0, reached, result.history
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("data", type=Path, help="training npz (HD trains on its xy)")
@@ -167,6 +192,15 @@ def main(argv: list[str] | None = None) -> None:
         nargs="+",
         default=[8],
         help="judge the plans plan_samples = N would follow, for each N dividing --plans",
+    )
+    p.add_argument(
+        "--snapshots",
+        type=int,
+        nargs="+",
+        default=[],
+        metavar="STEP",
+        help="also judge each variant's EMA model at these training steps (judged as NAME@STEP; one run, so the "
+        "learning-rate schedule is the variant's own: a learning curve, not shorter runs)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
@@ -201,24 +235,42 @@ def main(argv: list[str] | None = None) -> None:
         path = args.work / name / "high.pt"
         meta_path = path.with_suffix(".json")
         meta = json.loads(meta_path.read_text()) if path.exists() and meta_path.exists() else {}
-        if meta.get("cfg") == cfg.model_dump(mode="json") and meta.get("strides", base.subgoal_stride) == strides:
+        snaps = sorted(s for s in set(args.snapshots) if s < cfg.steps)
+        snap_path = {s: path.with_name(f"high@{s}.pt") for s in snaps}
+        same = meta.get("cfg") == cfg.model_dump(mode="json") and meta.get("strides", base.subgoal_stride) == strides
+        if same and all(str(s) in meta.get("snapshot_seconds", {}) and snap_path[s].exists() for s in snaps):
             model, seconds = load_stitcher(path), meta["train_seconds"]
+            snap_seconds = {s: meta["snapshot_seconds"][str(s)] for s in snaps}
         else:
-            t0 = time.perf_counter()
-            model = train_stitcher(ds, norm, cfg, args.seed, stride=strides, prefix="hd_high").model
-            seconds = time.perf_counter() - t0
             path.parent.mkdir(parents=True, exist_ok=True)
+            model, seconds, snap_seconds, history = train_high(ds, norm, cfg, args.seed, strides, snap_path, name)
             save_stitcher(path, model, 2)
-            meta = {"cfg": cfg.model_dump(mode="json"), "strides": strides, "train_seconds": seconds}
+            meta = {
+                "cfg": cfg.model_dump(mode="json"),
+                "strides": strides,
+                "train_seconds": seconds,
+                "snapshot_seconds": {str(k): v for k, v in snap_seconds.items()},
+                "log": history,
+            }
             atomic_write_json(meta_path, meta)
         print(f"{name}: trained in {seconds:.0f} s", flush=True)
-        for samp in args.sampling or [""]:
-            s_over = parse_overrides([x for x in samp.split(",") if x.strip()])
-            m = replace(model, cfg=model.cfg.model_copy(update=s_over))
-            key = name + (f" ({samp})" if samp else "")
-            r = judge_high(m, geo, args.plans, args.seed, tuple(args.best_of))
-            r.update({"overrides": over, "strides": strides, "sampling": s_over, "train_seconds": seconds})
-            results["variants"][key] = r
+        stages = [(f"{name}@{s}", load_stitcher(snap_path[s]), s, snap_seconds[s]) for s in snaps]
+        for label, trained, steps_done, secs in [*stages, (name, model, cfg.steps, seconds)]:
+            for samp in args.sampling or [""]:
+                s_over = parse_overrides([x for x in samp.split(",") if x.strip()])
+                m = replace(trained, cfg=trained.cfg.model_copy(update=s_over))
+                key = label + (f" ({samp})" if samp else "")
+                r = judge_high(m, geo, args.plans, args.seed, tuple(args.best_of))
+                r.update(
+                    {
+                        "overrides": over,
+                        "strides": strides,
+                        "sampling": s_over,
+                        "train_seconds": secs,
+                        "steps_trained": steps_done,
+                    }
+                )
+                results["variants"][key] = r
     table = Table(title=f"HD high level on {args.data.name}: {args.plans} subgoal plans per task x 5, {args.env}")
     for col in (
         "variant",

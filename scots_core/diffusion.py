@@ -230,6 +230,8 @@ def train_stitcher(
     stride: int | Sequence[int] = 1,
     prefix: str = "stitcher",
     device: DeviceLike = None,
+    snapshot_steps: Sequence[int] = (),
+    on_snapshot: Callable[[int, StitcherModel], None] | None = None,
 ) -> StitcherResult:
     """Train on windows of H states `stride` rows apart ((H-1)·stride + 1 rows of one episode each); the
     stitcher uses stride 1, the Hierarchical Diffuser's high level uses stride 25 (subgoals). With several
@@ -237,7 +239,9 @@ def train_stitcher(
     model learns windows that span more of an episode; one stride draws exactly what the int does.
 
     Windows, times and noise are drawn on the CPU and moved to `device`; the frame scale and the bounds are
-    computed on the CPU copy of the data, so they are the same on every device."""
+    computed on the CPU copy of the data, so they are the same on every device. At each step of
+    `snapshot_steps`, `on_snapshot(step, model)` gets a copy of the EMA model as it stands then (a learning curve
+    within one run; the learning-rate schedule is still the one of `cfg.steps`); the training draws are unchanged."""
     dev = resolve_device(device)
     retain_freed_memory()
     torch.manual_seed(seed)
@@ -266,6 +270,25 @@ def train_stitcher(
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1))
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
+    support = (
+        XYSupport.fit(dataset.observations, cfg.support_resolution, cfg.support_dims, cfg.support_quantile)
+        if cfg.support_resolution
+        else None
+    )
+
+    def finish(denoiser: Denoiser) -> StitcherModel:
+        """The sampling model around trained EMA weights: normaliser, bounds, frame and support."""
+        if frame is None:
+            bounds = (obs.min(0).values.numpy(), obs.max(0).values.numpy())
+            return StitcherModel(denoiser, normalizer, cfg, bounds, support=support)
+        r, _ = frame.encode(probe_windows)
+        bounds = (r.amin((0, 1)).numpy(), r.amax((0, 1)).numpy())
+        offsets_box = offset_bounds(r) if cfg.clip_offsets else None
+        return StitcherModel(denoiser, normalizer, cfg, bounds, frame.scale.numpy(), support, offsets_box)
+
+    snapshot_at = {int(s) for s in snapshot_steps}
+    if bad := sorted(s for s in snapshot_at if not 1 <= s <= cfg.steps):
+        raise ValueError(f"{prefix}: snapshot steps {bad} lie outside 1..{cfg.steps}")
     model.train()
     for step in range(1, cfg.steps + 1):
         k = int(rng.integers(len(windows))) if len(windows) > 1 else 0  # one stride: the int's draws, unchanged
@@ -287,16 +310,6 @@ def train_stitcher(
         polyak_(model.parameters(), ema.parameters(), 1 - cfg.ema)
         if log.due(step):
             log.add(step, {f"{prefix}/loss": float(loss.detach()), f"{prefix}/lr": float(sched.get_last_lr()[0])})
-    support = (
-        XYSupport.fit(dataset.observations, cfg.support_resolution, cfg.support_dims, cfg.support_quantile)
-        if cfg.support_resolution
-        else None
-    )
-    if frame is None:
-        bounds = (obs.min(0).values.numpy(), obs.max(0).values.numpy())
-        return StitcherResult(StitcherModel(ema, normalizer, cfg, bounds, support=support), log.rows)
-    r, _ = frame.encode(probe_windows)
-    bounds = (r.amin((0, 1)).numpy(), r.amax((0, 1)).numpy())
-    offsets_box = offset_bounds(r) if cfg.clip_offsets else None
-    model = StitcherModel(ema, normalizer, cfg, bounds, frame.scale.numpy(), support, offsets_box)
-    return StitcherResult(model, log.rows)
+        if on_snapshot is not None and step in snapshot_at:
+            on_snapshot(step, finish(copy.deepcopy(ema)))
+    return StitcherResult(finish(ema), log.rows)

@@ -110,6 +110,23 @@ def test_stitcher_can_train_on_moving_windows_only(stitch_small):
         train_stitcher(ds, norm, cfg.model_copy(update={"min_xy_displacement": float(disp.max()) + 1}), seed=0)
 
 
+def test_snapshots_are_the_ema_at_their_step_and_leave_training_unchanged(stitch_small):
+    _, ds = stitch_small
+    norm = Normalizer.fit(ds.observations)
+    cfg = TINY.model_copy(update={"steps": 6, "support_resolution": 0.25})
+    seen: dict[int, StitcherModel] = {}
+    res = train_stitcher(ds, norm, cfg, seed=0, snapshot_steps=(2, 6), on_snapshot=lambda k, m: seen.setdefault(k, m))
+    plain = train_stitcher(ds, norm, cfg, seed=0).model
+    weights = lambda m: torch.cat([p.detach().flatten() for p in m.ema.parameters()])  # noqa: E731
+    assert list(seen) == [2, 6]
+    torch.testing.assert_close(weights(res.model), weights(plain), rtol=0, atol=0)  # the draws are the same
+    torch.testing.assert_close(weights(seen[6]), weights(res.model), rtol=0, atol=0)  # the last step: the result
+    assert not torch.equal(weights(seen[2]), weights(res.model))  # a copy then, not a view of the weights trained on
+    assert seen[2].support is not None and seen[2].bounds[0].shape == res.model.bounds[0].shape
+    with pytest.raises(ValueError, match=r"snapshot steps \[7\] lie outside 1..6"):
+        train_stitcher(ds, norm, cfg, seed=0, snapshot_steps=(7,), on_snapshot=lambda k, m: None)
+
+
 def test_refinement_redraws_windows_outside_the_support(stitch_small):
     _, ds = stitch_small
     norm = Normalizer.fit(ds.observations)

@@ -138,6 +138,20 @@ def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, sti
     first = res["variants"]["mlp"]["train_seconds"]
     hd_levels.main(argv)  # the trained models are reused, not retrained
     assert json.loads(out.read_text())["variants"]["mlp"]["train_seconds"] == first
+    # --snapshots: the EMA model at earlier steps of the same run, judged as NAME@STEP before the whole run
+    curve = [str(data), "--env", "pointmaze-medium-v0", "--plans", "8", "--work", str(tmp_path / "work"),
+             "--variant", "mlp=denoiser=mlp,d_model=16,depth=1,steps=3", "--snapshots", "1", "2", "9",
+             "--out", str(out)]  # fmt: skip
+    hd_levels.main(curve)
+    res = json.loads(out.read_text())
+    assert list(res["variants"]) == ["mlp@1", "mlp@2", "mlp"]  # 9 is past the run's 3 steps: left out
+    assert [r["steps_trained"] for r in res["variants"].values()] == [1, 2, 3]
+    secs = [r["train_seconds"] for r in res["variants"].values()]
+    assert secs == sorted(secs) and res["variants"]["mlp"]["train_seconds"] != first  # retrained for its snapshots
+    meta = json.loads((tmp_path / "work" / "mlp" / "high.json").read_text())
+    assert [row[0] for row in meta["log"]][-1] == 3 and set(meta["snapshot_seconds"]) == {"1", "2"}
+    hd_levels.main(curve)  # snapshots kept: nothing retrained
+    assert [r["train_seconds"] for r in json.loads(out.read_text())["variants"].values()] == secs
 
 
 def _fake_augmented(out_dir, original, spec):
