@@ -12,7 +12,9 @@ evaluation) per candidate costs most of an hour on one core, so this script trai
 `high`) on the dataset's xy with subgoals 25 rows apart, exactly as `train_hd_diffusers` does, and samples
 `--plans` subgoal plans per OGBench task from the start cell's centre to the goal cell's centre. Each
 `--sampling KEY=V,...` re-samples the same trained model with other sampling fields (temperature,
-sample_steps, clip_denoised). The plans are judged on the maze grid:
+sample_steps, clip_denoised; `project=true` is HD's `project_support`: x̂0 projected onto the data's xy support
+at every DDIM step). `--snapshots STEP...` also judges each variant's EMA model at those steps of its run.
+The plans are judged on the maze grid:
 
 - subgoals in walls (the points the controller is sent to);
 - the subgoal polyline walked every 0.1 units: its points in walls, its moves between cells that are not
@@ -102,18 +104,24 @@ def data_span(ds: Dataset, geo: MazeGeometry, rows: int, n: int, seed: int) -> d
 
 
 def judge_high(
-    model: StitcherModel, geo: MazeGeometry, plans_per_task: int, seed: int, best_of: tuple[int, ...] = (8,)
+    model: StitcherModel,
+    geo: MazeGeometry,
+    plans_per_task: int,
+    seed: int,
+    best_of: tuple[int, ...] = (8,),
+    project: bool = False,
 ) -> dict[str, Any]:
     """Subgoal plans [5·plans_per_task, H, 2] from each task's start cell centre to its goal cell centre; for each
     N of `best_of` that divides `plans_per_task`, the plans `plan_samples = N` would follow (the least outside
-    the data's support of each group of N draws of one task)."""
+    the data's support of each group of N draws of one task). `project`: HD's `project_support` (x̂0 projected
+    onto the data's xy support at every DDIM step)."""
     rng = np.random.default_rng(seed)
     plans = []
     with torch.inference_mode():
         for task in geo.tasks:
             s = np.repeat(geo.ij_to_xy(np.array(task.init_ij))[None], plans_per_task, 0).astype(np.float32)
             g = np.repeat(geo.ij_to_xy(np.array(task.goal_ij))[None], plans_per_task, 0).astype(np.float32)
-            plans.append(model.sample(s, g, rng))
+            plans.append(model.sample(s, g, rng, project=project))
     sub = np.concatenate(plans)
     walks = walk_metrics(sub, geo)  # task-major, plans_per_task each
     out: dict[str, Any] = {"subgoals": path_metrics(sub, geo), **polyline_metrics(walks)}
@@ -258,9 +266,11 @@ def main(argv: list[str] | None = None) -> None:
         for label, trained, steps_done, secs in [*stages, (name, model, cfg.steps, seconds)]:
             for samp in args.sampling or [""]:
                 s_over = parse_overrides([x for x in samp.split(",") if x.strip()])
-                m = replace(trained, cfg=trained.cfg.model_copy(update=s_over))
+                project = bool(s_over.pop("project", False))  # HD's project_support, not a field of `high`
+                m = replace(trained, cfg=StitcherConfig.model_validate({**trained.cfg.model_dump(), **s_over}))
                 key = label + (f" ({samp})" if samp else "")
-                r = judge_high(m, geo, args.plans, args.seed, tuple(args.best_of))
+                r = judge_high(m, geo, args.plans, args.seed, tuple(args.best_of), project)
+                s_over = {**s_over, **({"project": True} if project else {})}
                 r.update(
                     {
                         "overrides": over,

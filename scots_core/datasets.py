@@ -275,6 +275,28 @@ class XYSupport:
         ij = np.clip(ij, 0, shape - 1)
         return on_grid & self.occupied[ij[..., 0], ij[..., 1]]
 
+    @cached_property
+    def _nearest_occupied(self) -> np.ndarray:
+        """[2, nx, ny]: for every grid square, the index of the nearest occupied one (itself if occupied)."""
+        if not self.occupied.any():
+            raise ValueError("an xy support with no occupied square has no nearest point")
+        from scipy import ndimage  # here: scipy's import is not paid by every user of this module
+
+        _, idx = ndimage.distance_transform_edt(~self.occupied, return_indices=True)
+        return np.asarray(idx)
+
+    def project(self, xy: np.ndarray) -> np.ndarray:
+        """[..., 2] -> [..., 2]: points inside the support unchanged; every other point moved to the closest point
+        of the nearest occupied square (nearest by square centres; a point off the grid from the grid's edge)."""
+        xy = np.asarray(xy, np.float64)
+        shape = np.asarray(self.occupied.shape)
+        ij = np.clip(np.floor((xy - self.origin) / self.resolution).astype(np.int64), 0, shape - 1)
+        near = self._nearest_occupied[:, ij[..., 0], ij[..., 1]]  # [2, ...]
+        lo = self.origin + np.moveaxis(near, 0, -1) * self.resolution
+        eps = 0.01 * self.resolution  # inside the square by a margin float32 round trips (normalised units) keep
+        moved = np.clip(xy, lo + eps, lo + self.resolution - eps)
+        return np.where(self.contains(xy)[..., None], xy, moved)
+
     def path_outside_fraction(self, paths: np.ndarray) -> np.ndarray:
         """[B, T, 2] xy polylines -> [B]: the fraction of each path's length that lies outside the xy support,
         read at points every half grid square along the path, so a long jump across an empty square counts

@@ -108,6 +108,7 @@ def ddim_inpaint(
     clip: tuple[torch.Tensor, torch.Tensor] | None = None,
     cond: torch.Tensor | None = None,
     bf16: bool = False,
+    project: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Sample windows [B, H, D] whose first/last states are `first`/`last` [B, D] (normalised).
 
@@ -115,7 +116,9 @@ def ddim_inpaint(
     = (lo, hi) [D], x̂0 is clamped to the data's box and ε re-derived from it: near t = 1, α ≈ 0.0066, so an
     ε error is amplified ~150x in x̂0; a briefly trained (CPU-budget) model needs this, the paper's does not.
     `bf16` runs the denoiser under bfloat16 autocast (its matmuls in bf16); ε comes back as float32 and the DDIM
-    update, the clamp and the inpainted endpoints stay float32."""
+    update, the clamp and the inpainted endpoints stay float32. `project` maps x̂0 [B, H, D] to the nearest
+    admissible windows (after the clamp; ε re-derived from it the same way), e.g. onto the data's xy support;
+    the sampled windows are projected once more at the end (their endpoints stay the given ones)."""
     grid = torch.linspace(1.0, T_MIN, steps + 1, device=noise.device)
     x = noise * temperature
     x[:, 0], x[:, -1] = first, last
@@ -129,8 +132,14 @@ def ddim_inpaint(
         x0_hat = (x - s_now * eps) / a_now
         if clip is not None:
             x0_hat = torch.maximum(torch.minimum(x0_hat, clip[1]), clip[0])
+        if project is not None:
+            x0_hat = project(x0_hat)
+        if clip is not None or project is not None:
             eps = (x - a_now * x0_hat) / s_now
         x = a_next * x0_hat + s_next * eps
+        x[:, 0], x[:, -1] = first, last
+    if project is not None:  # the last step leaves noise of σ(T_MIN) ≈ 0.01: the result itself is admissible too
+        x = project(x)
         x[:, 0], x[:, -1] = first, last
     return x
 
@@ -165,23 +174,44 @@ class StitcherModel:
         k_lo, k_hi = torch.where(empty, mid, k_lo), torch.where(empty, mid, k_hi)
         return torch.clamp(k_lo, lo, hi), torch.clamp(k_hi, lo, hi)  # inside the global box too
 
-    def sample(self, first: np.ndarray, last: np.ndarray, rng: np.random.Generator, bf16: bool = False) -> np.ndarray:
+    def sample(
+        self, first: np.ndarray, last: np.ndarray, rng: np.random.Generator, bf16: bool = False, project: bool = False
+    ) -> np.ndarray:
         """Raw-unit windows [B, H, D] bridging raw `first` -> `last` [B, D]; endpoints exact."""
         noise = rng.standard_normal((len(first), self.cfg.horizon, first.shape[1])).astype(np.float32)
-        return self.sample_with_noise(first, last, noise, bf16)
+        return self.sample_with_noise(first, last, noise, bf16, project)
+
+    def support_projection(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """x̂0 [B, H, D] (normalised, global frame) -> the same with every xy point outside the data's xy support
+        moved into its nearest supported square (`XYSupport.project`): a projected sampler's constraint."""
+        support = self.support
+        if support is None or self.frame_scale is not None:
+            raise ValueError("projection onto the xy support needs a global-frame model with a support grid")
+        mean, std = self.normalizer.mean[:2], self.normalizer.std[:2]
+
+        def project(x0: torch.Tensor) -> torch.Tensor:
+            xy = to_numpy(x0[..., :2]).astype(np.float64) * std + mean
+            moved = ((support.project(xy) - mean) / std).astype(np.float32)
+            out = x0.clone()
+            out[..., :2] = to_tensor(moved, x0.device)
+            return out
+
+        return project
 
     def sample_with_noise(
-        self, first: np.ndarray, last: np.ndarray, noise: np.ndarray, bf16: bool = False
+        self, first: np.ndarray, last: np.ndarray, noise: np.ndarray, bf16: bool = False, project: bool = False
     ) -> np.ndarray:
-        """As `sample`, with the standard-normal initial draw [B, H, D] given; `bf16` as in `ddim_inpaint`.
+        """As `sample`, with the standard-normal initial draw [B, H, D] given; `bf16` as in `ddim_inpaint`;
+        `project`: x̂0 projected onto the data's xy support at every step (`support_projection`).
         The denoiser runs on the device its weights are on; inputs and outputs are numpy on the CPU."""
         dev = module_device(self.ema)
         f = to_tensor(self.normalizer.normalize(first), dev)
         g = to_tensor(self.normalizer.normalize(last), dev)
         h, steps, temp = self.cfg.horizon, self.cfg.sample_steps, self.cfg.temperature
         eps = to_tensor(noise, dev)
+        proj = self.support_projection() if project else None
         if self.frame_scale is None:
-            x = ddim_inpaint(self.ema, f, g, h, steps, temp, eps, self.clip_box(g), bf16=bf16)
+            x = ddim_inpaint(self.ema, f, g, h, steps, temp, eps, self.clip_box(g), bf16=bf16, project=proj)
         else:
             frame = StartFrame(to_tensor(self.frame_scale, dev))
             cond = torch.cat([f, g], dim=-1)

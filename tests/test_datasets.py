@@ -77,6 +77,25 @@ def test_xy_support_marks_the_visited_squares():
         XYSupport.fit(np.zeros((2, 2)), 0.0)
 
 
+def test_xy_support_projection_moves_outside_points_into_the_nearest_supported_square():
+    # squares of side 0.5 from origin (-0.5, -0.5) on a 5 x 3 grid; occupied: [0, 0.5)^2 and [1.0, 1.5) x [0, 0.5)
+    sup = XYSupport.fit(np.array([[0.0, 0.0], [1.0, 0.0]]), resolution=0.5)
+    assert sup.occupied.shape == (5, 3) and sup.occupied.sum() == 2
+    pts = np.array([[0.3, 0.2], [0.4, 2.0], [1.9, 0.3], [-7.0, 0.1], [1.2, 0.2], [0.7, 0.45]])
+    out = sup.project(pts)
+    eps = 0.01 * 0.5  # the margin inside the square
+    np.testing.assert_array_equal(out[[0, 4]], pts[[0, 4]])  # inside: unchanged
+    np.testing.assert_allclose(out[1], [0.4, 0.5 - eps])  # above the first square (off the grid): onto its top
+    np.testing.assert_allclose(out[2], [1.5 - eps, 0.3])  # right of the second: onto its right edge
+    np.testing.assert_allclose(out[3], [0.0 + eps, 0.1])  # far left, off the grid: onto the first's left edge
+    # in the empty square between the two, 1 square from each: onto the facing edge of one of them
+    assert np.allclose(out[5], [0.5 - eps, 0.45]) or np.allclose(out[5], [1.0 + eps, 0.45])
+    assert sup.contains(out).all()
+    assert sup.project(np.zeros((3, 4, 2))).shape == (3, 4, 2)
+    with pytest.raises(ValueError, match="no occupied square"):
+        XYSupport(np.zeros(2), 0.5, np.zeros((2, 2), bool)).project(np.zeros(2))
+
+
 def test_views_match_ogbench_loader(tmp_path, stitch_small):
     _, ds = stitch_small
     path = save_npz(tmp_path / "d.npz", ds)

@@ -141,11 +141,13 @@ def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, sti
     # --snapshots: the EMA model at earlier steps of the same run, judged as NAME@STEP before the whole run
     curve = [str(data), "--env", "pointmaze-medium-v0", "--plans", "8", "--work", str(tmp_path / "work"),
              "--variant", "mlp=denoiser=mlp,d_model=16,depth=1,steps=3", "--snapshots", "1", "2", "9",
-             "--out", str(out)]  # fmt: skip
+             "--sampling", "", "--sampling", "project=true", "--out", str(out)]  # fmt: skip
     hd_levels.main(curve)
     res = json.loads(out.read_text())
-    assert list(res["variants"]) == ["mlp@1", "mlp@2", "mlp"]  # 9 is past the run's 3 steps: left out
-    assert [r["steps_trained"] for r in res["variants"].values()] == [1, 2, 3]
+    # 9 is past the run's 3 steps: left out
+    assert [k for k in res["variants"] if "project" not in k] == ["mlp@1", "mlp@2", "mlp"]
+    assert res["variants"]["mlp (project=true)"]["sampling"] == {"project": True}
+    assert [r["steps_trained"] for r in res["variants"].values()] == [1, 1, 2, 2, 3, 3]
     secs = [r["train_seconds"] for r in res["variants"].values()]
     assert secs == sorted(secs) and res["variants"]["mlp"]["train_seconds"] != first  # retrained for its snapshots
     meta = json.loads((tmp_path / "work" / "mlp" / "high.json").read_text())

@@ -120,6 +120,37 @@ def test_skip_outside_sends_the_controller_past_plan_points_outside_the_support(
     assert with_planning(cfg, {"skip_outside": True}).skip_outside
 
 
+def test_project_support_keeps_sampled_plans_inside_the_data_support(hd_models):
+    ds, high, low, cfg = hd_models
+    # the smoke planner (20 steps per level) draws plans that leave the data; projected, its subgoals cannot
+    xy = ds.observations[:, :2]
+    start, goal = xy[0].astype(np.float64), xy[len(xy) // 2].astype(np.float64)
+    support = high.support
+    assert support is not None
+    starts, goals = np.repeat(start[None], 8, 0), np.repeat(goal[None], 8, 0)
+    free = {}
+    for mode in ("none", "subgoals", "all"):
+        planner = HDPlanner(high, low, _Recorder(), cfg.model_copy(update={"project_support": mode}))
+        plans = planner.plan_batch(starts, goals, np.random.default_rng(3))
+        sub = plans[:, ::25]  # the subgoals: every 25th dense point
+        np.testing.assert_allclose(plans[:, 0], starts, atol=1e-5)
+        np.testing.assert_allclose(plans[:, -1], goals, atol=1e-5)
+        free[mode] = (support.contains(sub).mean(), support.contains(plans).mean())
+    assert free["none"][0] < 1.0  # the unprojected smoke planner leaves the support ...
+    assert free["subgoals"][0] == 1.0 and free["all"] == (1.0, 1.0)  # ... the projected one does not
+    with pytest.raises(ValueError, match=r"project_support.*high\.support_resolution"):
+        agent_config(
+            "hd",
+            "smoke",
+            "pointmaze-medium-stitch-v0.npz",
+            {"project_support": "subgoals", "high": {"support_resolution": 0}},
+        )
+    no_support = cfg.model_copy(update={"high": cfg.high.model_copy(update={"support_resolution": 0})})
+    with pytest.raises(ValueError, match="trained without one"):
+        with_planning(no_support, {"project_support": "all"})
+    assert with_planning(cfg, {"project_support": "all"}).project_support == "all"
+
+
 def test_path_outside_fraction_counts_the_length_of_a_jump_across_empty_squares():
     # data fills two 1 x 1 rooms, [0, 1) and [3, 4) along x, with an empty gap (a wall) between them
     g = np.arange(0.0, 1.0, 0.05)

@@ -20,11 +20,15 @@ observation with its xy replaced by plan[p]; the pointer p starts at `pointer_st
 and advances by it, clamped to the plan's end, whenever ||xy - plan[p]|| <= `goal_tol` (1.0 GCIQL, 3.0 CRL).
 With `skip_outside`, a p whose point lies outside the xy support moves on to the next point inside it: a
 subgoal in a wall can never be reached, and the controller would push against the wall until the next replan.
+With `project_support`, sampling itself is constrained (a projected diffusion sampler): at every DDIM step the
+predicted clean plan's points outside the xy support are moved into the nearest supported square before the
+next step, so the rest of the plan is denoised around them (the high level's subgoals, or both levels).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -49,7 +53,14 @@ CONTROLLER_TRACKING: dict[str, dict[str, float]] = {
     "crl": {"pointer_step": 5, "goal_tol": 3.0},
 }
 # the fields that change how a trained planner acts, not what it learnt: evaluation may override them
-PLANNING_FIELDS: tuple[str, ...] = ("plan_samples", "replan_every", "pointer_step", "goal_tol", "skip_outside")
+PLANNING_FIELDS: tuple[str, ...] = (
+    "plan_samples",
+    "replan_every",
+    "pointer_step",
+    "goal_tol",
+    "skip_outside",
+    "project_support",
+)
 ControllerConfig = Annotated[GCIQLConfig | CRLConfig, Field(discriminator="agent")]
 
 
@@ -93,6 +104,12 @@ class HDConfig(BaseModel):
         description="Never send the controller to a plan point outside the data's xy support: the pointer moves on "
         "to the next point inside it (needs high.support_resolution > 0). False = the paper",
     )
+    project_support: Literal["none", "subgoals", "all"] = Field(
+        "none",
+        description="Projected sampling: at every DDIM step, move the predicted clean plan's points that lie outside "
+        "the data's xy support into the nearest supported square ('subgoals': the high level's; 'all': both "
+        "levels'; needs high.support_resolution > 0). 'none' = the paper",
+    )
     threads: int = Field(2, gt=0, description="torch threads while training")
 
     @model_validator(mode="after")
@@ -101,6 +118,8 @@ class HDConfig(BaseModel):
             raise ValueError("plan_samples > 1 scores plans on the data's xy support: set high.support_resolution > 0")
         if self.skip_outside and not self.high.support_resolution:
             raise ValueError("skip_outside reads the data's xy support: set high.support_resolution > 0")
+        if self.project_support != "none" and not self.high.support_resolution:
+            raise ValueError("project_support projects onto the data's xy support: set high.support_resolution > 0")
         if self.high_strides and min(self.high_strides) != self.subgoal_stride:
             raise ValueError(f"high_strides: the smallest must be subgoal_stride ({self.subgoal_stride})")
         if self.low_strides and min(self.low_strides) != 1:
@@ -180,9 +199,11 @@ class HDPlanner:
     def plan_batch(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """B dense plans [B, (H_h - 1)·stride + 1, 2] from xy [B, 2] to goal_xy [B, 2], sampled in two batched
         calls (B = 1 draws exactly what `plan` draws)."""
-        sub = self.high.sample(xy.astype(np.float32), goal_xy.astype(np.float32), rng)  # [B, H_h, 2]
+        mode = self.cfg.project_support
+        sub = self.high.sample(xy.astype(np.float32), goal_xy.astype(np.float32), rng, project=mode != "none")
         b, h = sub.shape[:2]
-        seg = self.low.sample(sub[:, :-1].reshape(-1, 2), sub[:, 1:].reshape(-1, 2), rng)  # [B·(H_h - 1), 26, 2]
+        low = replace(self.low, support=self.support()) if mode == "all" else self.low  # the levels share one xy
+        seg = low.sample(sub[:, :-1].reshape(-1, 2), sub[:, 1:].reshape(-1, 2), rng, project=mode == "all")
         seg = seg.reshape(b, h - 1, -1, 2)
         return np.concatenate([seg[:, :, :-1].reshape(b, -1, 2), sub[:, -1:]], axis=1)
 
@@ -220,6 +241,7 @@ def with_planning(cfg: HDConfig, planning: dict[str, Any]) -> HDConfig:
     samples = planning.get("plan_samples", 1)  # a non-integer is left to the model's own validation error
     reads_support = {"plan_samples > 1": isinstance(samples, int) and samples > 1}
     reads_support["skip_outside"] = planning.get("skip_outside") is True
+    reads_support["project_support"] = planning.get("project_support", "none") != "none"
     for name, on in reads_support.items():
         if on and not cfg.high.support_resolution:
             raise ValueError(
