@@ -228,6 +228,10 @@ def main(argv: list[str] | None = None) -> None:
         "plans_per_task": args.plans,
         "variants": {},
     }
+    samplings = []  # (spec, fields of `high`, HD's project_support), parsed before any training
+    for samp in args.sampling or [""]:
+        fields = parse_overrides([x for x in samp.split(",") if x.strip()])
+        samplings.append((samp, fields, bool(fields.pop("project", False))))
     horizon = fitted_high_horizon(ds, base)
     span = (horizon - 1) * base.subgoal_stride + 1
     pick = np.random.default_rng(args.seed).choice(ds.window_starts(span), 2000)
@@ -264,18 +268,15 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{name}: trained in {seconds:.0f} s", flush=True)
         stages = [(f"{name}@{s}", load_stitcher(snap_path[s]), s, snap_seconds[s]) for s in snaps]
         for label, trained, steps_done, secs in [*stages, (name, model, cfg.steps, seconds)]:
-            for samp in args.sampling or [""]:
-                s_over = parse_overrides([x for x in samp.split(",") if x.strip()])
-                project = bool(s_over.pop("project", False))  # HD's project_support, not a field of `high`
-                m = replace(trained, cfg=StitcherConfig.model_validate({**trained.cfg.model_dump(), **s_over}))
+            for samp, fields, project in samplings:
+                m = replace(trained, cfg=StitcherConfig.model_validate({**trained.cfg.model_dump(), **fields}))
                 key = label + (f" ({samp})" if samp else "")
                 r = judge_high(m, geo, args.plans, args.seed, tuple(args.best_of), project)
-                s_over = {**s_over, **({"project": True} if project else {})}
                 r.update(
                     {
                         "overrides": over,
                         "strides": strides,
-                        "sampling": s_over,
+                        "sampling": {**fields, **({"project": True} if project else {})},
                         "train_seconds": secs,
                         "steps_trained": steps_done,
                     }
