@@ -37,7 +37,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from scots_core.agents import agent_config
-from scots_core.agents.hd import HDConfig, fitted_config
+from scots_core.agents.hd import PLANNING_FIELDS, HDConfig, fitted_config, with_planning
 from scots_core.atomic import atomic_write_json, atomic_write_text
 from scots_core.augment import augment
 from scots_core.config import AugmentSpec, augment_spec, config_hash, parse_overrides
@@ -229,6 +229,56 @@ def same_cell(cfg: Any, saved: Any) -> tuple[Any, bool]:
     )
 
 
+def planning_change(cfg: Any, saved_cfg: Any) -> dict[str, Any] | None:
+    """The planning settings (`hd.PLANNING_FIELDS`) in which `cfg` differs from an HD cell's `saved_cfg`, when
+    that is all they differ in (thread counts aside): what it learnt is the same, only how it plans changed,
+    so its weights can be evaluated again. None for any other difference, or when they do not differ."""
+    if not isinstance(cfg, HDConfig) or not isinstance(saved_cfg, HDConfig):
+        return None
+    ours, theirs = (_without_threads(c.model_dump(mode="json")) for c in (cfg, saved_cfg))
+    changed = {k: ours[k] for k in PLANNING_FIELDS if ours[k] != theirs[k]}
+    rest_same = {k: v for k, v in ours.items() if k not in PLANNING_FIELDS} == {
+        k: v for k, v in theirs.items() if k not in PLANNING_FIELDS
+    }
+    return changed if changed and rest_same else None
+
+
+def replan_cell(ck: Path, env: str, saved: dict[str, Any], saved_cfg: HDConfig, changed: dict[str, Any]) -> None:
+    """Make the trained HD cell `ck` the cell of the planning settings `changed` (`planning_change`): its
+    config.json gets them (and a `replanned` entry: from what, to what, when, by which commit), and its
+    evaluation records made with the old settings move to `ck/replanned/<old settings>/`, so the cell is
+    evaluated again with its own weights and nothing is retrained or lost."""
+    before = {k: v for k, v in saved_cfg.model_dump(mode="json").items() if k in changed}
+    tag = ",".join(f"{k}={v}" for k, v in sorted(before.items()))
+    dest = ck / "replanned" / tag
+    old = sorted(ck.glob(f"eval-{env}*"))
+    n = 1
+    while any((dest / f.name).exists() for f in old):  # planned this way before: keep those records too
+        n += 1
+        dest = ck / "replanned" / f"{tag}~{n}"
+    if old:  # moved first: stopped midway, the cell is still the old one, and a rerun finishes the move
+        dest.mkdir(parents=True, exist_ok=True)
+        for f in old:
+            f.replace(dest / f.name)
+    history = [
+        *saved.get("replanned", []),
+        {
+            "from": before,
+            "to": changed,
+            "date": time.strftime("%Y-%m-%d"),
+            "commit": git_commit(),
+            "records": str(dest.relative_to(ck)) if dest.is_dir() else None,
+        },
+    ]
+    cfg = with_planning(saved_cfg, changed).model_dump(mode="json")
+    atomic_write_json(ck / "config.json", {**saved, "config": cfg, "replanned": history}, indent=2, sort_keys=True)
+    log(
+        f"{ck}: planning {tag} -> "
+        + ",".join(f"{k}={v}" for k, v in sorted(changed.items()))
+        + (f" (its weights evaluated again; the old records in {dest})" if dest.is_dir() else "")
+    )
+
+
 def cell_config(agent: str, data: Path, args: argparse.Namespace, controller_agent: str | None) -> Any:
     """The config `--profile` resolves to for a cell (HD: driven by a `controller_agent` checkpoint)."""
     agent_set = getattr(args, "agent_overrides", {})
@@ -292,17 +342,26 @@ def run_cell(
         log(f"{ck} was imported without weights and drives HD: training it anew")
         out.unlink()
     if (ck / "config.json").exists():  # resuming: a cell trained with another config is not this cell
+        saved = json.loads((ck / "config.json").read_text())
         try:
-            saved_cfg, same = same_cell(cfg, json.loads((ck / "config.json").read_text())["config"])
+            saved_cfg, same = same_cell(cfg, saved["config"])
         except ValidationError as e:
             raise SystemExit(
                 f"{ck} holds a config this code cannot read ({e}): move it away or use another --out"
             ) from e
-        if not same:
+        changed = None if same else planning_change(cfg, saved_cfg)
+        if changed is not None and (ck / "agent.pt").exists():  # only how HD plans changed: evaluate it again
+            replan_cell(ck, env, saved, saved_cfg, changed)
+        elif not same:
             raise SystemExit(
                 f"{ck} was trained with another config than `--profile {args.profile}` resolves to now"
-                f" ({config_hash(saved_cfg)[:10]} vs {config_hash(cfg)[:10]}):"
-                " move it away or use another --out"
+                f" ({config_hash(saved_cfg)[:10]} vs {config_hash(cfg)[:10]}"
+                + (
+                    f"; only in planning: {', '.join(sorted(changed))}, but it holds no weights to plan with"
+                    if changed
+                    else ""
+                )
+                + "): move it away or use another --out"
             )
     if out.exists():
         return json.loads(out.read_text())

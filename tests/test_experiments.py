@@ -296,6 +296,78 @@ def test_reproduce_resumes_a_cell_whose_config_lacks_a_field_added_since_and_ref
         resume({**cfg, "no_such_field": 1})
 
 
+def test_reproduce_evaluates_an_hd_cell_again_when_only_its_planning_settings_changed(
+    tmp_path, monkeypatch, stitch_small
+):
+    """A profile whose HD planning settings changed (e.g. project_support adopted) makes a trained HD cell the
+    new cell without training it: config.json gets the new settings and a `replanned` entry, the records made
+    with the old settings move to replanned/<old settings>/, and the weights are evaluated again; a cell
+    imported without weights cannot be, and one differing in anything learnt is still another cell."""
+    import argparse
+
+    import pytest
+
+    from scots_core.agents import agent_config
+
+    reproduce = _script("reproduce")
+    env = "pointmaze-medium-v0"
+    args = argparse.Namespace(threads=1, profile="smoke", max_steps=None, episodes=1, workers=1)
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
+    ck = tmp_path / "medium" / "scots" / "hd-s0"
+    ck.mkdir(parents=True)
+    cfg = reproduce.cell_config("hd", data, args, None)
+    assert cfg == reproduce.fitted_config(
+        agent_config("hd", "smoke", data, {"threads": 1, "controller": {"threads": 1}}), 201
+    )
+    saved = {**cfg.model_dump(mode="json"), "plan_samples": 3, "threads": 2}
+    (ck / "config.json").write_text(json.dumps({"agent": "hd", "config": saved, "seed": 0}))
+    (ck / f"eval-{env}.json").write_text(json.dumps({"success": 0.1}))
+    (ck / f"eval-{env}.png").write_bytes(b"png")
+    (ck / f"eval-{env}-controller-scots-gciql-s0.json").write_text(json.dumps({"success": 0.2}))
+
+    with pytest.raises(SystemExit, match="only in planning: plan_samples, but it holds no weights"):
+        reproduce.run_cell(ck, "hd", data, env, args, 0, None)
+    assert (ck / f"eval-{env}.json").exists()  # refused: nothing moved
+
+    calls = []
+
+    def fake_eval(path, env_id, episodes, seed, max_steps, workers):
+        calls.append(json.loads((path / "config.json").read_text())["config"]["plan_samples"])
+        return {"success": 0.9, "env": env_id, "seconds": 1.0}, []
+
+    monkeypatch.setattr(reproduce, "evaluate_checkpoint", fake_eval)
+    monkeypatch.setattr(reproduce, "write_eval", lambda s, r, out, png, title: out.write_text(json.dumps(s)))
+    (ck / "agent.pt").write_bytes(b"weights")
+    assert reproduce.run_cell(ck, "hd", data, env, args, 0, None)["success"] == 0.9
+    assert calls == [1]  # evaluated once, with the profile's planning
+    config = json.loads((ck / "config.json").read_text())
+    assert config["config"] == {**saved, "plan_samples": 1}  # only the planning changed (threads as trained)
+    assert config["seed"] == 0 and (ck / "agent.pt").read_bytes() == b"weights"
+    (entry,) = config["replanned"]
+    assert entry["from"] == {"plan_samples": 3} and entry["to"] == {"plan_samples": 1}
+    assert entry["records"] == "replanned/plan_samples=3"
+    moved = ck / "replanned" / "plan_samples=3"
+    assert sorted(f.name for f in moved.iterdir()) == sorted(
+        [f"eval-{env}.json", f"eval-{env}.png", f"eval-{env}-controller-scots-gciql-s0.json"]
+    )
+    assert json.loads((moved / f"eval-{env}.json").read_text()) == {"success": 0.1}
+    assert not (ck / f"eval-{env}-controller-scots-gciql-s0.json").exists()  # to be run again with the new plans
+    assert reproduce.run_cell(ck, "hd", data, env, args, 0, None)["success"] == 0.9 and calls == [1]  # done
+
+    # planned with 3 samples again, then back: the second move keeps the first one's records
+    (ck / "config.json").write_text(json.dumps({**config, "config": saved}))
+    assert reproduce.run_cell(ck, "hd", data, env, args, 0, None)["success"] == 0.9 and calls == [1, 1]
+    again = json.loads((ck / "config.json").read_text())["replanned"]
+    assert [e["records"] for e in again] == ["replanned/plan_samples=3", "replanned/plan_samples=3~2"]
+    assert json.loads((moved / f"eval-{env}.json").read_text()) == {"success": 0.1}
+
+    learnt = {**saved, "high": {**saved["high"], "steps": saved["high"]["steps"] + 1}}
+    (ck / "config.json").write_text(json.dumps({**config, "config": learnt}))
+    with pytest.raises(SystemExit, match="another config"):
+        reproduce.run_cell(ck, "hd", data, env, args, 0, None)
+    assert calls == [1, 1]
+
+
 def test_reproduce_imports_matching_cells_of_an_export_and_retrains_a_controller_imported_without_weights(
     tmp_path, monkeypatch
 ):

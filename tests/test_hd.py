@@ -200,10 +200,12 @@ def test_plan_selection_needs_a_support():
         bare_high = cfg.high.model_copy(update={"support_resolution": 0})
         no_support = cfg.model_copy(update={"plan_samples": 1, "high": bare_high})
         with_planning(no_support, {"plan_samples": 2})
-    # the cpu profile follows the best of 16 plans (measured, docs/results/hd-plans.md); smoke and paper draw one
-    for profile, n in (("cpu", 16), ("smoke", 1), ("paper", 1)):
+    # the cpu profile follows the best of 16 plans, sampled projected onto the data's support (measured,
+    # docs/results/hd-plans.md); smoke and paper draw one plan, unprojected
+    for profile, n, projected in (("cpu", 16, "all"), ("smoke", 1, "none"), ("paper", 1, "none")):
         resolved = agent_config("hd", profile, "pointmaze-medium-stitch-v0.npz")
         assert resolved.plan_samples == n and resolved.high.support_resolution == 0.25
+        assert resolved.project_support == projected
     assert agent_config("hd", "cpu", "pointmaze-medium-stitch-v0.npz", {"plan_samples": 1}).plan_samples == 1
 
 

@@ -83,8 +83,16 @@ _HD_LOW_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {**_HD_MLP_LE
 # HD planning settings per profile. cpu: follow the best of 16 plans (the one least outside the data's xy support);
 # a CPU-trained planner still draws some plans that cross walls: with both MLP levels on medium SCoTS data (seed 0)
 # plan points in walls are 7.1 % with 1 plan, 2.2 % with 8, 1.3 % with 16, 1.1 % with 32 (docs/results/hd-plans.md).
-# A planning setting: training is unchanged, evaluation samples 16x the plans (cheap with MLP levels)
-_HD_PLANNING_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"plan_samples": 16}, "smoke": {}}
+# A planning setting: training is unchanged, evaluation samples 16x the plans (cheap with MLP levels).
+# And project both levels' samples onto that support at every DDIM step (`project_support="all"`): the same
+# checkpoints, HD+SCoTS on medium s1/s2 94/96 -> 100/100 %, on large s0-s2 16/0/6 -> 42/38/34 %, no plan point
+# in a wall (15 % before on large); on the original data medium s1 60 -> 62, large s0/s1 22/34 -> 40/34
+# (docs/results/hd-plans.md, "Projected sampling"). Never worse on any checkpoint measured.
+_HD_PLANNING_PROFILES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {"plan_samples": 16, "project_support": "all"},
+    "smoke": {},
+}
 
 
 def agent_config(
