@@ -30,6 +30,7 @@ import functools
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -244,14 +245,16 @@ def planning_change(cfg: Any, saved_cfg: Any) -> dict[str, Any] | None:
 
 
 def replan_cell(ck: Path, env: str, saved: dict[str, Any], saved_cfg: HDConfig, changed: dict[str, Any]) -> None:
-    """Make the trained HD cell `ck` the cell of the planning settings `changed` (`planning_change`): its
-    config.json gets them (and a `replanned` entry: from what, to what, when, by which commit), and its
-    evaluation records made with the old settings move to `ck/replanned/<old settings>/`, so the cell is
-    evaluated again with its own weights and nothing is retrained or lost."""
+    """Make the HD cell `ck` the cell of the planning settings `changed` (`planning_change`): its evaluation
+    records made with the old settings move to `ck/replanned/<old settings>/`, and its config.json gets the new
+    settings (and a `replanned` entry: from what, to what, when, by which commit), so the cell is evaluated
+    again with its own weights, nothing retrained or lost. A cell without weights (imported from an export)
+    has nothing to plan with: its config.json moves there too, and the cell is trained anew."""
     before = {k: v for k, v in saved_cfg.model_dump(mode="json").items() if k in changed}
     tag = ",".join(f"{k}={v}" for k, v in sorted(before.items()))
     dest = ck / "replanned" / tag
-    old = sorted(ck.glob(f"eval-{env}*"))
+    weights = (ck / "agent.pt").exists()
+    old = sorted(ck.glob(f"eval-{env}*")) + ([] if weights else [ck / "config.json"])
     n = 1
     while any((dest / f.name).exists() for f in old):  # planned this way before: keep those records too
         n += 1
@@ -260,6 +263,9 @@ def replan_cell(ck: Path, env: str, saved: dict[str, Any], saved_cfg: HDConfig, 
         dest.mkdir(parents=True, exist_ok=True)
         for f in old:
             f.replace(dest / f.name)
+    if not weights:
+        log(f"{ck}: planning {tag} changed, and it holds no weights (imported): trained anew; old records in {dest}")
+        return
     history = [
         *saved.get("replanned", []),
         {
@@ -331,9 +337,11 @@ def run_cell(
     seed: int,
     controller: Path | None,
     need_weights: bool = False,
+    before_training: Callable[[], Any] | None = None,
 ) -> dict[str, Any]:
     """Train and evaluate one cell, or return its record when it is done. `need_weights`: the cell's checkpoint
-    is needed (HD's controller), so a cell imported without weights is trained and evaluated anew."""
+    is needed (HD's controller), so a cell imported without weights is trained and evaluated anew.
+    `before_training` runs only when the cell is about to be trained (HD: make sure its controller has weights)."""
     out = ck / f"eval-{env}.json"
     # the controller's agent (its cell directory is AGENT-sSEED: an HD cell done or imported may not need it trained)
     ctrl_agent = controller.name.rsplit("-", 1)[0] if controller is not None else None
@@ -350,22 +358,18 @@ def run_cell(
                 f"{ck} holds a config this code cannot read ({e}): move it away or use another --out"
             ) from e
         changed = None if same else planning_change(cfg, saved_cfg)
-        if changed is not None and (ck / "agent.pt").exists():  # only how HD plans changed: evaluate it again
+        if changed is not None:  # only how HD plans changed: evaluate its weights again (train them if none)
             replan_cell(ck, env, saved, saved_cfg, changed)
         elif not same:
             raise SystemExit(
                 f"{ck} was trained with another config than `--profile {args.profile}` resolves to now"
-                f" ({config_hash(saved_cfg)[:10]} vs {config_hash(cfg)[:10]}"
-                + (
-                    f"; only in planning: {', '.join(sorted(changed))}, but it holds no weights to plan with"
-                    if changed
-                    else ""
-                )
-                + "): move it away or use another --out"
+                f" ({config_hash(saved_cfg)[:10]} vs {config_hash(cfg)[:10]}): move it away or use another --out"
             )
     if out.exists():
         return json.loads(out.read_text())
     if not (ck / "agent.pt").exists():
+        if before_training is not None:
+            before_training()
         log(f"train {ck} ({config_hash(cfg)[:10]})")
         trained = train_checkpoint(cfg, [data], seed, ck, controller)
         log(f"  trained in {trained.seconds:.0f} s")
@@ -809,10 +813,15 @@ def main(argv: list[str] | None = None) -> None:
                     for agent in order:
                         controller = args.out / key / "original" / f"{ctrl_agent}-s{seed}" if agent == "hd" else None
                         ck = args.out / key / data / f"{agent}-s{seed}"
-                        hd_todo = not (ck / f"eval-{kind.env_id}.json").exists()
-                        if controller is not None and hd_todo and not (controller / "agent.pt").exists():
-                            run_cell(controller, ctrl_agent, files["original"], kind.env_id, args, seed, None, True)
-                        run_cell(ck, agent, files[data], kind.env_id, args, seed, controller)
+                        # HD trains with its controller's weights: a controller imported without them is
+                        # trained first, and only when the HD cell itself is to be trained
+                        ready_controller = functools.partial(
+                            run_cell, controller, ctrl_agent, files["original"], kind.env_id, args, seed, None, True
+                        )
+                        run_cell(
+                            ck, agent, files[data], kind.env_id, args, seed, controller,
+                            before_training=ready_controller if controller is not None else None,
+                        )  # fmt: skip
                         write_export()
                         for cdata in args.hd_controllers if agent == "hd" else []:
                             other = args.out / key / cdata / f"{ctrl_agent}-s{seed}"

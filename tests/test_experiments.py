@@ -290,8 +290,8 @@ def test_reproduce_resumes_a_cell_whose_config_lacks_a_field_added_since_and_ref
 
     older = {k: v for k, v in cfg.items() if k not in ("skip_outside", "high_strides", "low_strides")}
     assert resume(older) == record  # written before those fields existed: their defaults, the same cell
-    with pytest.raises(SystemExit, match="another config"):
-        resume({**cfg, "plan_samples": 3})
+    with pytest.raises(SystemExit, match="another config"):  # (a planning setting alone: the test below)
+        resume({**cfg, "subgoal_stride": 5})
     with pytest.raises(SystemExit, match="cannot read"):
         resume({**cfg, "no_such_field": 1})
 
@@ -325,21 +325,41 @@ def test_reproduce_evaluates_an_hd_cell_again_when_only_its_planning_settings_ch
     (ck / f"eval-{env}.png").write_bytes(b"png")
     (ck / f"eval-{env}-controller-scots-gciql-s0.json").write_text(json.dumps({"success": 0.2}))
 
-    with pytest.raises(SystemExit, match="only in planning: plan_samples, but it holds no weights"):
-        reproduce.run_cell(ck, "hd", data, env, args, 0, None)
-    assert (ck / f"eval-{env}.json").exists()  # refused: nothing moved
-
     calls = []
+
+    def fake_train(cfg, datasets, seed, out, controller=None):
+        calls.append("train")
+        (out / "agent.pt").write_bytes(b"weights")
+        (out / "config.json").write_text(json.dumps({"agent": "hd", "config": cfg.model_dump(mode="json")}))
+        return argparse.Namespace(seconds=1.0)
 
     def fake_eval(path, env_id, episodes, seed, max_steps, workers):
         calls.append(json.loads((path / "config.json").read_text())["config"]["plan_samples"])
         return {"success": 0.9, "env": env_id, "seconds": 1.0}, []
 
+    monkeypatch.setattr(reproduce, "train_checkpoint", fake_train)
     monkeypatch.setattr(reproduce, "evaluate_checkpoint", fake_eval)
     monkeypatch.setattr(reproduce, "write_eval", lambda s, r, out, png, title: out.write_text(json.dumps(s)))
+    # imported without weights: nothing to plan with, so its records (and config) move aside and it is trained,
+    # its controller made ready first (and only then)
+    imported = tmp_path / "medium" / "scots" / "hd-s1"
+    imported.mkdir()
+    (imported / "config.json").write_text(json.dumps({"agent": "hd", "config": saved, "imported": {"file": "x"}}))
+    (imported / f"eval-{env}.json").write_text(json.dumps({"success": 0.3}))
+    assert reproduce.run_cell(
+        imported, "hd", data, env, args, 1, None, before_training=lambda: calls.append("controller")
+    )["success"] == 0.9  # fmt: skip
+    assert calls == ["controller", "train", 1]
+    kept = imported / "replanned" / "plan_samples=3"
+    assert json.loads((kept / "config.json").read_text())["imported"] == {"file": "x"}
+    assert json.loads((kept / f"eval-{env}.json").read_text()) == {"success": 0.3}
+    calls.clear()
+
     (ck / "agent.pt").write_bytes(b"weights")
-    assert reproduce.run_cell(ck, "hd", data, env, args, 0, None)["success"] == 0.9
-    assert calls == [1]  # evaluated once, with the profile's planning
+    assert reproduce.run_cell(
+        ck, "hd", data, env, args, 0, None, before_training=lambda: calls.append("controller")
+    )["success"] == 0.9  # fmt: skip
+    assert calls == [1]  # evaluated once, with the profile's planning; nothing trained
     config = json.loads((ck / "config.json").read_text())
     assert config["config"] == {**saved, "plan_samples": 1}  # only the planning changed (threads as trained)
     assert config["seed"] == 0 and (ck / "agent.pt").read_bytes() == b"weights"
