@@ -99,6 +99,51 @@ def test_hd_plans_judges_and_evaluates_each_planning_setting(tmp_path, stitch_sm
         assert row["data"]["plan/valid_fraction"] == 1.0  # real windows of the training data are wall-free
 
 
+def test_hd_ceiling_sends_the_cells_own_controller_along_the_mazes_shortest_path(tmp_path, stitch_small):
+    from scots_core.agents.checkpoint import load_trained
+    from scots_core.envs import make_env, maze_geometry
+    from scots_core.metrics import path_metrics
+
+    hd_ceiling = _script("hd_ceiling")
+    geo = maze_geometry("pointmaze-medium-v0")
+    for task in geo.tasks:
+        start = geo.ij_to_xy(np.array(task.init_ij, float))
+        goal = geo.ij_to_xy(np.array(task.goal_ij, float)) + 0.3  # a goal off its cell's centre, as OGBench's
+        path = hd_ceiling.bfs_plan(geo, start, goal, 0.2)
+        assert np.allclose(path[0], start) and np.allclose(path[-1], goal)
+        assert np.linalg.norm(np.diff(path, axis=0), axis=-1).max() <= 0.2 + 1e-9
+        m = path_metrics(path[None], geo)
+        assert m["plan/wall_point_fraction"] == 0 and m["plan/valid_fraction"] == 1
+        cells = geo.xy_to_cell(path)
+        visited = [int(c) for i, c in enumerate(cells) if i == 0 or c != cells[i - 1]]
+        assert len(visited) == len(set(visited)) == geo.distances[cells[0], cells[-1]] + 1  # a shortest path
+    off = hd_ceiling.bfs_plan(geo, np.array([-100.0, -100.0]), start, 0.2)  # off the map: straight to the goal
+    assert np.allclose(off[-1], start) and np.allclose(np.diff(off, axis=0).std(0), 0, atol=1e-9)
+
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    ck = tmp_path / "hd"
+    res = CliRunner().invoke(app, ["train", "hd", "--dataset", str(data), "--out", str(ck), "--profile", "smoke"])
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "ceiling.json"
+    hd_ceiling.main(
+        [str(ck), "--env", "pointmaze-medium-v0", "--episodes", "1", "--max-steps", "30", "--out", str(out)]
+    )
+    r = json.loads(out.read_text())["results"][str(ck)]
+    assert r["controller"] == "gciql" and r["own_plans"] is None  # the cell was never evaluated
+    assert r["eval"] == {"episodes": 1, "seed": 1000, "max_steps": 30, "spacing": 0.2}
+    assert set(r["bfs_plans"]["per_task"]) == set("12345") and 0 <= r["bfs_plans"]["success"] <= 1
+    assert r["execution"] == {"pointer_step": 10, "goal_tol": 1.0, "replan_every": 50}
+    # the policy is HD's execution with the BFS path as its plan
+    env = make_env("pointmaze-medium-v0")
+    policy = hd_ceiling.BFSPlanHD(load_trained(ck, "cpu").policy(), env.geometry, 0.2)
+    obs, goal = env.reset_task(2, 0)
+    policy.reset(goal, np.random.default_rng(0))
+    assert policy.act(obs).shape == (2,)
+    assert np.allclose(policy.plan_xy, hd_ceiling.bfs_plan(env.geometry, obs[:2], goal[:2], 0.2))
+    assert policy.pointer == 10
+
+
 def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, stitch_small):
     hd_levels = _script("hd_levels")
     # a polyline walked every 0.1: (0,0) -> (0.25,0) takes 3 points, (0.25,0) -> (0.25,0.05) one more

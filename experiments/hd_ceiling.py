@@ -1,0 +1,146 @@
+"""How far does an HD cell's controller get when the plan is perfect? The planner's share and the controller's.
+
+    python experiments/hd_ceiling.py runs/repro-pm/large/{original,scots}/hd-s{0,1,2} --env pointmaze-large-v0 \
+        --episodes 10 --out bench/results/hd_ceiling_large.json
+
+HD's success is bounded twice: by its plans (do they lead through the corridors?) and by its controller (does
+it reach the subgoals it is sent to?). For each HD checkpoint this evaluates its own controller, executed
+exactly as HD executes it (`HDPlanner.act`: the goal is the observation with the plan point's xy, the pointer
+starts `pointer_step` points ahead and moves on by `pointer_step` within `goal_tol`, replanning every
+`replan_every` steps), but following the maze's shortest path instead of the diffusion plan: the BFS cells from
+the current cell to the goal's (OGBench's oracle rule, `MazeGeometry.oracle_next_cell`), their centres, then
+the goal, walked every `--spacing` units (the data's own step: a dense plan point per environment step). The
+maze map is read only here: this is an upper bound on what HD with this controller can do, not a planner.
+
+Same episodes as the cell's record (5 tasks x N, evaluation seed 1000 + training seed, the SCoTS step budget);
+the cell's own success (its `eval-<env>.json`, the diffusion plans) is printed beside it when N matches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+
+from scots_core.agents.checkpoint import load_trained
+from scots_core.agents.hd import HDConfig, HDPlanner
+from scots_core.atomic import atomic_write_json
+from scots_core.envs import make_env
+from scots_core.evaluate import episode_plan, run_episodes, summarize
+from scots_core.experiment import eval_seed
+from scots_core.mazes import MazeGeometry
+from scots_core.provenance import stamp
+
+
+def bfs_plan(geo: MazeGeometry, xy: np.ndarray, goal_xy: np.ndarray, spacing: float) -> np.ndarray:
+    """Dense xy polyline [T, 2] from `xy` to `goal_xy` along the maze's shortest cell path: the centres of the
+    cells the oracle moves through after the current one, then the goal, with points at most `spacing` apart
+    (both ends kept). From a cell that cannot reach the goal's (or outside the maze), straight to the goal."""
+    cur, goal = geo.cell_of(float(xy[0]), float(xy[1])), geo.cell_of(float(goal_xy[0]), float(goal_xy[1]))
+    corners = [np.asarray(xy, np.float64)]
+    if cur >= 0 and goal >= 0:
+        for _ in range(geo.num_free):  # a shortest path visits each cell at most once
+            nxt = int(geo.oracle_next_cell[goal, cur])
+            if nxt < 0 or nxt == cur:
+                break
+            cur = nxt
+            if cur == goal:
+                break
+            corners.append(geo.cell_centres[cur])
+    corners.append(np.asarray(goal_xy, np.float64))
+    pts = [corners[0][None]]
+    for a, b in itertools.pairwise(corners):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
+        pts.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.concatenate(pts)
+
+
+class BFSPlanHD(HDPlanner):
+    """`HDPlanner` whose plans are the maze's shortest path (`bfs_plan`) instead of diffusion samples; the
+    controller and the execution (pointer, tolerance, replanning) are HD's own."""
+
+    def __init__(self, hd: HDPlanner, geo: MazeGeometry, spacing: float):
+        super().__init__(hd.high, hd.low, hd.controller, hd.cfg)
+        self.geo, self.spacing = geo, spacing
+
+    def plan(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return bfs_plan(self.geo, xy, goal_xy, self.spacing)
+
+
+def ceiling(ck: Path, env_name: str, episodes: int, spacing: float, max_steps: int | None) -> dict[str, Any]:
+    """One HD checkpoint's controller following BFS plans: the summary, with its cell's own record beside it.
+    `max_steps` None: the budget of the cell's record (else HD's: 2000 on giant mazes, 1000 otherwise)."""
+    own_path = ck / f"eval-{env_name}.json"
+    own = json.loads(own_path.read_text()) if own_path.exists() else None
+    if max_steps is None:
+        max_steps = int(own["max_steps"]) if own and "max_steps" in own else (2000 if "giant" in env_name else 1000)
+    trained = load_trained(ck, "cpu")
+    if not isinstance(trained.cfg, HDConfig):
+        raise SystemExit(f"{ck} is a {trained.cfg.agent} checkpoint, not HD")
+    hd = trained.policy()
+    assert isinstance(hd, HDPlanner)
+    env = make_env(env_name, max_episode_steps=max_steps, terminate_at_goal=True)
+    seed = eval_seed(int(json.loads((ck / "config.json").read_text()).get("seed", 0)))
+    results = run_episodes(
+        BFSPlanHD(hd, env.geometry, spacing), env, episode_plan([1, 2, 3, 4, 5], episodes), seed, max_steps
+    )
+    summary = summarize(results)
+    same = own is not None and own.get("episodes") == 5 * episodes and own.get("seed", seed) == seed
+    cfg = trained.cfg
+    return {
+        "bfs_plans": {
+            "success": summary["success"],
+            "per_task": {t: v["success"] for t, v in summary["tasks"].items()},
+            "length_mean": {t: v["length_mean"] for t, v in summary["tasks"].items()},
+        },
+        "own_plans": (
+            {"success": own["success"], "per_task": {t: v["success"] for t, v in own["tasks"].items()}}
+            if same and own is not None
+            else None
+        ),
+        "controller": cfg.controller.agent,
+        "execution": {k: getattr(cfg, k) for k in ("pointer_step", "goal_tol", "replan_every")},
+        "eval": {"episodes": episodes, "seed": seed, "max_steps": max_steps, "spacing": spacing},
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoints", nargs="+", type=Path, help="HD checkpoint directories")
+    p.add_argument("--env", default="pointmaze-large-v0")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per task")
+    p.add_argument("--spacing", type=float, default=0.2, help="xy units between dense plan points")
+    p.add_argument("--max-steps", type=int, default=None, help="step budget (default: the cell's record's)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", type=Path)
+    args = p.parse_args(argv)
+    if args.spacing <= 0 or args.episodes <= 0:
+        p.error("--spacing and --episodes must be positive")
+    provenance = stamp()
+    torch.set_num_threads(args.threads)
+    results = {str(ck): ceiling(ck, args.env, args.episodes, args.spacing, args.max_steps) for ck in args.checkpoints}
+    table = Table(
+        title=f"HD's controller on {args.env}: its own plans vs the maze's shortest path ({args.episodes}/task)"
+    )
+    for col in ("checkpoint", "controller", "own plans", "BFS plans", "BFS per task"):
+        table.add_column(col)
+    for name, r in results.items():
+        own = r["own_plans"]
+        per = " / ".join(f"{100 * v:.0f}" for v in r["bfs_plans"]["per_task"].values())
+        own_s = f"{100 * own['success']:.0f} %" if own else "–"
+        table.add_row(name, r["controller"], own_s, f"{100 * r['bfs_plans']['success']:.0f} %", per)
+    Console(width=160).print(table)
+    if args.out:
+        atomic_write_json(args.out, {**provenance, "env": args.env, "results": results}, indent=1)
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
