@@ -151,6 +151,51 @@ def test_project_support_keeps_sampled_plans_inside_the_data_support(hd_models):
     assert with_planning(cfg, {"project_support": "all"}).project_support == "all"
 
 
+class _ValueOf(GCAgent):
+    """A controller whose V(s, g) is minus the xy distance, plus 10 per crossing of the wall x = 2; records
+    the states it was asked about."""
+
+    name = "value"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.asked: list[torch.Tensor] = []
+
+    def v(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        self.asked.append(s)
+        crosses = ((s[:, 0] < 2) != (g[:, 0] < 2)).float()
+        return -torch.linalg.norm(g[:, :2] - s[:, :2], dim=-1) - 10.0 * crosses
+
+    def act(self, observations: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(len(observations), 2)
+
+
+def test_plan_select_value_follows_the_plan_the_controllers_value_rates_easiest(hd_models):
+    _ds, high, low, cfg = hd_models
+    ctrl = _ValueOf()
+    planner = HDPlanner(high, low, ctrl, cfg.model_copy(update={"plan_select": "value", "plan_samples": 3}))
+    planner.obs = np.array([0.0, 0.0, 7.0])  # a 3-d observation: the states keep its third entry
+    t = 8 * 25 + 1
+    line = np.linspace(0.0, 1.0, t)[:, None]
+    straight = np.concatenate([line * 4.0, np.zeros((t, 1))], 1)  # 0 -> 4 along x: across the wall once
+    detour = np.concatenate([line * 1.5, line * 3.0], 1)  # never crosses, and shorter
+    zigzag = straight.copy()
+    zigzag[1::2, 0] = 3.0  # across the wall at every step
+    values = planner.plan_values(np.stack([straight, detour, zigzag]))
+    # summed over the 8 pairs of consecutive subgoals (every 25th of the 201 points): the path's length, and
+    # 10 per pair across the wall
+    np.testing.assert_allclose(values[1], -np.linalg.norm([1.5, 3.0]), rtol=1e-5)
+    np.testing.assert_allclose(values[0], -4.0 - 10.0, rtol=1e-5)
+    assert planner.best(np.stack([straight, detour, zigzag])) == 1
+    asked = ctrl.asked[0]
+    assert asked.shape == (3 * 8, 3) and torch.all(asked[:, 2] == 7.0)
+    with pytest.raises(ValueError, match="plan_select=value reads the controller's V"):
+        agent_config(
+            "hd", "smoke", "antmaze-medium-stitch-v0.npz", {"plan_select": "value", "controller": {"agent": "crl"}}
+        )
+    assert with_planning(cfg, {"plan_select": "value"}).plan_select == "value"
+
+
 def test_path_outside_fraction_counts_the_length_of_a_jump_across_empty_squares():
     # data fills two 1 x 1 rooms, [0, 1) and [3, 4) along x, with an empty gap (a wall) between them
     g = np.arange(0.0, 1.0, 0.05)

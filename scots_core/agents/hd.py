@@ -60,6 +60,7 @@ PLANNING_FIELDS: tuple[str, ...] = (
     "goal_tol",
     "skip_outside",
     "project_support",
+    "plan_select",
 )
 ControllerConfig = Annotated[GCIQLConfig | CRLConfig, Field(discriminator="agent")]
 
@@ -110,10 +111,20 @@ class HDConfig(BaseModel):
         "the data's xy support into the nearest supported square ('subgoals': the high level's; 'all': both "
         "levels'; needs high.support_resolution > 0). 'none' = the paper",
     )
+    plan_select: Literal["support", "value"] = Field(
+        "support",
+        description="Which of the plan_samples plans is followed: 'support', the one least outside the data's xy "
+        "support; 'value', the one whose consecutive subgoals the controller's own value V(s, g) rates easiest "
+        "to reach (summed over the plan; GCIQL controllers)",
+    )
     threads: int = Field(2, gt=0, description="torch threads while training")
 
     @model_validator(mode="after")
     def _plan_selection_needs_a_support(self) -> HDConfig:
+        if self.plan_select == "value" and self.controller.agent != "gciql":
+            raise ValueError(
+                f"plan_select=value reads the controller's V(s, g): GCIQL has one, {self.controller.agent} not"
+            )
         if self.plan_samples > 1 and not self.high.support_resolution:
             raise ValueError("plan_samples > 1 scores plans on the data's xy support: set high.support_resolution > 0")
         if self.skip_outside and not self.high.support_resolution:
@@ -178,6 +189,7 @@ class HDPlanner:
         self.plan_inside = np.zeros(0, dtype=bool)  # per plan point: inside the xy support (skip_outside)
         self.pointer, self.t = 0, 0
         self.goal = np.zeros(2)
+        self.obs = np.zeros(2)  # the last observation `act` saw (plan_values builds the controller's states on it)
         self.rng = np.random.default_rng(0)
 
     def plan(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -193,8 +205,28 @@ class HDPlanner:
         return self.high.support
 
     def best(self, plans: np.ndarray) -> int:
-        """Index of the plan [N, T, 2] least outside the high level's xy support (the first among equals)."""
+        """Index of the plan [N, T, 2] to follow (the first among equals): the least outside the high level's xy
+        support, or with plan_select=value the one the controller's value rates best (`plan_values`)."""
+        if self.cfg.plan_select == "value":
+            return int(np.argmax(self.plan_values(plans)))
         return int(np.argmin(self.support().path_outside_fraction(plans)))
+
+    def plan_values(self, plans: np.ndarray) -> np.ndarray:
+        """[N, T, 2] dense plans -> [N]: the controller's V(s, g) summed over each plan's consecutive subgoals
+        (every subgoal_stride points, and the end). With rewards of -1 per step V(s, g) is minus the discounted
+        steps from s to g, so the sum is highest for the plan the controller expects to follow fastest, and a
+        pair across a wall (a long way round, or none) weighs heavily. States are the last observation given
+        to `act` with their xy replaced by the plan's, as the controller's goals are."""
+        t = plans.shape[1]
+        idx = np.unique(np.r_[np.arange(0, t, self.cfg.subgoal_stride), t - 1])
+        n, k = plans.shape[0], len(idx)
+        states = np.repeat(np.asarray(self.obs, np.float32)[None, None], n, 0).repeat(k, 1)
+        states[..., :2] = plans[:, idx]
+        s, g = states[:, :-1].reshape(n * (k - 1), -1), states[:, 1:].reshape(n * (k - 1), -1)
+        dev = module_device(self.controller)
+        with torch.inference_mode():
+            v = self.controller.v(to_tensor(s, dev), to_tensor(g, dev))  # type: ignore[attr-defined]
+        return to_numpy(v).reshape(n, k - 1).sum(1).astype(np.float64)
 
     def plan_batch(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """B dense plans [B, (H_h - 1)·stride + 1, 2] from xy [B, 2] to goal_xy [B, 2], sampled in two batched
@@ -220,6 +252,7 @@ class HDPlanner:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         xy = obs[:2]
+        self.obs = obs
         if self.t % self.cfg.replan_every == 0:
             self.plan_xy = self.plan(xy, self.goal[:2], self.rng)
             if self.cfg.skip_outside:
