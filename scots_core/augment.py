@@ -14,12 +14,12 @@ and moves it into place at the end: a failure leaves no partial artefact.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
 import platform
 import shutil
-import tempfile
 import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
@@ -339,6 +339,25 @@ class AugmentResult:
     history: dict[str, list[tuple[int, dict[str, float]]]] = field(default_factory=dict)
 
 
+def _stage_key(dataset_path: Path, env_id: str, spec: AugmentSpec, checkpoints: dict[str, Path] | None) -> str:
+    """What an augmentation's outputs depend on (the dataset's bytes, the env, the spec, the reused
+    checkpoints' bytes), hashed: the name of its stage folder."""
+    parts = {
+        "data": sha256_file(dataset_path),
+        "env": env_id,
+        "spec": config_hash(spec),
+        "reused": {k: sha256_file(Path(v)) for k, v in sorted((checkpoints or {}).items())},
+    }
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _save_part(path: Path, array: np.ndarray) -> None:
+    """`np.save` to a temp name, then renamed: a part file on disk is always whole."""
+    tmp = path.with_name(path.name + ".partial.npy")
+    np.save(tmp, array)
+    os.replace(tmp, path)
+
+
 def augment(
     dataset_path: Path,
     out_dir: Path,
@@ -360,7 +379,10 @@ def augment(
     report = progress or (lambda stage, done, total: None)
     original = load_npz(dataset_path)
     out_dir.mkdir(parents=True, exist_ok=True)
-    stage_dir = Path(tempfile.mkdtemp(prefix=".augment-", dir=out_dir))
+    # the stage folder is named after everything the outputs depend on, so a run stopped midway (killed, or
+    # interrupted) is resumed by the same call: trained models and finished parts are reused, not redone
+    stage_dir = out_dir / f".augment-{_stage_key(dataset_path, env_id, spec, checkpoints)}"
+    stage_dir.mkdir(exist_ok=True)
     history: dict[str, list[tuple[int, dict[str, float]]]] = {}
     totals = {"embed": spec.embed.steps, "invdyn": spec.invdyn.steps, "stitcher": spec.stitcher.steps}
 
@@ -368,9 +390,20 @@ def augment(
         history.setdefault(stage, []).append((step, info))
         report(stage, step, totals[stage])
 
+    resumed: dict[str, Any] = {}
     try:
-        timings = train_models(original, spec, stage_dir / "checkpoints", checkpoints, on_metrics, device=dev)
-        models = load_models(stage_dir / "checkpoints", dev)
+        check_checkpoints(spec, checkpoints)  # a stitcher to reuse of another horizon fails before any training
+        ck_dir = stage_dir / "checkpoints"
+        done = {k for k, f in CHECKPOINT_FILES.items() if (ck_dir / f).is_file()}
+        timings: dict[str, float] = {}
+        for part_name in [k for k in CHECKPOINT_FILES if k not in done]:  # each moved into place when complete
+            tmp = stage_dir / "checkpoints-partial"
+            timings.update(train_models(original, spec, tmp, checkpoints, on_metrics, only={part_name}, device=dev))
+            ck_dir.mkdir(exist_ok=True)
+            os.replace(tmp / CHECKPOINT_FILES[part_name], ck_dir / CHECKPOINT_FILES[part_name])
+        if done:
+            resumed["checkpoints"] = sorted(done)
+        models = load_models(ck_dir, dev)
         t0 = time.perf_counter()
         pool, index = make_pool(original, models, spec)
         timings["pool"] = time.perf_counter() - t0
@@ -379,15 +412,34 @@ def augment(
         timings["stitch"] = timings["refine"] = 0.0
         total = spec.stitch.num_train + spec.stitch.num_val
         parts = chunk_ranges(spec)  # all stitching first (seconds), then all refinement (minutes)
+        part_dir = stage_dir / "parts"
+        part_dir.mkdir(exist_ok=True)
         for first, count in parts:
             t0 = time.perf_counter()
-            stitched.append(stitch_part(pool, index, models, spec, first, count))
+            path = part_dir / f"stitched-{first}-{count}.npy"
+            if path.is_file():
+                stitched.append(np.load(path))
+                resumed["stitched_parts"] = resumed.get("stitched_parts", 0) + 1
+            else:
+                stitched.append(stitch_part(pool, index, models, spec, first, count))
+                _save_part(path, stitched[-1])
             timings["stitch"] += time.perf_counter() - t0
             report("stitch", first + count, total)
         report("refine", 0, total)
         for (first, count), part in zip(parts, stitched, strict=True):
             t0 = time.perf_counter()
-            refined.append(refine_part(part, models, spec, first, refine_stats))
+            path, stats_path = part_dir / f"refined-{first}-{count}.npy", part_dir / f"refined-{first}-{count}.json"
+            if path.is_file() and stats_path.is_file():
+                refined.append(np.load(path))
+                part_stats = json.loads(stats_path.read_text())
+                resumed["refined_parts"] = resumed.get("refined_parts", 0) + 1
+            else:
+                part_stats = {}
+                refined.append(refine_part(part, models, spec, first, part_stats))
+                _save_part(path, refined[-1])
+                atomic_write_json(stats_path, part_stats)  # written after the part: both, or it is redone
+            for k, v in part_stats.items():
+                refine_stats[k] = refine_stats.get(k, 0) + v
             timings["refine"] += time.perf_counter() - t0
             report("refine", first + count, total)
         t0 = time.perf_counter()
@@ -407,6 +459,10 @@ def augment(
         extra = {"pool": {"windows": pool.size, "candidates": pool.candidates_total}}
         extra["checkpoints_reused"] = {k: str(v) for k, v in (checkpoints or {}).items()}
         extra["refine_bf16"] = use_bf16(spec.refine.bf16, module_device(models.stitcher.ema))  # what 'auto' ran
+        if resumed:
+            extra["resumed"] = resumed  # what an earlier, stopped run of this call had finished (times exclude it)
+        shutil.rmtree(part_dir)
+        shutil.rmtree(stage_dir / "checkpoints-partial", ignore_errors=True)
         write_manifest(stage_dir, dataset_path, env_id, spec, metrics, timings, extra)
         # move into place: files first, manifest last (its presence marks a complete artefact)
         for p in sorted(stage_dir.rglob("*"), key=lambda p: (p.name == "manifest.json", str(p))):
@@ -414,8 +470,10 @@ def augment(
                 dest = out_dir / p.relative_to(stage_dir)
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 os.replace(p, dest)
-    finally:
+    except Exception:  # a failure leaves nothing; a stop (Ctrl-C, SystemExit, a kill) leaves the stage to resume
         shutil.rmtree(stage_dir, ignore_errors=True)
+        raise
+    shutil.rmtree(stage_dir, ignore_errors=True)
     train_path = out_dir / f"{name}-augmented.npz"
     return AugmentResult(
         train_path=train_path,

@@ -135,3 +135,57 @@ def test_augment_bad_input_leaves_nothing(tmp_path):
     assert res.exit_code == 2 and "unknown profile 'smokey'" in res.output
     res = runner.invoke(app, ["augment", str(bad), "--out", str(out), "--set", "stitch.k_neighbours=0"])
     assert res.exit_code == 2 and "k_neighbours" in res.output
+
+
+def test_augment_stopped_midway_resumes_where_it_stopped_and_gives_the_same_files(tmp_path, stitch_small, monkeypatch):
+    """A run stopped during refinement (a kill, a session's end) leaves its stage folder; the same call again
+    reuses the trained models and the finished parts, and writes the bytes an uninterrupted run writes. A
+    failure (an exception) leaves nothing."""
+    from scots_core import augment as aug
+
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
+    spec = augment_spec("smoke", 0, parse_overrides(["stitch.chunk_trajectories=3"]))  # 8 trajectories: 3 parts
+    assert aug.chunk_ranges(spec) == [(0, 3), (3, 3), (6, 2)]
+    clean = aug.augment(data, tmp_path / "clean", spec)
+
+    real_refine, calls, stopping = aug.refine_part, [], [True]
+
+    def stop_at_the_second(part, models, spec_, first, stats=None):
+        calls.append(first)
+        if stopping[0] and len(calls) == 2:
+            raise SystemExit(143)  # a stop (a SIGTERM handler's exit), not a failure
+        return real_refine(part, models, spec_, first, stats)
+
+    monkeypatch.setattr(aug, "refine_part", stop_at_the_second)
+    out = tmp_path / "resumed"
+    with pytest.raises(SystemExit):
+        aug.augment(data, out, spec)
+    (stage,) = out.glob(".augment-*")
+    assert sorted(p.name for p in (stage / "checkpoints").iterdir()) == ["invdyn.pt", "phi.pt", "stitcher.pt"]
+    assert sorted(p.name for p in (stage / "parts").iterdir()) == [
+        "refined-0-3.json", "refined-0-3.npy", "stitched-0-3.npy", "stitched-3-3.npy", "stitched-6-2.npy"
+    ]  # fmt: skip
+    assert not (out / "manifest.json").exists()  # no artefact yet
+
+    calls.clear()
+    stopping[0] = False
+    trained = []
+    monkeypatch.setattr(aug, "train_models", lambda *a, **k: trained.append(1) or {})
+    resumed = aug.augment(data, out, spec)
+    assert calls == [3, 6] and trained == []  # only the parts left, nothing trained again
+    for f in ("pointmaze-medium-stitch-v0-augmented.npz", "pointmaze-medium-stitch-v0-augmented-val.npz"):
+        assert (out / f).read_bytes() == (tmp_path / "clean" / f).read_bytes()
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["resumed"] == {"checkpoints": ["invdyn", "phi", "stitcher"], "stitched_parts": 3,
+                                            "refined_parts": 1}  # fmt: skip
+    assert not list(out.glob(".augment-*")) and resumed.train_path.exists() and clean.train_path.exists()
+
+    def fail(*a, **k):
+        raise RuntimeError("disk full")
+
+    other = tmp_path / "failed"
+    monkeypatch.undo()
+    monkeypatch.setattr(aug, "refine_part", fail)
+    with pytest.raises(RuntimeError, match="disk full"):
+        aug.augment(data, other, spec)
+    assert not any(other.iterdir())  # a failure leaves no stage folder and no artefact
