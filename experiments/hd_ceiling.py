@@ -19,7 +19,6 @@ the cell's own success (its `eval-<env>.json`, the diffusion plans) is printed b
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,7 @@ from scots_core.envs import make_env
 from scots_core.evaluate import episode_plan, run_episodes, summarize
 from scots_core.experiment import eval_seed
 from scots_core.mazes import MazeGeometry
+from scots_core.metrics import densify
 from scots_core.provenance import stamp
 
 
@@ -55,11 +55,7 @@ def bfs_plan(geo: MazeGeometry, xy: np.ndarray, goal_xy: np.ndarray, spacing: fl
                 break
             corners.append(geo.cell_centres[cur])
     corners.append(np.asarray(goal_xy, np.float64))
-    pts = [corners[0][None]]
-    for a, b in itertools.pairwise(corners):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
-        pts.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
-    return np.concatenate(pts)
+    return densify(np.stack(corners), spacing)
 
 
 class BFSPlanHD(HDPlanner):

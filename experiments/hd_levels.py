@@ -30,7 +30,6 @@ Trained models are saved under `--work/NAME/high.pt`, so a rerun judges them aga
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import re
 import time
@@ -52,25 +51,13 @@ from scots_core.datasets import Dataset, Normalizer, load_npz
 from scots_core.diffusion import StitcherModel, train_stitcher
 from scots_core.envs import maze_geometry
 from scots_core.mazes import MazeGeometry
-from scots_core.metrics import path_metrics
+from scots_core.metrics import densify, path_metrics
 from scots_core.provenance import stamp
-
-
-def densify(paths: np.ndarray, spacing: float = 0.1) -> list[np.ndarray]:
-    """Each polyline [T, 2] of `paths` [B, T, 2] walked at points at most `spacing` apart (both ends kept)."""
-    out = []
-    for path in np.asarray(paths, np.float64):
-        pts = [path[:1]]
-        for a, b in itertools.pairwise(path):
-            n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
-            pts.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
-        out.append(np.concatenate(pts))
-    return out
 
 
 def walk_metrics(paths: np.ndarray, geo: MazeGeometry) -> list[dict[str, float]]:
     """Per path: `path_metrics` of its subgoal polyline walked every 0.1 units."""
-    return [path_metrics(w[None], geo) for w in densify(paths)]
+    return [path_metrics(densify(p)[None], geo) for p in np.asarray(paths)]
 
 
 def polyline_metrics(per: list[dict[str, float]]) -> dict[str, float]:

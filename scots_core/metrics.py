@@ -16,6 +16,8 @@ Keys are slash-namespaced (`data/...`) so they can be stored as metric rows unch
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -233,6 +235,20 @@ def dataset_metrics(
     if replay:
         out.update(replay_error(dataset, env, cfg.replay_samples, cfg.seed))
     return out
+
+
+def densify(path: np.ndarray, spacing: float = 0.1) -> np.ndarray:
+    """The polyline `path` [T, 2] walked at points at most `spacing` apart, its vertices and both ends kept: a
+    subgoal sequence as the segments a controller drives along, for `path_metrics` (a move through a wall shows
+    as wall points of the walk)."""
+    path = np.asarray(path, np.float64)
+    if path.ndim != 2 or len(path) == 0 or spacing <= 0:
+        raise ValueError(f"densify: path must be [T, D] with T >= 1 and spacing > 0, got {path.shape}, {spacing}")
+    pts = [path[:1]]
+    for a, b in itertools.pairwise(path):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
+        pts.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.concatenate(pts)
 
 
 def path_metrics(paths: np.ndarray, geo: MazeGeometry, lookahead: int = 50) -> dict[str, float]:

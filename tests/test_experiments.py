@@ -146,9 +146,6 @@ def test_hd_ceiling_sends_the_cells_own_controller_along_the_mazes_shortest_path
 
 def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, stitch_small):
     hd_levels = _script("hd_levels")
-    # a polyline walked every 0.1: (0,0) -> (0.25,0) takes 3 points, (0.25,0) -> (0.25,0.05) one more
-    (walk,) = hd_levels.densify(np.array([[[0.0, 0.0], [0.25, 0.0], [0.25, 0.05]]]))
-    np.testing.assert_allclose(walk, [[0, 0], [0.25 / 3, 0], [0.5 / 3, 0], [0.25, 0], [0.25, 0.05]], atol=1e-12)
     _, ds = stitch_small
     data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
     out = tmp_path / "levels.json"

@@ -1,10 +1,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from scots_core.datasets import Dataset
 from scots_core.mazes import MazeGeometry
-from scots_core.metrics import MetricsConfig, dataset_metrics, path_metrics, replay_error
+from scots_core.metrics import MetricsConfig, dataset_metrics, densify, path_metrics, replay_error
 
 
 def path_dataset(geo, cell_paths, reps=3) -> Dataset:
@@ -127,6 +128,23 @@ def test_path_metrics_on_a_shortest_path_a_wall_crossing_and_a_teleport():
     # a detour: (1,2) -> (1,1) -> (1,2) -> (1,3): 3 moves for 1 BFS cell
     detour = path_metrics(dense(geo, [(1, 2), (1, 1), (1, 2), (1, 3)])[None], geo)
     assert detour["plan/detour_median"] == 3.0
+
+
+def test_densify_walks_each_segment_and_exposes_a_teleport_through_a_wall():
+    # (0,0) -> (0.25,0) takes 3 steps of 0.25/3, (0.25,0) -> (0.25,0.05) one more; vertices and ends kept
+    walk = densify(np.array([[0.0, 0.0], [0.25, 0.0], [0.25, 0.05]]), spacing=0.1)
+    np.testing.assert_allclose(walk, [[0, 0], [0.25 / 3, 0], [0.5 / 3, 0], [0.25, 0], [0.25, 0.05]], atol=1e-12)
+    np.testing.assert_allclose(densify(np.array([[1.0, 2.0]])), [[1.0, 2.0]])  # a single point stays one
+    # the teleport of the test above, walked every 0.5: y = 0, 0.5, .., 8 at x = 8; the wall cell (2,3) holds
+    # 2 <= y < 6, i.e. 8 of the 17 points
+    geo = MazeGeometry("toy", TOY, x0=-4.0, y0=-4.0, dx=4.0, dy=4.0)
+    pair = geo.ij_to_xy(np.array([(1, 3), (3, 3)]))
+    walked = densify(pair, spacing=0.5)
+    assert len(walked) == 17 and np.max(np.linalg.norm(np.diff(walked, axis=0), axis=1)) <= 0.5 + 1e-12
+    wall = path_metrics(walked[None], geo)["plan/wall_point_fraction"]
+    np.testing.assert_allclose(wall, 8 / 17)
+    with pytest.raises(ValueError, match="spacing"):
+        densify(pair, spacing=0.0)
 
 
 def test_xy_jumps_count_steps_longer_than_any_real_one():
