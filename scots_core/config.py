@@ -63,6 +63,14 @@ class StitcherConfig(_Frozen):
         "over the flattened window (d_model wide, depth blocks; ~8x the windows/s on a CPU core for short "
         "low-dimensional windows such as HD's subgoals)",
     )
+    input_fourier: int = Field(
+        0,
+        ge=0,
+        le=12,
+        description="Also feed the denoiser each (noisy, normalised) state as sin/cos of 2^k·π·x, k < this "
+        "(Fourier features: periods 2 down to 2^(1-k) normalised units), so it can resolve walls a fraction of "
+        "the maze's spread apart; 0 = the raw states only (the paper)",
+    )
     d_model: int = Field(256, gt=0, description="Transformer width (mlp: hidden width)")
     depth: int = Field(8, gt=0, description="DiT blocks (mlp: residual blocks)")
     heads: int = Field(4, gt=0, description="Attention heads")

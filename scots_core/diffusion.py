@@ -233,8 +233,8 @@ def build_dit(obs_dim: int, cfg: StitcherConfig) -> Denoiser:
     """The ε-network `cfg.denoiser` names (untrained), for windows of `obs_dim`-d states."""
     cond_dim = 2 * obs_dim if cfg.frame == "start" else 0
     if cfg.denoiser == "mlp":
-        return MLPDenoiser(obs_dim, cfg.horizon, cfg.d_model, cfg.depth, cond_dim)
-    return DiT1D(obs_dim, cfg.horizon, cfg.d_model, cfg.depth, cfg.heads, cfg.mlp_ratio, cond_dim)
+        return MLPDenoiser(obs_dim, cfg.horizon, cfg.d_model, cfg.depth, cond_dim, cfg.input_fourier)
+    return DiT1D(obs_dim, cfg.horizon, cfg.d_model, cfg.depth, cfg.heads, cfg.mlp_ratio, cond_dim, cfg.input_fourier)
 
 
 def _window_starts(dataset: Dataset, cfg: StitcherConfig, span: int, prefix: str) -> np.ndarray:

@@ -164,6 +164,18 @@ def sinusoidal_positions(length: int, dim: int) -> torch.Tensor:
     return emb
 
 
+def fourier_features(x: torch.Tensor, octaves: int) -> torch.Tensor:
+    """[..., D] -> [..., D·(1 + 2·octaves)]: x, then sin and cos of 2^k·π·x for k = 0 .. octaves-1 (per
+    dimension, grouped by octave). Periods 2, 1, 1/2, ... in the input's units, so a network fed these can
+    resolve detail that fine in a normalised state (a maze wall, ~0.4 of a large maze's normalised xy) where
+    raw coordinates give it smooth functions first (spectral bias). octaves = 0 returns x."""
+    if octaves == 0:
+        return x
+    freq = math.pi * 2.0 ** torch.arange(octaves, dtype=x.dtype, device=x.device)  # [K]
+    ang = (x[..., None, :] * freq[:, None]).flatten(-2)  # [..., K·D]
+    return torch.cat([x, ang.sin(), ang.cos()], dim=-1)
+
+
 class FourierTimeEmbedding(nn.Module):
     """Continuous noise level t in [0, 1] -> 16 fixed random frequencies (cos, sin) -> MLP -> [B, dim]."""
 
@@ -218,10 +230,12 @@ class DiT1D(nn.Module):
         heads: int,
         mlp_ratio: float = 4.0,
         cond_dim: int = 0,
+        input_fourier: int = 0,
     ):
         super().__init__()
         self.cond_dim = cond_dim  # > 0: a per-window vector [B, cond_dim] appended to every token's input
-        self.proj = nn.Linear(obs_dim + cond_dim, d_model)
+        self.input_fourier = input_fourier  # > 0: each token's state also as `fourier_features` of that many octaves
+        self.proj = nn.Linear(obs_dim * (1 + 2 * input_fourier) + cond_dim, d_model)
         self.register_buffer("pos", sinusoidal_positions(horizon, d_model))
         self.t_embed = FourierTimeEmbedding(128)
         self.t_map = nn.Sequential(nn.Linear(128, d_model), nn.Mish(), nn.Linear(d_model, d_model), nn.Mish())
@@ -247,6 +261,7 @@ class DiT1D(nn.Module):
             nn.init.zeros_(lin.bias)
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        x = fourier_features(x, self.input_fourier)
         if self.cond_dim:
             if cond is None:
                 raise ValueError(f"this DiT needs a condition of {self.cond_dim} features per window")
@@ -275,11 +290,12 @@ class MLPDenoiser(nn.Module):
     subgoals: 21 x 2 numbers) it sees 8x (width 512) to 18x (width 256) the windows per second of the `cpu`
     profile's DiT on one core (docs/results/hd-plans.md), so a CPU budget buys many more gradient steps."""
 
-    def __init__(self, obs_dim: int, horizon: int, hidden: int, depth: int, cond_dim: int = 0):
+    def __init__(self, obs_dim: int, horizon: int, hidden: int, depth: int, cond_dim: int = 0, input_fourier: int = 0):
         super().__init__()
         self.cond_dim = cond_dim
+        self.input_fourier = input_fourier
         self.t_embed = FourierTimeEmbedding(128)
-        self.inp = nn.Linear(obs_dim * horizon + 128 + cond_dim, hidden)
+        self.inp = nn.Linear(obs_dim * (1 + 2 * input_fourier) * horizon + 128 + cond_dim, hidden)
         self.blocks = nn.ModuleList(
             nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden), nn.Mish(), nn.Linear(hidden, hidden))
             for _ in range(depth)
@@ -291,7 +307,7 @@ class MLPDenoiser(nn.Module):
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
         b, h, d = x.shape
-        parts = [x.reshape(b, h * d), self.t_embed(t)]
+        parts = [fourier_features(x, self.input_fourier).reshape(b, -1), self.t_embed(t)]
         if self.cond_dim:
             if cond is None:
                 raise ValueError(f"this denoiser needs a condition of {self.cond_dim} features per window")

@@ -261,6 +261,42 @@ def test_mlp_stitcher_learns_straight_windows_and_round_trips():
     )
 
 
+def test_fourier_features_are_the_octaves_of_pi_x():
+    from scots_core.nets import fourier_features
+
+    x = torch.tensor([[0.25, -0.5]])
+    ang = np.pi * np.array([0.25, -0.5, 0.5, -1.0])  # k = 0 then k = 1, each over both dimensions
+    np.testing.assert_allclose(fourier_features(x, 2)[0].numpy(), [0.25, -0.5, *np.sin(ang), *np.cos(ang)], atol=1e-6)
+    assert fourier_features(x, 0) is x
+    with pytest.raises(ValueError):
+        StitcherConfig(input_fourier=-1)
+
+
+@pytest.mark.parametrize("denoiser", ["dit", "mlp"])
+def test_fourier_input_widens_the_first_layer_and_round_trips(denoiser):
+    """input_fourier = K feeds every state also as 2K sin/cos features: the input layer grows by that, endpoints
+    stay exact, and a saved model rebuilds the same network (its config carries K)."""
+    cfg = (TINY if denoiser == "dit" else MLP_TINY).model_copy(update={"input_fourier": 3})
+    torch.manual_seed(0)
+    model, plain = build_dit(2, cfg), build_dit(2, cfg.model_copy(update={"input_fourier": 0}))
+    first_in = (lambda m: m.proj.in_features) if denoiser == "dit" else (lambda m: m.inp.in_features)
+    per_state = 2 * (1 + 2 * 3) - 2  # the extra features of one 2-d state
+    assert first_in(model) - first_in(plain) == per_state * (1 if denoiser == "dit" else cfg.horizon)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    first, last = torch.randn(5, 2), torch.randn(5, 2)
+    x = ddim_inpaint(model.eval(), first, last, 6, 3, 0.5, torch.randn(5, 6, 2))
+    assert torch.equal(x[:, 0], first) and torch.equal(x[:, -1], last)
+    norm = Normalizer(mean=np.zeros(2, np.float32), std=np.ones(2, np.float32))
+    sm = StitcherModel(model, norm, cfg)
+    back = stitcher_from_state(stitcher_state(sm, 2))
+    f, g = first.numpy(), last.numpy()
+    np.testing.assert_array_equal(
+        back.sample(f, g, np.random.default_rng(0)), sm.sample(f, g, np.random.default_rng(0))
+    )
+
+
 def test_bf16_setting_resolves_per_device(monkeypatch):
     cpu = torch.device("cpu")
     assert use_bf16(True, cpu) and not use_bf16(False, cpu)
