@@ -302,8 +302,10 @@ def write_manifest(
     metrics: dict[str, Any],
     timings: dict[str, float],
     extra: dict[str, Any] | None = None,
+    input_sha256: str | None = None,
 ) -> Path:
-    """manifest.json: sha256 and size of every file under out_dir, shapes, spec, config hash, versions, CPU."""
+    """manifest.json: sha256 and size of every file under out_dir, shapes, spec, config hash, versions, CPU
+    (`input_sha256`: the dataset's hash when the caller has it already)."""
     files = sorted(p for p in out_dir.rglob("*") if p.is_file() and p.name != "manifest.json")
     shapes = {}
     for p in files:
@@ -312,7 +314,7 @@ def write_manifest(
                 shapes[p.name] = {k.removesuffix(".npy"): list(npz[k].shape) for k in npz.files}
     manifest: dict[str, Any] = {
         "kind": "augment",
-        "input": {"path": str(dataset_path), "sha256": sha256_file(dataset_path), "env": env_id},
+        "input": {"path": str(dataset_path), "sha256": input_sha256 or sha256_file(dataset_path), "env": env_id},
         "spec": json.loads(canonical_json(spec)),
         "config_hash": config_hash(spec),
         "files": {str(p.relative_to(out_dir)): {"sha256": sha256_file(p), "bytes": p.stat().st_size} for p in files},
@@ -339,11 +341,11 @@ class AugmentResult:
     history: dict[str, list[tuple[int, dict[str, float]]]] = field(default_factory=dict)
 
 
-def _stage_key(dataset_path: Path, env_id: str, spec: AugmentSpec, checkpoints: dict[str, Path] | None) -> str:
+def _stage_key(data_sha256: str, env_id: str, spec: AugmentSpec, checkpoints: dict[str, Path] | None) -> str:
     """What an augmentation's outputs depend on (the dataset's bytes, the env, the spec, the reused
     checkpoints' bytes), hashed: the name of its stage folder."""
     parts = {
-        "data": sha256_file(dataset_path),
+        "data": data_sha256,
         "env": env_id,
         "spec": config_hash(spec),
         "reused": {k: sha256_file(Path(v)) for k, v in sorted((checkpoints or {}).items())},
@@ -381,7 +383,8 @@ def augment(
     out_dir.mkdir(parents=True, exist_ok=True)
     # the stage folder is named after everything the outputs depend on, so a run stopped midway (killed, or
     # interrupted) is resumed by the same call: trained models and finished parts are reused, not redone
-    stage_dir = out_dir / f".augment-{_stage_key(dataset_path, env_id, spec, checkpoints)}"
+    data_sha256 = sha256_file(dataset_path)  # hashed once: the stage key and the manifest's input
+    stage_dir = out_dir / f".augment-{_stage_key(data_sha256, env_id, spec, checkpoints)}"
     stage_dir.mkdir(exist_ok=True)
     history: dict[str, list[tuple[int, dict[str, float]]]] = {}
     totals = {"embed": spec.embed.steps, "invdyn": spec.invdyn.steps, "stitcher": spec.stitcher.steps}
@@ -463,7 +466,7 @@ def augment(
             extra["resumed"] = resumed  # what an earlier, stopped run of this call had finished (times exclude it)
         shutil.rmtree(part_dir)
         shutil.rmtree(stage_dir / "checkpoints-partial", ignore_errors=True)
-        write_manifest(stage_dir, dataset_path, env_id, spec, metrics, timings, extra)
+        write_manifest(stage_dir, dataset_path, env_id, spec, metrics, timings, extra, input_sha256=data_sha256)
         # move into place: files first, manifest last (its presence marks a complete artefact)
         for p in sorted(stage_dir.rglob("*"), key=lambda p: (p.name == "manifest.json", str(p))):
             if p.is_file():
