@@ -3,14 +3,18 @@
 Every model is frozen, forbids unknown fields and documents each field (units in the description). A
 profile is only a set of defaults: `paper` is the authors' release's values exactly, `cpu` is reduced so the
 whole pipeline on pointmaze-medium-stitch fits a 2-core machine in minutes, `smoke` runs in seconds for tests.
-`config_hash` (sha256 of the canonical JSON) identifies a resolved spec for idempotency and grouping.
+`config_hash` (sha256 of the canonical JSON of `identity`) identifies a resolved spec for idempotency, grouping
+and the augmentation's resumable stage folder. A field added after configs were first hashed names, in its
+model's `LEGACY` table, the value that reproduces the behaviour from before it existed; at that value it is left
+out of the identity, so adding an option does not change the hash of every config made before it (and a stopped
+run made then still resumes).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -20,6 +24,8 @@ Profile = Literal["smoke", "cpu", "paper"]
 
 class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
+    # field -> the value that reproduces the behaviour from before the field was added (see `identity`)
+    LEGACY: ClassVar[dict[str, Any]] = {}
 
 
 class EmbedConfig(_Frozen):
@@ -55,6 +61,8 @@ class InvDynConfig(_Frozen):
 
 class StitcherConfig(_Frozen):
     """Boundary-conditioned DiT-1D diffusion over H normalised states (VP-SDE, ε-prediction, inpainting)."""
+
+    LEGACY: ClassVar[dict[str, Any]] = {"input_fourier": 0}  # added 2026-12-23
 
     horizon: int = Field(26, ge=3, description="States per window H")
     denoiser: Literal["dit", "mlp"] = Field(
@@ -393,5 +401,20 @@ def canonical_json(model: BaseModel) -> str:
     return json.dumps(model.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
 
 
+def identity(model: BaseModel) -> dict[str, Any]:
+    """`model`'s JSON dump without the fields that hold their `LEGACY` value (nested models likewise): what
+    `config_hash` hashes. Models without a `LEGACY` table dump whole."""
+    dump = model.model_dump(mode="json")
+    legacy = getattr(type(model), "LEGACY", {})
+    out: dict[str, Any] = {}
+    for name, dumped in dump.items():  # the dump's keys: extra fields of a model that allows them included
+        value = getattr(model, name, None)
+        if name in legacy and value == legacy[name]:
+            continue
+        out[name] = identity(value) if isinstance(value, BaseModel) else dumped
+    return out
+
+
 def config_hash(model: BaseModel) -> str:
-    return hashlib.sha256(canonical_json(model).encode()).hexdigest()
+    """sha256 of the canonical JSON of `identity(model)`."""
+    return hashlib.sha256(json.dumps(identity(model), sort_keys=True, separators=(",", ":")).encode()).hexdigest()

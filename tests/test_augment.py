@@ -9,8 +9,9 @@ import pytest
 from typer.testing import CliRunner
 
 from scots_core import provenance
+from scots_core.agents.hd import HDConfig
 from scots_core.cli import app
-from scots_core.config import augment_spec, config_hash, parse_overrides
+from scots_core.config import augment_spec, config_hash, identity, parse_overrides
 from scots_core.datasets import save_npz
 
 runner = CliRunner()
@@ -26,6 +27,26 @@ def test_profiles_and_overrides():
     assert spec.stitch.beta == 4.0 and spec.embed.hidden == (32, 32)
     assert config_hash(spec) != config_hash(augment_spec("cpu"))
     assert config_hash(augment_spec("cpu")) == config_hash(augment_spec("cpu"))
+    # a field added later is left out of the hash at its legacy value: the hash is the one of the dump without it
+    # (what a config saved before the field existed dumps to), and at any other value it is another config
+    dump = spec.model_dump(mode="json")
+    del dump["stitcher"]["input_fourier"]
+    assert (
+        config_hash(spec)
+        == hashlib.sha256(json.dumps(dump, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    )
+    assert config_hash(type(spec).model_validate(dump)) == config_hash(spec)
+    fourier = augment_spec(
+        "cpu", overrides=parse_overrides(["stitch.beta=4", "embed.hidden=[32, 32]", "stitcher.input_fourier=4"])
+    )
+    assert config_hash(fourier) != config_hash(spec)
+    assert identity(fourier)["stitcher"]["input_fourier"] == 4 and "input_fourier" not in identity(spec)["stitcher"]
+    # a model without a LEGACY table (HD's config) dumps whole, its nested stitcher configs less the legacy field
+    hd = HDConfig()
+    hd_dump = hd.model_dump(mode="json")
+    for level in ("high", "low"):
+        del hd_dump[level]["input_fourier"]
+    assert identity(hd) == hd_dump
     with pytest.raises(ValueError, match="betta"):
         augment_spec("cpu", overrides=parse_overrides(["stitch.betta=4"]))
     with pytest.raises(ValueError, match="must look like"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import io
 from pathlib import Path
@@ -16,6 +17,7 @@ from scots_core.datasets import save_npz
 from service import repo, results
 from service.app import create_app
 from service.models import JobStatus
+from service.schemas import AugmentJob, TrainJob, spec_hash
 
 # every test runs on SQLite and on PostgreSQL (skipped where PostgreSQL is not installed)
 pytestmark = pytest.mark.usefixtures("db_backend")
@@ -54,6 +56,25 @@ def test_submit_is_idempotent_and_conflicts_on_a_different_body(client):
     assert clash.status_code == 409 and "Idempotency-Key 'mine'" in clash.json()["detail"]
     spec = a.json()["spec"]["generate"]
     assert spec["episodes"] == 4 and spec["episode_length"] == 201 and spec["action_noise"] == 0.5  # resolved
+
+
+def test_spec_hash_ignores_a_field_added_since_at_its_legacy_value():
+    """A job submitted before `stitcher.input_fourier` existed (its resolved spec lacks the field) hashes as the
+    same job today, for an augmentation and for HD's two levels; any other value, or another seed, is another job."""
+    name = "pointmaze-medium-stitch-v0.npz"
+    aug = AugmentJob(dataset_id="d").resolved(name)
+    old = copy.deepcopy(aug)
+    del old["augment"]["stitcher"]["input_fourier"]
+    assert spec_hash(old) == spec_hash(aug)
+    assert spec_hash(AugmentJob(dataset_id="d", seed=1).resolved(name)) != spec_hash(aug)
+    fourier = AugmentJob(dataset_id="d", overrides={"stitcher": {"input_fourier": 2}}).resolved(name)
+    assert spec_hash(fourier) != spec_hash(aug)
+    hd = TrainJob(agent="hd", dataset_ids=["d"]).resolved([name])
+    old_hd = copy.deepcopy(hd)
+    for level in ("high", "low"):
+        del old_hd["train"][level]["input_fourier"]
+    assert spec_hash(old_hd) == spec_hash(hd)
+    assert spec_hash(TrainJob(agent="hd", dataset_ids=["d"], seed=3).resolved([name])) != spec_hash(hd)
 
 
 @pytest.mark.parametrize(
