@@ -210,3 +210,17 @@ def test_augment_stopped_midway_resumes_where_it_stopped_and_gives_the_same_file
     with pytest.raises(RuntimeError, match="disk full"):
         aug.augment(data, other, spec)
     assert not any(other.iterdir())  # a failure leaves no stage folder and no artefact
+
+
+def test_config_hashes_of_the_shipped_profiles_are_pinned():
+    """The hashes name stage folders (a stopped augmentation resumes by them), cells and service jobs: a change
+    here orphans every stopped run and idempotency key made before it. When a profile's values change, that is
+    intended: update the pin. When only a field was added, give it a `LEGACY` value instead (config.identity).
+    The first pin is the hash of the spec recorded in the pointmaze manifests made before input_fourier existed."""
+    pins = {
+        ("cpu", "pointmaze-medium-stitch-v0.npz", 1): "466f197836eab12d",
+        ("cpu", "pointmaze-medium-stitch-v0.npz", 2): "67a8a48e16151231",
+        ("paper", "antmaze-large-stitch-v0.npz", 2): "bd089c7ad766171e",
+    }
+    got = {key: config_hash(augment_spec(key[0], dataset=key[1], overrides={"threads": key[2]}))[:16] for key in pins}
+    assert got == pins
