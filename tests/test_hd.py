@@ -260,6 +260,10 @@ def test_the_cpu_profile_runs_both_levels_on_the_mlp_denoiser_and_paper_keeps_th
         shape = (level.denoiser, level.d_model, level.depth, level.batch_size, level.steps)
         assert shape == ("mlp", 256, 3, 256, steps)
     assert (cpu.high.horizon, cpu.low.horizon) == (21, 26)
+    # on pointmaze the cpu high level also reads Fourier features of its subgoals; antmaze and paper do not
+    assert (cpu.high.input_fourier, cpu.low.input_fourier) == (4, 0)
+    assert agent_config("hd", "cpu", "antmaze-large-navigate-v0.npz").high.input_fourier == 0
+    assert agent_config("hd", "paper", "pointmaze-large-stitch-v0.npz").high.input_fourier == 0
     assert cpu.low.support_resolution == 0  # still never scored
     paper = agent_config("hd", "paper", "pointmaze-giant-stitch-v0.npz")
     assert (paper.high.denoiser, paper.low.denoiser, paper.high.horizon) == ("dit", "dit", 41)

@@ -71,9 +71,11 @@ def test_spec_hash_ignores_a_field_added_since_at_its_legacy_value():
     assert spec_hash(fourier) != spec_hash(aug)
     hd = TrainJob(agent="hd", dataset_ids=["d"]).resolved([name])
     old_hd = copy.deepcopy(hd)
-    for level in ("high", "low"):
-        del old_hd["train"][level]["input_fourier"]
+    del old_hd["train"]["low"]["input_fourier"]  # 0: the legacy value
     assert spec_hash(old_hd) == spec_hash(hd)
+    assert hd["train"]["high"]["input_fourier"] == 4  # the cpu profile's pointmaze high level: not legacy
+    del old_hd["train"]["high"]["input_fourier"]
+    assert spec_hash(old_hd) != spec_hash(hd)
     assert spec_hash(TrainJob(agent="hd", dataset_ids=["d"], seed=3).resolved([name])) != spec_hash(hd)
 
 

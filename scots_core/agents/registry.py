@@ -75,6 +75,12 @@ _HD_LEVEL_PROFILES: dict[str, dict[str, Any]] = {
 # seed 0, went 42 -> 82 % (docs/results/hd-plans.md)
 _HD_MLP_LEVEL: dict[str, Any] = {"denoiser": "mlp", "d_model": 256, "depth": 3, "batch_size": 256, "lr": 1e-3}
 _HD_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {**_HD_MLP_LEVEL, "steps": 20_000}, "smoke": {}}
+# What the high level changes on pointmaze data on top of that. cpu: the subgoals also enter as Fourier features
+# (sin/cos of 2^k·π·x, k < 4, of the normalised xy; StitcherConfig.input_fourier): on large SCoTS data subgoals in
+# walls 20.7 -> 16.6 % at 20k steps (what 6x the steps gave the raw-coordinate net), HD+SCoTS 38 ± 4 -> 65 ± 12 %,
+# HD on the original data 35 ± 5 -> 37 ± 4, medium unchanged (SCoTS 100 / 100 / 100 %, original seeds 0-1 60 / 60,
+# before 60 / 62) (docs/results/hd-plans.md, sessions 29-30). Not measured on antmaze, whose profile stays as it was.
+_HD_POINT_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"input_fourier": 4}, "smoke": {}}
 # What the low level changes on top of the level profile. cpu: the same residual MLP over the flattened 26 x 2
 # window instead of the DiT; the DiT's dense plans stepped 0.53 on average (max 2.28, the data's max 0.77), the
 # MLP's 0.15 (max 0.62), and with the MLP high level HD on medium SCoTS data, seed 0, best of 8, went 84 -> 92 %
@@ -120,6 +126,7 @@ def agent_config(
                 **HIGH_SUPPORT,
                 **level,
                 **_HD_HIGH_PROFILES[profile],
+                **(_HD_POINT_HIGH_PROFILES[profile] if kind is not None and kind.robot == "point" else {}),
             },
             "low": {"horizon": 26, **LEVEL_DEFAULTS, **level, **_HD_LOW_PROFILES[profile]},
             "controller": _merge(controller, agent_defaults(ctrl, kind)),
