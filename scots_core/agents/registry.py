@@ -78,8 +78,8 @@ _HD_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {**_HD_MLP_L
 # What the high level changes on pointmaze data on top of that. cpu: the subgoals also enter as Fourier features
 # (sin/cos of 2^k·π·x, k < 4, of the normalised xy; StitcherConfig.input_fourier): on large SCoTS data subgoals in
 # walls 20.7 -> 16.6 % at 20k steps (what 6x the steps gave the raw-coordinate net), HD+SCoTS 38 ± 4 -> 65 ± 12 %,
-# HD on the original data 35 ± 5 -> 37 ± 4, medium unchanged (SCoTS 100 / 100 / 100 %, original seeds 0-1 60 / 60,
-# before 60 / 62) (docs/results/hd-plans.md, sessions 29-30). Not measured on antmaze, whose profile stays as it was.
+# HD on the original data 35 ± 5 -> 37 ± 4, medium unchanged (SCoTS 100 / 100 / 100 %, original 60 / 60 / 60,
+# before 60 / 62 / 60) (docs/results/hd-plans.md, sessions 29-30). Not measured on antmaze: its profile is as it was.
 _HD_POINT_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"input_fourier": 4}, "smoke": {}}
 # What the low level changes on top of the level profile. cpu: the same residual MLP over the flattened 26 x 2
 # window instead of the DiT; the DiT's dense plans stepped 0.53 on average (max 2.28, the data's max 0.77), the
