@@ -397,24 +397,36 @@ def augment_spec(
     return AugmentSpec.model_validate(values)
 
 
+def _canonical(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, separators=(",", ":"))
+
+
 def canonical_json(model: BaseModel) -> str:
-    return json.dumps(model.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return _canonical(model.model_dump(mode="json"))
 
 
-def identity(model: BaseModel) -> dict[str, Any]:
-    """`model`'s JSON dump without the fields that hold their `LEGACY` value (nested models likewise): what
-    `config_hash` hashes. Models without a `LEGACY` table dump whole."""
-    dump = model.model_dump(mode="json")
+def _strip_legacy(model: BaseModel, dump: dict[str, Any]) -> dict[str, Any]:
     legacy = getattr(type(model), "LEGACY", {})
     out: dict[str, Any] = {}
     for name, dumped in dump.items():  # the dump's keys: extra fields of a model that allows them included
         value = getattr(model, name, None)
         if name in legacy and value == legacy[name]:
             continue
-        out[name] = identity(value) if isinstance(value, BaseModel) else dumped
+        out[name] = _strip_legacy(value, dumped) if isinstance(value, BaseModel) else dumped
     return out
+
+
+def identity(model: BaseModel) -> dict[str, Any]:
+    """`model`'s JSON dump without the fields that hold their `LEGACY` value (nested models likewise): what
+    `config_hash` hashes. Models without a `LEGACY` table dump whole."""
+    return _strip_legacy(model, model.model_dump(mode="json"))
+
+
+def canonical_hash(value: Any) -> str:
+    """sha256 of the canonical JSON (sorted keys, no spaces) of a JSON value."""
+    return hashlib.sha256(_canonical(value).encode()).hexdigest()
 
 
 def config_hash(model: BaseModel) -> str:
     """sha256 of the canonical JSON of `identity(model)`."""
-    return hashlib.sha256(json.dumps(identity(model), sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    return canonical_hash(identity(model))

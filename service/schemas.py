@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from scots_core.agents import AGENTS, agent_config
 from scots_core.agents.registry import config_model
-from scots_core.config import AugmentSpec, augment_spec, config_hash, identity
+from scots_core.config import AugmentSpec, augment_spec, canonical_hash, identity
 from scots_core.envs import parse_dataset_name, parse_env_id
 from scots_core.generate import default_generate_config
 
@@ -240,16 +240,12 @@ class JobRequest(BaseModel):
 def spec_hash(resolved: dict[str, Any]) -> str:
     """The config hash of a resolved job spec; its augmentation spec and agent config enter as their `identity`
     (a field added since, at its legacy value, leaves the hash of a job submitted before it unchanged)."""
-
-    class _Wrap(BaseModel):
-        model_config = ConfigDict(extra="allow")
-
     body = dict(resolved)
     if isinstance(body.get("augment"), dict):
         body["augment"] = identity(AugmentSpec.model_validate(body["augment"]))
     if isinstance(body.get("train"), dict):
         body["train"] = identity(config_model(body["train"]))
-    return config_hash(_Wrap(**body))
+    return canonical_hash(body)
 
 
 class StageProgress(BaseModel):
