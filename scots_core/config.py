@@ -62,7 +62,7 @@ class InvDynConfig(_Frozen):
 class StitcherConfig(_Frozen):
     """Boundary-conditioned DiT-1D diffusion over H normalised states (VP-SDE, ε-prediction, inpainting)."""
 
-    LEGACY: ClassVar[dict[str, Any]] = {"input_fourier": 0}  # added 2026-12-23
+    LEGACY: ClassVar[dict[str, Any]] = {"input_fourier": 0, "mask_fraction": 1.0}  # both added 2026-12-23
 
     horizon: int = Field(26, ge=3, description="States per window H")
     denoiser: Literal["dit", "mlp"] = Field(
@@ -89,6 +89,14 @@ class StitcherConfig(_Frozen):
     weight_decay: float = Field(1e-5, ge=0, description="AdamW weight decay")
     ema: float = Field(0.9999, ge=0, lt=1, description="EMA rate of the sampling weights, every step")
     mask_strategy: bool = Field(True, description="Arrive-then-stay augmentation: states after a random m := s_m")
+    mask_fraction: float = Field(
+        1.0,
+        gt=0,
+        le=1,
+        description="With mask_strategy: the share of training batches masked (each batch drawn masked with this "
+        "probability), so the model learns windows that keep moving at the data's pace as well as windows that "
+        "arrive and stay; 1 = every batch (the paper)",
+    )
     sample_steps: int = Field(20, gt=0, description="DDIM steps when sampling")
     temperature: float = Field(0.5, gt=0, description="Scale of the initial sampling noise")
     clip_denoised: bool = Field(

@@ -324,7 +324,8 @@ def train_stitcher(
         k = int(rng.integers(len(windows))) if len(windows) > 1 else 0  # one stride: the int's draws, unchanged
         rows = to_tensor(rng.choice(windows[k][1], size=cfg.batch_size), dev)[:, None] + offsets_dev[k]
         x0 = obs_dev[rows]
-        if cfg.mask_strategy:
+        # a share below 1 draws one uniform per batch first; at 1 the draws are the paper's exactly
+        if cfg.mask_strategy and (cfg.mask_fraction >= 1.0 or rng.random() < cfg.mask_fraction):
             x0 = apply_mask_strategy(x0, int(rng.integers(cfg.horizon - 1)))
         cond = None
         if frame_dev is not None:

@@ -30,7 +30,7 @@ def test_profiles_and_overrides():
     # a field added later is left out of the hash at its legacy value: the hash is the one of the dump without it
     # (what a config saved before the field existed dumps to), and at any other value it is another config
     dump = spec.model_dump(mode="json")
-    del dump["stitcher"]["input_fourier"]
+    del dump["stitcher"]["input_fourier"], dump["stitcher"]["mask_fraction"]
     assert (
         config_hash(spec)
         == hashlib.sha256(json.dumps(dump, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
@@ -41,12 +41,14 @@ def test_profiles_and_overrides():
     )
     assert config_hash(fourier) != config_hash(spec)
     assert identity(fourier)["stitcher"]["input_fourier"] == 4 and "input_fourier" not in identity(spec)["stitcher"]
-    # a model without a LEGACY table (HD's config) dumps whole, its nested stitcher configs less the legacy field
+    # HD's config and its nested stitcher configs each leave out their own legacy fields
     hd = HDConfig()
     hd_dump = hd.model_dump(mode="json")
     for level in ("high", "low"):
-        del hd_dump[level]["input_fourier"]
+        del hd_dump[level]["input_fourier"], hd_dump[level]["mask_fraction"]
+    del hd_dump["cut_at_goal"]
     assert identity(hd) == hd_dump
+    assert identity(hd.model_copy(update={"cut_at_goal": True}))["cut_at_goal"] is True
     with pytest.raises(ValueError, match="betta"):
         augment_spec("cpu", overrides=parse_overrides(["stitch.betta=4"]))
     with pytest.raises(ValueError, match="must look like"):

@@ -41,6 +41,38 @@ def test_mask_strategy_arrives_then_stays():
     np.testing.assert_array_equal(y[0, 3:], x[0, 2:3].expand(3, 2))
 
 
+def test_mask_fraction_masks_that_share_of_the_batches(monkeypatch):
+    """At 1 every batch is masked and the draws are the paper's; below 1 one uniform per batch decides."""
+    import scots_core.diffusion as diffusion
+    from scots_core.datasets import Dataset
+
+    obs = np.random.default_rng(0).normal(size=(60, 2)).astype(np.float32)
+    terminals = np.zeros(60, np.float32)
+    terminals[29::30] = 1
+    ds = Dataset(obs, np.zeros_like(obs), terminals)
+    norm = Normalizer.fit(obs)
+    masked: list[int] = []
+    real = diffusion.apply_mask_strategy
+
+    def counting(x0, m):
+        masked.append(m)
+        return real(x0, m)
+
+    monkeypatch.setattr(diffusion, "apply_mask_strategy", counting)
+    cfg = TINY.model_copy(update={"steps": 400})
+    runs = {}
+    for frac in (1.0, 0.25):
+        masked.clear()
+        runs[frac] = (train_stitcher(ds, norm, cfg.model_copy(update={"mask_fraction": frac}), seed=0), list(masked))
+    assert len(runs[1.0][1]) == 400 and all(0 <= m < cfg.horizon - 1 for m in runs[1.0][1])
+    assert 60 < len(runs[0.25][1]) < 140  # binomial(400, 0.25): 100 ± 8.7
+    legacy = train_stitcher(ds, norm, cfg, seed=0)  # the field's default is the legacy behaviour, draw for draw
+    for a, b in zip(legacy.model.ema.parameters(), runs[1.0][0].model.ema.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="mask_fraction"):
+        StitcherConfig(mask_fraction=0.0)
+
+
 def test_loss_only_counts_free_entries():
     torch.manual_seed(0)
     model = build_dit(2, TINY)

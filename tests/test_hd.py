@@ -10,7 +10,13 @@ import torch
 
 from scots_core.agents import agent_config
 from scots_core.agents.common import GCAgent
-from scots_core.agents.hd import HDPlanner, fitted_high_horizon, train_hd_diffusers, with_planning
+from scots_core.agents.hd import (
+    HDPlanner,
+    cut_plans_at_goal,
+    fitted_high_horizon,
+    train_hd_diffusers,
+    with_planning,
+)
 from scots_core.datasets import Dataset, XYSupport
 
 
@@ -226,6 +232,33 @@ def test_plan_selection_follows_the_drawn_plan_least_outside_the_support(hd_mode
     chosen = planner.plan(start, goal, np.random.default_rng(3))
     np.testing.assert_array_equal(chosen, drawn[int(np.argmin(scores))])
     assert high.support.path_outside_fraction(chosen[None])[0] == scores.min()
+
+
+def test_cut_at_goal_makes_a_plan_arrive_at_its_first_point_near_the_goal_and_stay(hd_models):
+    # two plans to the goal (10, 0): one passes within 1.0 of it at point 12 and loops back to it at the end,
+    # one comes near only at its end; points 0..20 along x, then back
+    loop = np.stack([np.r_[np.arange(0.0, 15.0), np.arange(14.0, 8.0, -1.0)], np.zeros(21)], -1)
+    late = np.stack([np.linspace(0.0, 10.0, 21), np.full(21, 3.0)], -1)
+    late[-1] = [10.0, 0.0]
+    goals = np.array([[10.0, 0.0], [10.0, 0.0]])
+    cut = cut_plans_at_goal(np.stack([loop, late]), goals, 1.0)
+    # loop: points 9, 10, 11 are within 1.0 of x = 10; from 9 on every point is the goal
+    np.testing.assert_array_equal(cut[0, :9], loop[:9])
+    np.testing.assert_array_equal(cut[0, 9:], np.repeat(goals[:1], 12, 0))
+    np.testing.assert_array_equal(cut[1], late)  # only its last point is near: unchanged
+    np.testing.assert_array_equal(loop[:, 0], np.r_[np.arange(0.0, 15.0), np.arange(14.0, 8.0, -1.0)])  # no aliasing
+    # the planner cuts what it samples (so selection judges the cut plans) only when asked to
+    _, high, low, cfg = hd_models
+    start, goal = np.array([1.3, 0.7]), np.array([4.0, 1.0])
+    cfg = with_planning(cfg, {"goal_tol": 5.0})  # the smoke planner's plans leap about: a wide enough tolerance
+    plain = HDPlanner(high, low, _Recorder(), cfg).plan_batch(start[None], goal[None], np.random.default_rng(0))
+    cutting = HDPlanner(high, low, _Recorder(), with_planning(cfg, {"cut_at_goal": True}))
+    got = cutting.plan_batch(start[None], goal[None], np.random.default_rng(0))
+    np.testing.assert_array_equal(got, cut_plans_at_goal(plain, goal[None], cfg.goal_tol))
+    near = np.linalg.norm(plain[0] - goal, axis=-1) <= cfg.goal_tol
+    assert near[:-1].any()  # the smoke plan passes near the goal early, so the cut changes something
+    first = int(near.argmax())
+    np.testing.assert_allclose(got[0, first:], np.repeat(goal[None], len(got[0]) - first, 0), atol=1e-6)
 
 
 def test_plan_selection_needs_a_support():

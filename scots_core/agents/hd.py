@@ -23,13 +23,17 @@ subgoal in a wall can never be reached, and the controller would push against th
 With `project_support`, sampling itself is constrained (a projected diffusion sampler): at every DDIM step the
 predicted clean plan's points outside the xy support are moved into the nearest supported square before the
 next step, so the rest of the plan is denoised around them (the high level's subgoals, or both levels).
+With `cut_at_goal`, every sampled plan arrives, then stays: from its first point within `goal_tol` of the goal
+on, every point is the goal itself. A planner trained without "arrive, then stay" windows (high.mask_strategy
+off) spends a whole plan's length moving, so a goal nearer than that is passed and reached again by a loop;
+the cut stops the controller there. Plan selection judges the cut plans.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -61,12 +65,15 @@ PLANNING_FIELDS: tuple[str, ...] = (
     "skip_outside",
     "project_support",
     "plan_select",
+    "cut_at_goal",
 )
 ControllerConfig = Annotated[GCIQLConfig | CRLConfig, Field(discriminator="agent")]
 
 
 class HDConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
+    # field -> the value that reproduces the behaviour from before the field was added (config.identity)
+    LEGACY: ClassVar[dict[str, Any]] = {"cut_at_goal": False}  # added 2026-12-23
 
     agent: Literal["hd"] = Field("hd", description="Agent name")
     high: StitcherConfig = Field(
@@ -116,6 +123,11 @@ class HDConfig(BaseModel):
         description="Which of the plan_samples plans is followed: 'support', the one least outside the data's xy "
         "support; 'value', the one whose consecutive subgoals the controller's own value V(s, g) rates easiest "
         "to reach (summed over the plan; GCIQL controllers)",
+    )
+    cut_at_goal: bool = Field(
+        False,
+        description="Cut every sampled plan at its first point within goal_tol of the goal: from there on it "
+        "stays at the goal (for a high level trained without the mask strategy). False = the paper",
     )
     threads: int = Field(2, gt=0, description="torch threads while training")
 
@@ -237,7 +249,8 @@ class HDPlanner:
         low = replace(self.low, support=self.support()) if mode == "all" else self.low  # the levels share one xy
         seg = low.sample(sub[:, :-1].reshape(-1, 2), sub[:, 1:].reshape(-1, 2), rng, project=mode == "all")
         seg = seg.reshape(b, h - 1, -1, 2)
-        return np.concatenate([seg[:, :, :-1].reshape(b, -1, 2), sub[:, -1:]], axis=1)
+        plans = np.concatenate([seg[:, :, :-1].reshape(b, -1, 2), sub[:, -1:]], axis=1)
+        return cut_plans_at_goal(plans, goal_xy, self.cfg.goal_tol) if self.cfg.cut_at_goal else plans
 
     def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
         self.goal, self.rng, self.t = np.asarray(goal, np.float64), rng, 0
@@ -267,6 +280,18 @@ class HDPlanner:
         with torch.inference_mode():
             o = to_tensor(np.asarray(obs, np.float32)[None], dev)
             return to_numpy(self.controller.act(o, to_tensor(sub_goal[None], dev))[0]).astype(np.float64)
+
+
+def cut_plans_at_goal(plans: np.ndarray, goal_xy: np.ndarray, tol: float) -> np.ndarray:
+    """[B, T, 2] plans, [B, 2] goals -> the plans with every point from the first within `tol` of its goal on
+    replaced by the goal (a plan that never comes that close is unchanged)."""
+    plans = np.array(plans, copy=True)
+    goal_xy = np.asarray(goal_xy, plans.dtype)
+    near = np.linalg.norm(plans - goal_xy[:, None], axis=-1) <= tol  # [B, T]
+    first = np.where(near.any(1), near.argmax(1), plans.shape[1])  # [B]; T = never
+    after = np.arange(plans.shape[1])[None] >= first[:, None]
+    plans[after] = np.broadcast_to(goal_xy[:, None], plans.shape)[after]
+    return plans
 
 
 def with_planning(cfg: HDConfig, planning: dict[str, Any]) -> HDConfig:
