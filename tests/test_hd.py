@@ -292,15 +292,26 @@ def test_the_cpu_profile_runs_both_levels_on_the_mlp_denoiser_and_paper_keeps_th
     for level, steps in ((cpu.high, 20_000), (cpu.low, 10_000)):
         shape = (level.denoiser, level.d_model, level.depth, level.batch_size, level.steps)
         assert shape == ("mlp", 256, 3, 256, steps)
-    # on pointmaze the cpu high level also reads Fourier features of its subgoals and is masked on half its
-    # batches, over 1.5x the paper's subgoal intervals; antmaze and paper do not
-    assert (cpu.high.horizon, cpu.low.horizon) == (31, 26)
-    assert (cpu.high.input_fourier, cpu.low.input_fourier) == (4, 0)
-    assert (cpu.high.mask_fraction, cpu.low.mask_fraction, cpu.cut_at_goal) == (0.5, 1.0, False)
+    # on pointmaze the cpu high level also reads Fourier features of its subgoals; on large and giant it is also
+    # masked on half its batches, over 1.5x the paper's subgoal intervals; antmaze and paper do neither
+    assert (cpu.high.horizon, cpu.low.horizon) == (21, 26)
+    assert (cpu.high.input_fourier, cpu.low.input_fourier, cpu.high.mask_fraction, cpu.cut_at_goal) == (
+        4,
+        0,
+        1.0,
+        False,
+    )
+    large = agent_config("hd", "cpu", "pointmaze-large-stitch-v0.npz")
+    assert (large.high.horizon, large.high.input_fourier, large.high.mask_fraction, large.low.mask_fraction) == (
+        31,
+        4,
+        0.5,
+        1.0,
+    )
     assert agent_config("hd", "cpu", "pointmaze-giant-stitch-v0.npz").high.horizon == 61
     ant = agent_config("hd", "cpu", "antmaze-large-explore-v0.npz")
     assert (ant.high.horizon, ant.high.input_fourier, ant.high.mask_fraction, ant.cut_at_goal) == (41, 0, 1.0, False)
-    assert agent_config("hd", "cpu", "antmaze-medium-stitch-v0.npz").high.horizon == 21
+    assert agent_config("hd", "cpu", "antmaze-large-stitch-v0.npz").high.horizon == 21
     paper_point = agent_config("hd", "paper", "pointmaze-large-stitch-v0.npz")
     assert (paper_point.high.horizon, paper_point.high.input_fourier, paper_point.high.mask_fraction) == (21, 0, 1.0)
     assert not paper_point.cut_at_goal

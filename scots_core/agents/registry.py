@@ -80,16 +80,16 @@ _HD_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {**_HD_MLP_L
 # walls 20.7 -> 16.6 % at 20k steps (what 6x the steps gave the raw-coordinate net), HD+SCoTS 38 ± 4 -> 65 ± 12 %,
 # HD on the original data 35 ± 5 -> 37 ± 4, medium unchanged (SCoTS 100 / 100 / 100 %, original 60 / 60 / 60,
 # before 60 / 62 / 60) (docs/results/hd-plans.md, sessions 29-30). Not measured on antmaze: its profile is as it was.
-# And (session 31) the mask strategy on half the batches, over 1.5x the paper's subgoal intervals (31 subgoals
-# where it has 21, 61 where 41): with the mask on every batch a plan steps about half the data's pace, so 21
-# subgoals reach half of large's longest route (task 2, never solved); without it plans keep the pace but loop
-# round a near goal (0 of 50). Half the batches keep both (docs/results/hd-plans.md, session 31).
-_HD_POINT_HIGH_PROFILES: dict[str, dict[str, Any]] = {
-    "paper": {},
-    "cpu": {"input_fourier": 4, "mask_fraction": 0.5},
-    "smoke": {},
-}
-_HD_POINT_SUBGOAL_SCALE: dict[str, float] = {"paper": 1.0, "cpu": 1.5, "smoke": 1.0}
+_HD_POINT_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"input_fourier": 4}, "smoke": {}}
+# And on pointmaze large and giant (session 31): the mask strategy on half the batches, over 1.5x the paper's subgoal
+# intervals (31 subgoals where it has 21, 61 where 41). Masked on every batch a plan steps about half the data's
+# pace, so 21 subgoals reach half of large's longest route (task 2, never solved); never masked, plans keep the
+# pace but loop round a near goal (0 of 50). Half the batches keep both: HD+SCoTS on large 65 ± 12 -> 82 ± 0 %
+# (task 2, 19 BFS cells, 0 -> 30 of 30), on the original data 37 ± 4 either way. Not on medium, whose routes are
+# short: the longer plans detour there (HD+SCoTS seed 0 100 -> 84 %) (docs/results/hd-plans.md, session 31).
+_HD_LONG_MAZES: tuple[str, ...] = ("large", "giant")
+_HD_LONG_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"mask_fraction": 0.5}, "smoke": {}}
+_HD_LONG_SUBGOAL_SCALE: dict[str, float] = {"paper": 1.0, "cpu": 1.5, "smoke": 1.0}
 # What the low level changes on top of the level profile. cpu: the same residual MLP over the flattened 26 x 2
 # window instead of the DiT; the DiT's dense plans stepped 0.53 on average (max 2.28, the data's max 0.77), the
 # MLP's 0.15 (max 0.62), and with the MLP high level HD on medium SCoTS data, seed 0, best of 8, went 84 -> 92 %
@@ -129,7 +129,8 @@ def agent_config(
             raise UnknownNameError(f"unknown HD controller '{ctrl}' (expected one of {', '.join(CONTROLLER_TRACKING)})")
         controller = {"agent": ctrl, **_GC_PROFILES[profile], **_AGENT_PROFILE_EXTRA.get(ctrl, {}).get(profile, {})}
         point = kind is not None and kind.robot == "point"
-        intervals = (hd_high_horizon(kind) - 1) * (_HD_POINT_SUBGOAL_SCALE[profile] if point else 1.0)
+        long_maze = point and kind is not None and kind.maze in _HD_LONG_MAZES
+        intervals = (hd_high_horizon(kind) - 1) * (_HD_LONG_SUBGOAL_SCALE[profile] if long_maze else 1.0)
         values: dict[str, Any] = {
             "high": {
                 "horizon": int(intervals) + 1,
@@ -138,6 +139,7 @@ def agent_config(
                 **level,
                 **_HD_HIGH_PROFILES[profile],
                 **(_HD_POINT_HIGH_PROFILES[profile] if point else {}),
+                **(_HD_LONG_HIGH_PROFILES[profile] if long_maze else {}),
             },
             "low": {"horizon": 26, **LEVEL_DEFAULTS, **level, **_HD_LOW_PROFILES[profile]},
             "controller": _merge(controller, agent_defaults(ctrl, kind)),
