@@ -235,8 +235,8 @@ def test_plan_selection_follows_the_drawn_plan_least_outside_the_support(hd_mode
 
 
 def test_cut_at_goal_makes_a_plan_arrive_at_its_first_point_near_the_goal_and_stay(hd_models):
-    # two plans to the goal (10, 0): one passes within 1.0 of it at point 12 and loops back to it at the end,
-    # one comes near only at its end; points 0..20 along x, then back
+    # two 21-point plans to the goal (10, 0): one walks x = 0..14 through it and comes back to x = 9 (a loop),
+    # one comes near it only at its end
     loop = np.stack([np.r_[np.arange(0.0, 15.0), np.arange(14.0, 8.0, -1.0)], np.zeros(21)], -1)
     late = np.stack([np.linspace(0.0, 10.0, 21), np.full(21, 3.0)], -1)
     late[-1] = [10.0, 0.0]

@@ -26,7 +26,9 @@ next step, so the rest of the plan is denoised around them (the high level's sub
 With `cut_at_goal`, every sampled plan arrives, then stays: from its first point within `goal_tol` of the goal
 on, every point is the goal itself. A planner trained without "arrive, then stay" windows (high.mask_strategy
 off) spends a whole plan's length moving, so a goal nearer than that is passed and reached again by a loop;
-the cut stops the controller there. Plan selection judges the cut plans.
+the cut stops the controller there. Plan selection judges the cut plans. (Measured on pointmaze large it
+changes little: such a planner's loops rarely pass the goal, and one trained with high.mask_fraction = 0.5
+already stops; docs/results/hd-plans.md, session 31.)
 """
 
 from __future__ import annotations
