@@ -293,7 +293,7 @@ def test_the_cpu_profile_runs_both_levels_on_the_mlp_denoiser_and_paper_keeps_th
         shape = (level.denoiser, level.d_model, level.depth, level.batch_size, level.steps)
         assert shape == ("mlp", 256, 3, 256, steps)
     # on pointmaze the cpu high level also reads Fourier features of its subgoals; on large and giant it is also
-    # masked on half its batches, over 1.5x the paper's subgoal intervals; antmaze and paper do neither
+    # masked on half its batches, and on large over 1.5x the paper's subgoal intervals; antmaze and paper do neither
     assert (cpu.high.horizon, cpu.low.horizon) == (21, 26)
     assert (cpu.high.input_fourier, cpu.low.input_fourier, cpu.high.mask_fraction, cpu.cut_at_goal) == (
         4,
@@ -308,7 +308,8 @@ def test_the_cpu_profile_runs_both_levels_on_the_mlp_denoiser_and_paper_keeps_th
         0.5,
         1.0,
     )
-    assert agent_config("hd", "cpu", "pointmaze-giant-stitch-v0.npz").high.horizon == 61
+    giant = agent_config("hd", "cpu", "pointmaze-giant-stitch-v0.npz")
+    assert (giant.high.horizon, giant.high.input_fourier, giant.high.mask_fraction) == (41, 4, 0.5)
     ant = agent_config("hd", "cpu", "antmaze-large-explore-v0.npz")
     assert (ant.high.horizon, ant.high.input_fourier, ant.high.mask_fraction, ant.cut_at_goal) == (41, 0, 1.0, False)
     assert agent_config("hd", "cpu", "antmaze-large-stitch-v0.npz").high.horizon == 21

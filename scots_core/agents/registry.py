@@ -81,15 +81,16 @@ _HD_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {**_HD_MLP_L
 # HD on the original data 35 ± 5 -> 37 ± 4, medium unchanged (SCoTS 100 / 100 / 100 %, original 60 / 60 / 60,
 # before 60 / 62 / 60) (docs/results/hd-plans.md, sessions 29-30). Not measured on antmaze: its profile is as it was.
 _HD_POINT_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"input_fourier": 4}, "smoke": {}}
-# And on pointmaze large and giant (session 31): the mask strategy on half the batches, over 1.5x the paper's subgoal
-# intervals (31 subgoals where it has 21, 61 where 41). Masked on every batch a plan steps about half the data's
-# pace, so 21 subgoals reach half of large's longest route (task 2, never solved); never masked, plans keep the
-# pace but loop round a near goal (0 of 50). Half the batches keep both: HD+SCoTS on large 65 ± 12 -> 82 ± 0 %
-# (task 2, 19 BFS cells, 0 -> 30 of 30), on the original data 37 ± 4 either way. Not on medium, whose routes are
-# short: the longer plans detour there (HD+SCoTS seed 0 100 -> 84 %) (docs/results/hd-plans.md, session 31).
+# And on pointmaze large and giant (session 31): the mask strategy on half the batches. Masked on every batch a plan
+# steps about half the data's pace, so 21 subgoals reach half of large's longest route (task 2, never solved); never
+# masked, plans keep the pace but loop round a near goal (0 of 50). Half the batches keep both. On large also over
+# 1.5x the paper's subgoal intervals (31 subgoals where it has 21): HD+SCoTS 65 ± 12 -> 82 ± 0 % (task 2, 19 BFS
+# cells, 0 -> 30 of 30), on the original data 37 ± 4 either way. Giant keeps the paper's 41 (session 32): over 61
+# its plans detour (2.6x the BFS distance, seed 0 30 %), over 41 seed 0 reaches 72 %. Not on medium, whose routes
+# are short: the longer plans detour there (HD+SCoTS seed 0 100 -> 84 %) (docs/results/hd-plans.md).
 _HD_LONG_MAZES: tuple[str, ...] = ("large", "giant")
 _HD_LONG_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"mask_fraction": 0.5}, "smoke": {}}
-_HD_LONG_SUBGOAL_SCALE: dict[str, float] = {"paper": 1.0, "cpu": 1.5, "smoke": 1.0}
+_HD_SUBGOAL_SCALE: dict[str, dict[str, float]] = {"cpu": {"large": 1.5}}  # profile -> maze -> factor (default 1)
 # What the low level changes on top of the level profile. cpu: the same residual MLP over the flattened 26 x 2
 # window instead of the DiT; the DiT's dense plans stepped 0.53 on average (max 2.28, the data's max 0.77), the
 # MLP's 0.15 (max 0.62), and with the MLP high level HD on medium SCoTS data, seed 0, best of 8, went 84 -> 92 %
@@ -130,7 +131,8 @@ def agent_config(
         controller = {"agent": ctrl, **_GC_PROFILES[profile], **_AGENT_PROFILE_EXTRA.get(ctrl, {}).get(profile, {})}
         point = kind is not None and kind.robot == "point"
         long_maze = point and kind is not None and kind.maze in _HD_LONG_MAZES
-        intervals = (hd_high_horizon(kind) - 1) * (_HD_LONG_SUBGOAL_SCALE[profile] if long_maze else 1.0)
+        scale = _HD_SUBGOAL_SCALE.get(profile, {}).get(kind.maze, 1.0) if point and kind is not None else 1.0
+        intervals = (hd_high_horizon(kind) - 1) * scale
         values: dict[str, Any] = {
             "high": {
                 "horizon": int(intervals) + 1,
