@@ -88,9 +88,11 @@ _HD_POINT_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"inpu
 # cells, 0 -> 30 of 30), on the original data 37 ± 4 either way. Giant keeps the paper's 41 (session 32): over 61
 # its plans detour (2.6x the BFS distance, seed 0 30 %), over 41 seed 0 reaches 72 %. Not on medium, whose routes
 # are short: the longer plans detour there (HD+SCoTS seed 0 100 -> 84 %) (docs/results/hd-plans.md).
-_HD_LONG_MAZES: tuple[str, ...] = ("large", "giant")
-_HD_LONG_HIGH_PROFILES: dict[str, dict[str, Any]] = {"paper": {}, "cpu": {"mask_fraction": 0.5}, "smoke": {}}
-_HD_SUBGOAL_SCALE: dict[str, dict[str, float]] = {"cpu": {"large": 1.5}}  # profile -> maze -> factor (default 1)
+# profile -> pointmaze size -> what its high level changes, and the factor on the paper's subgoal intervals
+_HD_POINT_MAZE_HIGH: dict[str, dict[str, dict[str, Any]]] = {
+    "cpu": {"large": {"mask_fraction": 0.5}, "giant": {"mask_fraction": 0.5}}
+}
+_HD_SUBGOAL_SCALE: dict[str, dict[str, float]] = {"cpu": {"large": 1.5}}
 # What the low level changes on top of the level profile. cpu: the same residual MLP over the flattened 26 x 2
 # window instead of the DiT; the DiT's dense plans stepped 0.53 on average (max 2.28, the data's max 0.77), the
 # MLP's 0.15 (max 0.62), and with the MLP high level HD on medium SCoTS data, seed 0, best of 8, went 84 -> 92 %
@@ -130,9 +132,8 @@ def agent_config(
             raise UnknownNameError(f"unknown HD controller '{ctrl}' (expected one of {', '.join(CONTROLLER_TRACKING)})")
         controller = {"agent": ctrl, **_GC_PROFILES[profile], **_AGENT_PROFILE_EXTRA.get(ctrl, {}).get(profile, {})}
         point = kind is not None and kind.robot == "point"
-        long_maze = point and kind is not None and kind.maze in _HD_LONG_MAZES
-        scale = _HD_SUBGOAL_SCALE.get(profile, {}).get(kind.maze, 1.0) if point and kind is not None else 1.0
-        intervals = (hd_high_horizon(kind) - 1) * scale
+        maze = kind.maze if kind is not None and point else None
+        intervals = (hd_high_horizon(kind) - 1) * _HD_SUBGOAL_SCALE.get(profile, {}).get(maze or "", 1.0)
         values: dict[str, Any] = {
             "high": {
                 "horizon": int(intervals) + 1,
@@ -141,7 +142,7 @@ def agent_config(
                 **level,
                 **_HD_HIGH_PROFILES[profile],
                 **(_HD_POINT_HIGH_PROFILES[profile] if point else {}),
-                **(_HD_LONG_HIGH_PROFILES[profile] if long_maze else {}),
+                **_HD_POINT_MAZE_HIGH.get(profile, {}).get(maze or "", {}),
             },
             "low": {"horizon": 26, **LEVEL_DEFAULTS, **level, **_HD_LOW_PROFILES[profile]},
             "controller": _merge(controller, agent_defaults(ctrl, kind)),
