@@ -46,9 +46,10 @@ def test_profiles_and_overrides():
     hd_dump = hd.model_dump(mode="json")
     for level in ("high", "low"):
         del hd_dump[level]["input_fourier"], hd_dump[level]["mask_fraction"]
-    del hd_dump["cut_at_goal"]
+    del hd_dump["cut_at_goal"], hd_dump["arrive_tol"]
     assert identity(hd) == hd_dump
     assert identity(hd.model_copy(update={"cut_at_goal": True}))["cut_at_goal"] is True
+    assert identity(hd.model_copy(update={"arrive_tol": 2.0}))["arrive_tol"] == 2.0
     with pytest.raises(ValueError, match="betta"):
         augment_spec("cpu", overrides=parse_overrides(["stitch.betta=4"]))
     with pytest.raises(ValueError, match="must look like"):

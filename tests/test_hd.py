@@ -12,6 +12,7 @@ from scots_core.agents import agent_config
 from scots_core.agents.common import GCAgent
 from scots_core.agents.hd import (
     HDPlanner,
+    arrival_index,
     cut_plans_at_goal,
     fitted_high_horizon,
     train_hd_diffusers,
@@ -259,6 +260,48 @@ def test_cut_at_goal_makes_a_plan_arrive_at_its_first_point_near_the_goal_and_st
     assert near[:-1].any()  # the smoke plan passes near the goal early, so the cut changes something
     first = int(near.argmax())
     np.testing.assert_allclose(got[0, first:], np.repeat(goal[None], len(got[0]) - first, 0), atol=1e-6)
+
+
+def test_plan_select_arrival_follows_the_plan_that_arrives_soonest_for_the_least_support(hd_models):
+    # data fills a 10 x 1 corridor; the goal is at its far end. 21-point plans along it:
+    g = np.arange(0.0, 10.0, 0.05)
+    corridor = np.stack(np.meshgrid(g, np.arange(0.0, 1.0, 0.05)), -1).reshape(-1, 2)
+    support = XYSupport.fit(corridor, resolution=0.5)
+    t, goal = 21, np.array([9.5, 0.5])
+    late = np.stack([np.linspace(0.5, 9.5, t), np.full(t, 0.5)], -1)  # walks there: x >= 8.5 from point 18
+    looped = late.copy()  # within 1 by point 9 (x = 8.6), there at 10, back to x = 5.9 and returns
+    looped[:11, 0] = np.linspace(0.5, 9.5, 11)
+    looped[11:, 0] = np.r_[np.linspace(9.1, 5.9, 5), np.linspace(6.3, 9.5, 5)]
+    leap = np.repeat(goal[None], t, 0)  # there by point 5, over a 2-unit-high wall it has no data above
+    leap[0], leap[1:5] = late[0], [5.0, 3.0]
+    plans = np.stack([late, looped, leap])
+    np.testing.assert_array_equal(arrival_index(plans, 1.0), [18, 9, 5])
+    np.testing.assert_array_equal(arrival_index(plans, 0.1), [20, 10, 5])
+    outside = support.path_outside_fraction(plans)
+    assert outside[0] == outside[1] == 0.0 and outside[2] > 0.5
+    _, high, low, cfg = hd_models
+    high = dataclasses.replace(high, support=support)
+    pick = {
+        sel: HDPlanner(high, low, _Recorder(), with_planning(cfg, {"plan_select": sel, "plan_samples": 3}))
+        for sel in ("support", "arrival")
+    }
+    # support alone ties the two corridor plans and keeps the first drawn; arrival takes the loop's earlier
+    # arrival (9 vs 18) and not the leap's (5 + more than half of 21 outside)
+    assert pick["support"].best(plans) == 0 and pick["arrival"].best(plans) == 1
+    assert pick["arrival"].best(plans[[0, 2]]) == 0
+    # a wider arrival radius (not the pointer's goal_tol) decides both the score and the cut
+    wide = HDPlanner(high, low, _Recorder(), with_planning(cfg, {"plan_select": "arrival", "arrive_tol": 4.0}))
+    assert (wide.arrive_radius, wide.cfg.goal_tol) == (4.0, cfg.goal_tol)
+    assert arrival_index(plans, 4.0)[0] == 12  # x >= 5.5
+    assert wide.best(plans[[0, 2]]) == 0  # leap still pays for its wall
+    start, goal2 = np.array([1.3, 0.7]), np.array([4.0, 1.0])
+    plain = HDPlanner(high, low, _Recorder(), cfg).plan_batch(start[None], goal2[None], np.random.default_rng(0))
+    cutting = HDPlanner(high, low, _Recorder(), with_planning(cfg, {"cut_at_goal": True, "arrive_tol": 5.0}))
+    got = cutting.plan_batch(start[None], goal2[None], np.random.default_rng(0))
+    np.testing.assert_array_equal(got, cut_plans_at_goal(plain, goal2[None], 5.0))
+    with pytest.raises(ValueError, match="plan_select=arrival weighs plans by the data's xy support"):
+        bare = cfg.model_copy(update={"high": cfg.high.model_copy(update={"support_resolution": 0})})
+        with_planning(bare, {"plan_select": "arrival"})
 
 
 def test_plan_selection_needs_a_support():

@@ -28,7 +28,13 @@ on, every point is the goal itself. A planner trained without "arrive, then stay
 off) spends a whole plan's length moving, so a goal nearer than that is passed and reached again by a loop;
 the cut stops the controller there. Plan selection judges the cut plans. (Measured on pointmaze large it
 changes little: such a planner's loops rarely pass the goal, and one trained with high.mask_fraction = 0.5
-already stops; docs/results/hd-plans.md, session 31.)
+already stops; docs/results/hd-plans.md, session 31.) `arrive_tol` widens the cut's radius alone (the pointer
+keeps goal_tol): a plan that crosses the goal's cell off its centre has arrived too.
+With plan_select=arrival, the followed plan is the one that arrives soonest for the least support: its score is
+the index of its first point within `arrive_tol` of the goal (its last point at the latest) plus the
+fraction of its path outside the xy support times its length, lowest first. Near the goal this picks the plan
+that goes there rather than the one that fills its length with a loop; far from it, where every plan arrives at
+its end, support decides as with plan_select=support.
 """
 
 from __future__ import annotations
@@ -68,6 +74,7 @@ PLANNING_FIELDS: tuple[str, ...] = (
     "project_support",
     "plan_select",
     "cut_at_goal",
+    "arrive_tol",
 )
 ControllerConfig = Annotated[GCIQLConfig | CRLConfig, Field(discriminator="agent")]
 
@@ -75,7 +82,7 @@ ControllerConfig = Annotated[GCIQLConfig | CRLConfig, Field(discriminator="agent
 class HDConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
     # field -> the value that reproduces the behaviour from before the field was added (config.identity)
-    LEGACY: ClassVar[dict[str, Any]] = {"cut_at_goal": False}  # added 2026-12-23
+    LEGACY: ClassVar[dict[str, Any]] = {"cut_at_goal": False, "arrive_tol": None}  # 2026-12-23, 2026-12-24
 
     agent: Literal["hd"] = Field("hd", description="Agent name")
     high: StitcherConfig = Field(
@@ -120,21 +127,30 @@ class HDConfig(BaseModel):
         "the data's xy support into the nearest supported square ('subgoals': the high level's; 'all': both "
         "levels'; needs high.support_resolution > 0). 'none' = the paper",
     )
-    plan_select: Literal["support", "value"] = Field(
+    plan_select: Literal["support", "value", "arrival"] = Field(
         "support",
         description="Which of the plan_samples plans is followed: 'support', the one least outside the data's xy "
         "support; 'value', the one whose consecutive subgoals the controller's own value V(s, g) rates easiest "
-        "to reach (summed over the plan; GCIQL controllers)",
+        "to reach (summed over the plan; GCIQL controllers); 'arrival', the one that comes within arrive_tol of "
+        "the goal soonest, each point of its length outside the support counting as one step later",
     )
     cut_at_goal: bool = Field(
         False,
         description="Cut every sampled plan at its first point within goal_tol of the goal: from there on it "
         "stays at the goal (for a high level trained without the mask strategy). False = the paper",
     )
+    arrive_tol: float | None = Field(
+        None,
+        gt=0,
+        description="Radius around the goal within which a plan has arrived (cut_at_goal, plan_select=arrival); "
+        "the pointer keeps goal_tol. None = goal_tol",
+    )
     threads: int = Field(2, gt=0, description="torch threads while training")
 
     @model_validator(mode="after")
     def _plan_selection_needs_a_support(self) -> HDConfig:
+        if self.plan_select == "arrival" and not self.high.support_resolution:
+            raise ValueError("plan_select=arrival weighs plans by the data's xy support: set high.support_resolution > 0")
         if self.plan_select == "value" and self.controller.agent != "gciql":
             raise ValueError(
                 f"plan_select=value reads the controller's V(s, g): GCIQL has one, {self.controller.agent} not"
@@ -223,7 +239,15 @@ class HDPlanner:
         support, or with plan_select=value the one the controller's value rates best (`plan_values`)."""
         if self.cfg.plan_select == "value":
             return int(np.argmax(self.plan_values(plans)))
-        return int(np.argmin(self.support().path_outside_fraction(plans)))
+        outside = self.support().path_outside_fraction(plans)
+        if self.cfg.plan_select == "arrival":
+            return int(np.argmin(arrival_index(plans, self.arrive_radius) + outside * plans.shape[1]))
+        return int(np.argmin(outside))
+
+    @property
+    def arrive_radius(self) -> float:
+        """The distance from the goal at which a plan has arrived (arrive_tol, else goal_tol)."""
+        return self.cfg.arrive_tol if self.cfg.arrive_tol is not None else self.cfg.goal_tol
 
     def plan_values(self, plans: np.ndarray) -> np.ndarray:
         """[N, T, 2] dense plans -> [N]: the controller's V(s, g) summed over each plan's consecutive subgoals
@@ -252,7 +276,7 @@ class HDPlanner:
         seg = low.sample(sub[:, :-1].reshape(-1, 2), sub[:, 1:].reshape(-1, 2), rng, project=mode == "all")
         seg = seg.reshape(b, h - 1, -1, 2)
         plans = np.concatenate([seg[:, :, :-1].reshape(b, -1, 2), sub[:, -1:]], axis=1)
-        return cut_plans_at_goal(plans, goal_xy, self.cfg.goal_tol) if self.cfg.cut_at_goal else plans
+        return cut_plans_at_goal(plans, goal_xy, self.arrive_radius) if self.cfg.cut_at_goal else plans
 
     def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
         self.goal, self.rng, self.t = np.asarray(goal, np.float64), rng, 0
@@ -282,6 +306,13 @@ class HDPlanner:
         with torch.inference_mode():
             o = to_tensor(np.asarray(obs, np.float32)[None], dev)
             return to_numpy(self.controller.act(o, to_tensor(sub_goal[None], dev))[0]).astype(np.float64)
+
+
+def arrival_index(plans: np.ndarray, tol: float) -> np.ndarray:
+    """[B, T, 2] plans -> [B]: the index of each plan's first point within `tol` of its goal, its last point (a
+    sampled plan ends exactly there, so every plan arrives by index T - 1)."""
+    near = np.linalg.norm(plans - plans[:, -1:], axis=-1) <= tol
+    return near.argmax(1)
 
 
 def cut_plans_at_goal(plans: np.ndarray, goal_xy: np.ndarray, tol: float) -> np.ndarray:
