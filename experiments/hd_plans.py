@@ -172,7 +172,16 @@ def main(argv: list[str] | None = None) -> None:
     provenance = stamp()  # the tree this run starts from, not the one it ends in
     torch.set_num_threads(args.threads)
     settings = [parse_planning(p) for p in (args.planning or [""])]
-    results = {}
+    meta = {
+        "env": args.env,
+        "plans_per_task": args.plans,
+        "planning": settings,
+        "episodes": args.episodes,
+        "max_steps": args.max_steps,
+        "lookahead": args.lookahead,
+        "seed": args.seed,
+    }
+    results: dict[str, Any] = {}
     for ck in args.checkpoints:
         for planning in settings:
             name = str(ck) + (f" [{format_planning(planning)}]" if planning else "")
@@ -193,6 +202,13 @@ def main(argv: list[str] | None = None) -> None:
                 r["per_task_success"] = {t: v["success"] for t, v in summary["tasks"].items()}
                 r["eval"] = {"episodes": args.episodes, "seed": eval_seed(train_seed), "max_steps": args.max_steps}
             r["planning"] = planning
+            succ = f", success {r['success']:.2f}" if "success" in r else ""
+            Console(stderr=True).print(
+                f"{escape(name)}: through a wall {r['plans']['plan/jump_fraction']:.4f}, in walls "
+                f"{r['plans']['plan/wall_point_fraction']:.4f}{succ}"
+            )
+            if args.out:  # what has landed so far, so a run stopped part-way keeps its finished checkpoints
+                write(args.out, provenance, meta, results, complete=False)
     title = f"HD plans on {args.env}: {args.plans} per task x 5 tasks, from start to goal cell centre"
     table = Table(title=title)
     for col in (
@@ -242,17 +258,14 @@ def main(argv: list[str] | None = None) -> None:
         per_task.add_row(escape(name), *cells)
     Console(width=200).print(per_task)
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        meta = {
-            "env": args.env,
-            "plans_per_task": args.plans,
-            "planning": settings,
-            "episodes": args.episodes,
-            "max_steps": args.max_steps,
-            "lookahead": args.lookahead,
-            "seed": args.seed,
-        }
-        atomic_write_text(args.out, json.dumps({**provenance, "meta": meta, "checkpoints": results}, indent=2) + "\n")
+        write(args.out, provenance, meta, results, complete=True)
+
+
+def write(out: Path, provenance: dict[str, Any], meta: dict[str, Any], results: dict[str, Any], complete: bool) -> None:
+    """The results file: `complete` is false while checkpoints are still to come."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    doc = {**provenance, "meta": {**meta, "complete": complete}, "checkpoints": results}
+    atomic_write_text(out, json.dumps(doc, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -78,7 +78,7 @@ def test_reproduce_export_records_each_cell_with_its_config_and_the_command(tmp_
     assert "medium/scots/hiql" not in res["cells"]  # no finished cell, no entry
 
 
-def test_hd_plans_judges_and_evaluates_each_planning_setting(tmp_path, stitch_small):
+def test_hd_plans_judges_and_evaluates_each_planning_setting(tmp_path, stitch_small, monkeypatch):
     _, ds = stitch_small
     data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
     ck = tmp_path / "hd"
@@ -97,6 +97,25 @@ def test_hd_plans_judges_and_evaluates_each_planning_setting(tmp_path, stitch_sm
         assert row["plan_samples"] == n and row["eval"]["seed"] == 1000 and 0 <= row["success"] <= 1
         assert 0 <= row["plans"]["plan/wall_point_fraction"] <= 1 and set(row["per_task_success"]) == set("12345")
         assert row["data"]["plan/valid_fraction"] == 1.0  # real windows of the training data are wall-free
+    assert json.loads(out.read_text())["meta"]["complete"] is True
+    # a run stopped part-way leaves the settings it finished, marked incomplete
+    evaluate, calls = hd_plans.evaluate_checkpoint, []
+
+    def stops_at_the_second(*a, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return evaluate(*a, **kw)
+
+    monkeypatch.setattr(hd_plans, "evaluate_checkpoint", stops_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        hd_plans.main(
+            [str(ck), "--env", "pointmaze-medium-v0", "--plans", "2", "--planning", "replan_every=10",
+             "--planning", "replan_every=20", "--episodes", "1", "--max-steps", "20", "--out", str(out)]
+        )  # fmt: skip
+    part = json.loads(out.read_text())
+    assert part["meta"]["complete"] is False and list(part["checkpoints"]) == [f"{ck} [replan_every=10]"]
+    assert 0 <= part["checkpoints"][f"{ck} [replan_every=10]"]["success"] <= 1
 
 
 def test_hd_ceiling_sends_the_cells_own_controller_along_the_mazes_shortest_path(tmp_path, stitch_small):

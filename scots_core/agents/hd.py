@@ -150,7 +150,9 @@ class HDConfig(BaseModel):
     @model_validator(mode="after")
     def _plan_selection_needs_a_support(self) -> HDConfig:
         if self.plan_select == "arrival" and not self.high.support_resolution:
-            raise ValueError("plan_select=arrival weighs plans by the data's xy support: set high.support_resolution > 0")
+            raise ValueError(
+                "plan_select=arrival weighs plans by the data's xy support: set high.support_resolution > 0"
+            )
         if self.plan_select == "value" and self.controller.agent != "gciql":
             raise ValueError(
                 f"plan_select=value reads the controller's V(s, g): GCIQL has one, {self.controller.agent} not"
