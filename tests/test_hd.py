@@ -286,14 +286,20 @@ def test_plan_select_arrival_follows_the_plan_that_arrives_soonest_for_the_least
         for sel in ("support", "arrival")
     }
     # support alone ties the two corridor plans and keeps the first drawn; arrival takes the loop's earlier
-    # arrival (9 vs 18) and not the leap's (5 + more than half of 21 outside)
+    # arrival (9 vs 18) and not the leap's (5, but more outside than the median of the three: 0)
     assert pick["support"].best(plans) == 0 and pick["arrival"].best(plans) == 1
-    assert pick["arrival"].best(plans[[0, 2]]) == 0
+    assert pick["arrival"].best(plans[[0, 2]]) == 0  # the median of two: halfway, and only the walk is below
+    # among equal arrivals the one less outside: the loop, drawn after a copy of it with one point off the corridor
+    bent = looped.copy()
+    bent[15, 1] = 1.8
+    both = np.stack([bent, looped, leap, leap])
+    assert 0 < support.path_outside_fraction(bent[None])[0] < np.median(support.path_outside_fraction(both))
+    assert arrival_index(both[:2], 1.0).tolist() == [9, 9] and pick["arrival"].best(both) == 1
     # a wider arrival radius (not the pointer's goal_tol) decides both the score and the cut
     wide = HDPlanner(high, low, _Recorder(), with_planning(cfg, {"plan_select": "arrival", "arrive_tol": 4.0}))
     assert (wide.arrive_radius, wide.cfg.goal_tol) == (4.0, cfg.goal_tol)
     assert arrival_index(plans, 4.0)[0] == 12  # x >= 5.5
-    assert wide.best(plans[[0, 2]]) == 0  # leap still pays for its wall
+    assert wide.best(plans[[0, 2]]) == 0  # the leap still lies above the median
     start, goal2 = np.array([1.3, 0.7]), np.array([4.0, 1.0])
     plain = HDPlanner(high, low, _Recorder(), cfg).plan_batch(start[None], goal2[None], np.random.default_rng(0))
     cutting = HDPlanner(high, low, _Recorder(), with_planning(cfg, {"cut_at_goal": True, "arrive_tol": 5.0}))

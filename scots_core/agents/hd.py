@@ -30,11 +30,11 @@ the cut stops the controller there. Plan selection judges the cut plans. (Measur
 changes little: such a planner's loops rarely pass the goal, and one trained with high.mask_fraction = 0.5
 already stops; docs/results/hd-plans.md, session 31.) `arrive_tol` widens the cut's radius alone (the pointer
 keeps goal_tol): a plan that crosses the goal's cell off its centre has arrived too.
-With plan_select=arrival, the followed plan is the one that arrives soonest for the least support: its score is
-the index of its first point within `arrive_tol` of the goal (its last point at the latest) plus the
-fraction of its path outside the xy support times its length, lowest first. Near the goal this picks the plan
-that goes there rather than the one that fills its length with a loop; far from it, where every plan arrives at
-its end, support decides as with plan_select=support.
+With plan_select=arrival, the followed plan is, among the drawn plans no more outside the xy support than their
+median, the one whose first point within `arrive_tol` of the goal comes soonest (then the least outside). Near
+the goal this takes the plan that goes there over one that fills its length with a loop; the median keeps out
+the plans that arrive early by leaping through a wall (a score adding the outside length as delay let them in:
+on giant they leap over walls 4 units thick, little length against hundreds of steps saved).
 """
 
 from __future__ import annotations
@@ -131,8 +131,8 @@ class HDConfig(BaseModel):
         "support",
         description="Which of the plan_samples plans is followed: 'support', the one least outside the data's xy "
         "support; 'value', the one whose consecutive subgoals the controller's own value V(s, g) rates easiest "
-        "to reach (summed over the plan; GCIQL controllers); 'arrival', the one that comes within arrive_tol of "
-        "the goal soonest, each point of its length outside the support counting as one step later",
+        "to reach (summed over the plan; GCIQL controllers); 'arrival', of the plans no more outside the support "
+        "than their median, the one that comes within arrive_tol of the goal soonest",
     )
     cut_at_goal: bool = Field(
         False,
@@ -243,7 +243,9 @@ class HDPlanner:
             return int(np.argmax(self.plan_values(plans)))
         outside = self.support().path_outside_fraction(plans)
         if self.cfg.plan_select == "arrival":
-            return int(np.argmin(arrival_index(plans, self.arrive_radius) + outside * plans.shape[1]))
+            # the better-supported half (at or below the median), then the soonest arrival, then the least outside
+            arrival = np.where(outside <= np.median(outside), arrival_index(plans, self.arrive_radius), plans.shape[1])
+            return int(np.lexsort((outside, arrival))[0])
         return int(np.argmin(outside))
 
     @property
