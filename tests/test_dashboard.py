@@ -260,3 +260,40 @@ def test_private_reads_send_the_token_on_reads_too(browser, tmp_path):
             expect(pg.locator("#banner")).to_be_hidden()
         finally:
             ctx.close()
+
+
+@needs_browser
+def test_a_refusal_answering_a_read_sent_before_the_token_is_not_shown(browser, tmp_path):
+    # a poll sent without the token and answered 401 after the token was set must not bring the banner back
+    settings = settings_for(tmp_path, token=TOKEN, public_reads=False)
+    with serve(settings) as srv:
+        ctx = browser.new_context()
+        try:
+            pg = ctx.new_page()
+            pg.set_default_timeout(15_000)
+            held: list = []
+
+            def hold_tokenless(route):
+                if "authorization" in route.request.headers:
+                    route.continue_()
+                else:
+                    held.append(route)
+
+            pg.goto(srv.url + "/")
+            expect(pg.locator("#banner")).to_contain_text("Reads need the bearer token")
+            pg.route("**/v1/jobs*", hold_tokenless)
+            for _ in range(150):  # the jobs view retries a failed load within 5 s
+                if held:
+                    break
+                pg.wait_for_timeout(100)
+            assert held, "no tokenless poll was sent"
+            set_token(pg, TOKEN)
+            expect(pg.locator("#banner")).to_be_hidden()
+            expect(pg.locator("#jobs")).to_be_visible()
+            with pg.expect_response(lambda r: r.status == 401):
+                for route in held:
+                    route.continue_()  # the stale poll reaches the server without the token: 401
+            pg.wait_for_timeout(200)  # its handler runs after the response event
+            expect(pg.locator("#banner")).to_be_hidden()
+        finally:
+            ctx.close()

@@ -45,16 +45,18 @@ function detailText(body) {
 async function api(path, opts = {}) {
   const mutation = opts.method && opts.method !== "GET";
   const headers = { ...authHeaders(mutation), ...(opts.headers || {}) };
+  let sentWith = token(); // a 401 answering an older token (a poll sent before the token was set) is stale
   let res = await fetch(path, { ...opts, headers });
   if (res.status === 401 && !mutation && !readsNeedToken) {
     readsNeedToken = true; // private reads: retry with the token
+    sentWith = token();
     res = await fetch(path, { ...opts, headers: { ...authHeaders(true), ...(opts.headers || {}) } });
   }
   const text = await res.text();
   let body = text;
   try { body = JSON.parse(text); } catch (e) { /* plain text (csv, markdown, latex) */ }
   if (!res.ok) {
-    if (res.status === 401) setBanner(mutation
+    if (res.status === 401 && sentWith === token()) setBanner(mutation
       ? "Refused: this action needs the bearer token (none set, or wrong). Set it at the top right."
       : "Reads need the bearer token on this server: set it at the top right.");
     throw new ApiError(res.status, detailText(body) || res.statusText);
