@@ -23,13 +23,13 @@ subgoal in a wall can never be reached, and the controller would push against th
 With `project_support`, sampling itself is constrained (a projected diffusion sampler): at every DDIM step the
 predicted clean plan's points outside the xy support are moved into the nearest supported square before the
 next step, so the rest of the plan is denoised around them (the high level's subgoals, or both levels).
-With `cut_at_goal`, every sampled plan arrives, then stays: from its first point within `goal_tol` of the goal
-on, every point is the goal itself. A planner trained without "arrive, then stay" windows (high.mask_strategy
-off) spends a whole plan's length moving, so a goal nearer than that is passed and reached again by a loop;
-the cut stops the controller there. Plan selection judges the cut plans. (Measured on pointmaze large it
-changes little: such a planner's loops rarely pass the goal, and one trained with high.mask_fraction = 0.5
-already stops; docs/results/hd-plans.md, session 31.) `arrive_tol` widens the cut's radius alone (the pointer
-keeps goal_tol): a plan that crosses the goal's cell off its centre has arrived too.
+With `cut_at_goal`, every sampled plan arrives, then stays: from its first point within `arrive_tol` (else
+`goal_tol`) of the goal on, every point is the goal itself. A planner trained without "arrive, then stay"
+windows (high.mask_strategy off) spends a whole plan's length moving, so a goal nearer than that is passed and
+reached again by a loop; the cut stops the controller there. Plan selection judges the cut plans. (Measured
+on pointmaze large it changes little: such a planner's loops rarely pass the goal, and one trained with
+high.mask_fraction = 0.5 already stops; docs/results/hd-plans.md, session 31.) `arrive_tol` widens the cut's
+radius alone (the pointer keeps goal_tol): a plan that crosses the goal's cell off its centre has arrived too.
 With plan_select=arrival, the followed plan is, among the drawn plans no more outside the xy support than their
 median, the one whose first point within `arrive_tol` of the goal comes soonest (then the least outside). Near
 the goal this takes the plan that goes there over one that fills its length with a loop; the median keeps out
@@ -136,8 +136,8 @@ class HDConfig(BaseModel):
     )
     cut_at_goal: bool = Field(
         False,
-        description="Cut every sampled plan at its first point within goal_tol of the goal: from there on it "
-        "stays at the goal (for a high level trained without the mask strategy). False = the paper",
+        description="Cut every sampled plan at its first point within arrive_tol (else goal_tol) of the goal: from "
+        "there on it stays at the goal (for a high level trained without the mask strategy). False = the paper",
     )
     arrive_tol: float | None = Field(
         None,
@@ -238,7 +238,8 @@ class HDPlanner:
 
     def best(self, plans: np.ndarray) -> int:
         """Index of the plan [N, T, 2] to follow (the first among equals): the least outside the high level's xy
-        support, or with plan_select=value the one the controller's value rates best (`plan_values`)."""
+        support, with plan_select=value the one the controller's value rates best (`plan_values`), with
+        plan_select=arrival the soonest to arrive (`arrival_index`) of those no more outside than the median."""
         if self.cfg.plan_select == "value":
             return int(np.argmax(self.plan_values(plans)))
         outside = self.support().path_outside_fraction(plans)

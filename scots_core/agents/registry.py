@@ -114,7 +114,7 @@ _HD_PLANNING_PROFILES: dict[str, dict[str, Any]] = {
 # And on pointmaze giant (session 34): of the better-supported half of the 16 plans, follow the one that comes within
 # half a cell (2.0) of the goal soonest, cut there. Its 41-subgoal plans (1000 steps) for a goal a few cells away
 # looped through the goal's cell 2 units off its centre and back (task 4: 4 / 0 / 0 of 10): the same checkpoints go
-# 72 / 78 / 78 -> 86 / 92 / 80 % (task 4 5 / 8 / 1). The cut alone, at 1.0 or 2.0, stays at 76-77 % on average; a
+# 72 / 78 / 78 -> 86 / 92 / 80 % (task 4 5 / 8 / 1). The cut alone (at 1.0, or 2.0) stays at 75-78 % on average; a
 # soonest-arrival score adding the outside length took plans leaping walls (task 5 s0 7 -> 1 of 10). Not measured
 # on medium and large, which keep theirs (docs/results/hd-plans.md, session 34).
 _HD_POINT_MAZE_PLANNING: dict[str, dict[str, dict[str, Any]]] = {
