@@ -358,12 +358,18 @@ def test_the_cpu_profile_runs_both_levels_on_the_mlp_denoiser_and_paper_keeps_th
         1.0,
     )
     giant = agent_config("hd", "cpu", "pointmaze-giant-stitch-v0.npz")
-    assert (giant.high.horizon, giant.high.input_fourier, giant.high.mask_fraction) == (41, 4, 0.5)
-    # giant alone follows the soonest of its plans to arrive within half a cell of the goal, cut there
-    assert (giant.plan_select, giant.cut_at_goal, giant.arrive_tol, giant.goal_tol) == ("arrival", True, 2.0, 1.0)
-    for other in (cpu, large, agent_config("hd", "paper", "pointmaze-giant-stitch-v0.npz")):
-        assert (other.plan_select, other.cut_at_goal, other.arrive_tol) == ("support", False, None)
     ant = agent_config("hd", "cpu", "antmaze-large-explore-v0.npz")
+    assert (giant.high.horizon, giant.high.input_fourier, giant.high.mask_fraction) == (41, 4, 0.5)
+    # large and giant follow the soonest of their plans to arrive within half a cell of the goal, cut there
+    for arriving in (large, giant):
+        assert (arriving.plan_select, arriving.cut_at_goal, arriving.arrive_tol, arriving.goal_tol) == (
+            "arrival",
+            True,
+            2.0,
+            1.0,
+        )
+    for other in (cpu, ant, agent_config("hd", "paper", "pointmaze-giant-stitch-v0.npz")):
+        assert (other.plan_select, other.cut_at_goal, other.arrive_tol) == ("support", False, None)
     assert (ant.high.horizon, ant.high.input_fourier, ant.high.mask_fraction, ant.cut_at_goal) == (41, 0, 1.0, False)
     assert agent_config("hd", "cpu", "antmaze-large-stitch-v0.npz").high.horizon == 21
     paper_point = agent_config("hd", "paper", "pointmaze-large-stitch-v0.npz")
