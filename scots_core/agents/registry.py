@@ -111,14 +111,14 @@ _HD_PLANNING_PROFILES: dict[str, dict[str, Any]] = {
     "cpu": {"plan_samples": 16, "project_support": "all"},
     "smoke": {},
 }
-# And on pointmaze giant (session 34): of the better-supported half of the 16 plans, follow the one that comes within
-# half a cell (2.0) of the goal soonest, cut there. Its 41-subgoal plans (1000 steps) for a goal a few cells away
-# looped through the goal's cell 2 units off its centre and back (task 4: 4 / 0 / 0 of 10): the same checkpoints go
-# 72 / 78 / 78 -> 86 / 92 / 80 % (task 4 5 / 8 / 1). The cut alone (at 1.0, or 2.0) stays at 75-78 % on average; a
-# soonest-arrival score adding the outside length took plans leaping walls (task 5 s0 7 -> 1 of 10). On large
-# (session 35) the same setting takes the same checkpoints 82 / 82 / 82 -> 98 / 94 / 86 %, HD on the original data
-# 40 / 32 / 38 unchanged (task 1 6 / 6 / 7 -> 10 / 10 / 10 of 10; no plan point in a wall either way, moves through
-# a wall 0.17 -> 0.21 %). Medium (100 %) keeps the best-supported plan
+# And on pointmaze large and giant (sessions 34-35): of the better-supported half of the 16 plans, follow the one
+# that comes within half a cell (2.0) of the goal soonest, cut there. Giant's 41-subgoal plans (1000 steps) for a
+# goal a few cells away looped through the goal's cell 2 units off its centre and back (task 4: 4 / 0 / 0 of 10):
+# the same checkpoints go 72 / 78 / 78 -> 86 / 92 / 80 % (task 4 5 / 8 / 1). The cut alone (at 1.0, or 2.0) stays
+# at 75-78 % on average; a soonest-arrival score adding the outside length took plans leaping walls (task 5 s0
+# 7 -> 1 of 10). On large the same setting takes the same checkpoints 82 / 82 / 82 -> 98 / 94 / 86 %, HD on the
+# original data 40 / 32 / 38 unchanged (task 1 6 / 6 / 7 -> 10 / 10 / 10 of 10; no plan point in a wall either
+# way, moves through a wall 0.17 -> 0.21 %). Medium (100 %) keeps the best-supported plan
 # (docs/results/hd-plans.md, sessions 34 and 35).
 _ARRIVAL = {"plan_select": "arrival", "cut_at_goal": True, "arrive_tol": 2.0}
 _HD_POINT_MAZE_PLANNING: dict[str, dict[str, dict[str, Any]]] = {"cpu": {"large": _ARRIVAL, "giant": _ARRIVAL}}
