@@ -53,6 +53,7 @@ from scots_core.plots import plot_trajectories
 # sha256_file is re-exported: service and workers import it from here
 from scots_core.provenance import machine, sha256_file
 from scots_core.refine import refine_trajectories, refine_windows, to_dataset
+from scots_core.resume import Resume
 from scots_core.stitching import (
     KnnIndex,
     WindowPool,
@@ -124,8 +125,10 @@ def train_models(
     on_metrics: Callable[[str, int, dict[str, float]], None] | None = None,
     only: Collection[str] | None = None,
     device: DeviceLike = None,
+    resume: Resume | None = None,
 ) -> dict[str, float]:
     """Train (or copy the given) φ, inverse dynamics and stitcher into `ck_dir`; returns seconds per stage.
+    `resume` (`scots_core.resume`) keeps each training loop's state, so a stopped call resumes mid-training.
 
     The three are independent given the dataset (each seeds itself), so `only` trains a subset: the service
     runs them as three parallel chunks and gets the same checkpoints as this sequential call. Training runs on
@@ -152,14 +155,16 @@ def train_models(
         if "phi" in checkpoints:
             encoder, _ = load_embedding(checkpoints["phi"], dev)
         else:
-            encoder = train_embedding(original, spec.embed, spec.seed, hook("embed"), dev).encoder
+            encoder = train_embedding(original, spec.embed, spec.seed, hook("embed"), dev, resume=resume).encoder
         save_embedding(ck_dir / CHECKPOINT_FILES["phi"], encoder, spec.embed, original.obs_dim)
 
     def invdyn() -> None:
         if "invdyn" in checkpoints:
             model, norm = load_invdyn(checkpoints["invdyn"], dev)
         else:
-            model = train_inverse_dynamics(original, normalizer, spec.invdyn, spec.seed, hook("invdyn"), dev).model
+            model = train_inverse_dynamics(
+                original, normalizer, spec.invdyn, spec.seed, hook("invdyn"), dev, resume=resume
+            ).model
             norm = normalizer
         save_invdyn(ck_dir / CHECKPOINT_FILES["invdyn"], model, spec.invdyn, norm, (original.obs_dim, original.act_dim))
 
@@ -168,7 +173,9 @@ def train_models(
         if reused_stitcher is not None:
             model = reused_stitcher
         else:
-            model = train_stitcher(original, normalizer, cfg, spec.seed, hook("stitcher"), device=dev).model
+            model = train_stitcher(
+                original, normalizer, cfg, spec.seed, hook("stitcher"), device=dev, resume=resume
+            ).model
         save_stitcher(ck_dir / CHECKPOINT_FILES["stitcher"], model, original.obs_dim)
 
     for part, run in (("phi", phi), ("invdyn", invdyn), ("stitcher", stitcher)):
@@ -399,9 +406,12 @@ def augment(
         ck_dir = stage_dir / "checkpoints"
         done = {k for k, f in CHECKPOINT_FILES.items() if (ck_dir / f).is_file()}
         timings: dict[str, float] = {}
+        resume = Resume(stage_dir / "resume")  # mid-training states: a stop resumes inside a training too
         for part_name in [k for k in CHECKPOINT_FILES if k not in done]:  # each moved into place when complete
             tmp = stage_dir / "checkpoints-partial"
-            timings.update(train_models(original, spec, tmp, checkpoints, on_metrics, only={part_name}, device=dev))
+            timings.update(
+                train_models(original, spec, tmp, checkpoints, on_metrics, only={part_name}, device=dev, resume=resume)
+            )
             ck_dir.mkdir(exist_ok=True)
             os.replace(tmp / CHECKPOINT_FILES[part_name], ck_dir / CHECKPOINT_FILES[part_name])
         if done:
@@ -466,6 +476,7 @@ def augment(
             extra["resumed"] = resumed  # what an earlier, stopped run of this call had finished (times exclude it)
         shutil.rmtree(part_dir)
         shutil.rmtree(stage_dir / "checkpoints-partial", ignore_errors=True)
+        resume.clear()
         write_manifest(stage_dir, dataset_path, env_id, spec, metrics, timings, extra, input_sha256=data_sha256)
         # move into place: files first, manifest last (its presence marks a complete artefact)
         for p in sorted(stage_dir.rglob("*"), key=lambda p: (p.name == "manifest.json", str(p))):

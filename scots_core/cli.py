@@ -213,12 +213,24 @@ def train(
         Path | None, typer.Option(help="hd only: a trained GCIQL/CRL checkpoint dir as low-level controller")
     ] = None,
     device: DeviceOption = None,
+    checkpoint_every: Annotated[
+        float,
+        typer.Option(
+            help="Seconds between writes of the training's state to OUT/resume (at most 600; 0: none). A stopped "
+            "training run again with the same command resumes there and ends with the same weights"
+        ),
+    ] = 300.0,
+    snapshot_steps: Annotated[
+        str | None,
+        typer.Option(help="GCRL agents: also write the agent at these steps as OUT/step-N, e.g. 22000,100000"),
+    ] = None,
 ) -> None:
     """Train an agent (or the HD planner) on one or more datasets; writes DIR/agent.pt + config.json."""
     from scots_core.agents import agent_config
     from scots_core.agents.checkpoint import load_trained
     from scots_core.config import config_hash, parse_overrides
     from scots_core.experiment import train_checkpoint
+    from scots_core.resume import Resume, ResumeMismatch
 
     try:
         cfg = agent_config(agent, profile, dataset[0], parse_overrides(set_ or []))  # type: ignore[arg-type]
@@ -226,6 +238,18 @@ def train(
         _fail(str(exc))
     if controller is not None and agent != "hd":
         _fail("--controller is only for the hd agent")
+    try:
+        snapshots = [int(x) for x in snapshot_steps.split(",")] if snapshot_steps else []
+    except ValueError:
+        _fail(f"--snapshot-steps: expected steps separated by commas, got {snapshot_steps!r}")
+    if snapshots and agent == "hd":
+        _fail("--snapshot-steps: snapshots are for GCRL agents, not hd")
+    if bad := [s for s in snapshots if not 1 <= s <= getattr(cfg, "steps", 0)]:
+        _fail(f"--snapshot-steps: {bad} lie outside 1..{getattr(cfg, 'steps', 0)} (the training's steps)")
+    try:
+        resume = Resume(out / "resume", every_s=checkpoint_every) if checkpoint_every else None
+    except ValueError as exc:
+        _fail(f"--checkpoint-every: {exc}")
     dev = _resolve_device(device)
     for p in dataset:
         if not p.is_file():
@@ -250,7 +274,14 @@ def train(
             if total:
                 progress(agent, step, total)
 
-        trained = train_checkpoint(cfg, dataset, seed, out, controller, on_log, dev, loaded=datasets)
+        try:
+            trained = train_checkpoint(
+                cfg, dataset, seed, out, controller, on_log, dev, datasets, resume, snapshot_steps=snapshots
+            )
+        except ResumeMismatch as exc:
+            _fail(str(exc))
+    if resume is not None and resume.resumed:
+        console.print("resumed from step " + ", ".join(f"{s} ({stage})" for stage, s in resume.resumed.items()))
     last = trained.history[-1][1] if trained.history else {}
     console.print({k: round(v, 4) for k, v in last.items()})
     console.print(f"trained in {trained.seconds:.1f} s; wrote {out}/agent.pt")

@@ -30,6 +30,7 @@ from scots_core.config import StitcherConfig
 from scots_core.datasets import Dataset, Normalizer, XYSupport
 from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
 from scots_core.nets import DiT1D, MLPDenoiser, polyak_, retain_freed_memory
+from scots_core.resume import Resume, StageState, data_fingerprint, state_key
 from scots_core.training import TrainLog
 
 BETA0, BETA1, T_MIN = 0.1, 20.0, 1e-3
@@ -262,6 +263,7 @@ def train_stitcher(
     device: DeviceLike = None,
     snapshot_steps: Sequence[int] = (),
     on_snapshot: Callable[[int, StitcherModel], None] | None = None,
+    resume: Resume | None = None,
 ) -> StitcherResult:
     """Train on windows of H states `stride` rows apart ((H-1)·stride + 1 rows of one episode each); the
     stitcher uses stride 1, the Hierarchical Diffuser's high level uses stride 25 (subgoals). With several
@@ -271,7 +273,8 @@ def train_stitcher(
     Windows, times and noise are drawn on the CPU and moved to `device`; the frame scale and the bounds are
     computed on the CPU copy of the data, so they are the same on every device. At each step of
     `snapshot_steps`, `on_snapshot(step, model)` gets a copy of the EMA model as it stands then (a learning curve
-    within one run; the learning-rate schedule is still the one of `cfg.steps`); the training draws are unchanged."""
+    within one run; the learning-rate schedule is still the one of `cfg.steps`); the training draws are unchanged.
+    `resume`: the loop's state is kept as stage `prefix` (`scots_core.resume`)."""
     dev = resolve_device(device)
     retain_freed_memory()
     torch.manual_seed(seed)
@@ -319,8 +322,13 @@ def train_stitcher(
     snapshot_at = {int(s) for s in snapshot_steps}
     if bad := sorted(s for s in snapshot_at if not 1 <= s <= cfg.steps):
         raise ValueError(f"{prefix}: snapshot steps {bad} lie outside 1..{cfg.steps}")
+    key = state_key(
+        stage=prefix, cfg=cfg.model_dump(mode="json"), seed=seed, strides=strides, data=data_fingerprint(obs.numpy())
+    )
+    parts = {"model": model, "ema": ema, "opt": opt, "sched": sched}
+    state = StageState(resume, prefix, key, rng, dev, parts, log.rows)
     model.train()
-    for step in range(1, cfg.steps + 1):
+    for step in range(state.restore(), cfg.steps + 1):
         k = int(rng.integers(len(windows))) if len(windows) > 1 else 0  # one stride: the int's draws, unchanged
         rows = to_tensor(rng.choice(windows[k][1], size=cfg.batch_size), dev)[:, None] + offsets_dev[k]
         x0 = obs_dev[rows]
@@ -343,4 +351,5 @@ def train_stitcher(
             log.add(step, {f"{prefix}/loss": float(loss.detach()), f"{prefix}/lr": float(sched.get_last_lr()[0])})
         if on_snapshot is not None and step in snapshot_at:
             on_snapshot(step, finish(copy.deepcopy(ema)))
+        state.after(step, cfg.steps)
     return StitcherResult(finish(ema), log.rows)

@@ -23,6 +23,7 @@ from scots_core.config import EmbedConfig
 from scots_core.datasets import Dataset
 from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
 from scots_core.nets import MLP, EnsembleMLP, polyak_, retain_freed_memory
+from scots_core.resume import Resume, StageState, data_fingerprint, state_key
 from scots_core.training import TrainLog
 
 
@@ -114,10 +115,12 @@ def train_embedding(
     on_log: Callable[[int, dict[str, float]], None] | None = None,
     device: DeviceLike = None,
     bf16: bool = False,
+    resume: Resume | None = None,
 ) -> EmbeddingResult:
     """Batches are drawn on the CPU and moved to `device` (`scots_core.device`); the encoder stays there.
     Fused Adam and one foreach Polyak update per step (the per-parameter updates, to float rounding).
-    `bf16`: the hidden-layer matmuls under bfloat16 autocast (φ's output layer and the loss stay float32)."""
+    `bf16`: the hidden-layer matmuls under bfloat16 autocast (φ's output layer and the loss stay float32).
+    `resume`: the loop's state is kept as stage "embed" (`scots_core.resume`)."""
     dev = resolve_device(device)
     retain_freed_memory()
     torch.manual_seed(seed)
@@ -127,7 +130,16 @@ def train_embedding(
     target = copy.deepcopy(online).requires_grad_(False)
     opt = torch.optim.Adam(online.parameters(), lr=cfg.lr, fused=True)
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
-    for step in range(1, cfg.steps + 1):
+    key = state_key(
+        stage="embed",
+        cfg=cfg.model_dump(mode="json"),
+        seed=seed,
+        bf16=bf16,
+        data=data_fingerprint(sampler.observations),
+    )
+    parts = {"online": online, "target": target, "opt": opt}
+    state = StageState(resume, "embed", key, rng, dev, parts, log.rows)
+    for step in range(state.restore(), cfg.steps + 1):
         np_batch = sampler.sample(rng, cfg.batch_size, cfg.discount, cfg.p_trajgoal, cfg.p_randomgoal)
         batch = {k: to_tensor(v, dev) for k, v in np_batch.items()}
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
@@ -138,6 +150,7 @@ def train_embedding(
         polyak_(online.parameters(), target.parameters(), cfg.tau)
         if log.due(step):
             log.add(step, info)
+        state.after(step, cfg.steps)
     return EmbeddingResult(online.member(0).eval(), log.rows)
 
 

@@ -15,11 +15,13 @@ seed, evaluation settings) gives the same `eval-ENV.json` bytes whichever way it
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from scots_core.agents.checkpoint import load_trained, save_checkpoint
+from scots_core.agents.common import GCAgent
 from scots_core.agents.registry import AnyAgentConfig
 from scots_core.agents.trained import Trained, train
 from scots_core.atomic import atomic_write_json
@@ -28,6 +30,7 @@ from scots_core.datasets import Dataset, load_npz
 from scots_core.device import DeviceLike
 from scots_core.evaluate import EpisodeResult, summarize, write_report
 from scots_core.provenance import machine, run_commit, sha256_file
+from scots_core.resume import Resume
 
 EVAL_SEED_OFFSET = 1000
 # the fields of an evaluation summary that describe how it was run, not what it measured
@@ -71,10 +74,16 @@ def train_checkpoint(
     on_log: Callable[[int, dict[str, float]], None] | None = None,
     device: DeviceLike = None,
     loaded: Sequence[Dataset] | None = None,
+    resume: Resume | None = None,
+    snapshot_steps: Sequence[int] = (),
 ) -> Trained:
     """Train `cfg` on the concatenated `datasets` (npz paths; `loaded`: the same files already read) with `seed`
     (HD: driven by the GCRL checkpoint directory `controller`, else its own controller) and write the
-    checkpoint directory `out`."""
+    checkpoint directory `out`.
+
+    `resume` (`scots_core.resume`) keeps the training's state while it runs and is cleared once `out` is
+    written. At each of `snapshot_steps` (GCRL agents) the agent as it stands is written as the checkpoint
+    directory `out/step-N`, with `steps` = N in its config: the checkpoint a training of N steps writes."""
     run_commit()  # taken before training, not after it
     ctrl = None
     if controller is not None:
@@ -82,9 +91,25 @@ def train_checkpoint(
         if ctrl is None:
             raise ValueError(f"{controller} is an HD checkpoint, not a GCRL agent to drive HD")
     data = list(loaded) if loaded is not None else [load_npz(p) for p in datasets]
-    trained = train(cfg, data, seed, on_log, controller=ctrl, device=device)
+    dims = (data[0].obs_dim, data[0].act_dim)
+    t0 = time.perf_counter()
+
+    def snapshot(step: int, agent: GCAgent, rows: list[tuple[int, dict[str, float]]]) -> None:
+        snap_cfg = cfg.model_copy(update={"steps": step})
+        snap = Trained(snap_cfg, dims, agent=agent, history=rows)
+        snap.seconds = time.perf_counter() - t0
+        save_checkpoint(snapshot_dir(out, step), snap, checkpoint_meta(snap_cfg, datasets, seed, snap, controller))
+
+    trained = train(cfg, data, seed, on_log, ctrl, device, resume, snapshot_steps, snapshot)
     save_checkpoint(out, trained, checkpoint_meta(trained.cfg, datasets, seed, trained, controller))
+    if resume is not None:
+        resume.clear()
     return trained
+
+
+def snapshot_dir(out: Path, step: int) -> Path:
+    """Where `train_checkpoint` writes the snapshot of step `step` of the training that writes `out`."""
+    return Path(out) / f"step-{int(step)}"
 
 
 def eval_record(results: Sequence[EpisodeResult], env: str, seed: int, max_steps: int) -> dict[str, Any]:

@@ -17,6 +17,7 @@ from torch import nn
 from scots_core.config import InvDynConfig
 from scots_core.datasets import Dataset, Normalizer
 from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
+from scots_core.resume import Resume, StageState, data_fingerprint, state_key
 from scots_core.training import TrainLog
 
 
@@ -66,8 +67,10 @@ def train_inverse_dynamics(
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
     device: DeviceLike = None,
+    resume: Resume | None = None,
 ) -> InvDynResult:
-    """Window rows are drawn on the CPU; the normalised dataset, the model and the loss live on `device`."""
+    """Window rows are drawn on the CPU; the normalised dataset, the model and the loss live on `device`.
+    `resume`: the loop's state is kept as stage "invdyn" (`scots_core.resume`)."""
     dev = resolve_device(device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x1D]))
@@ -87,8 +90,12 @@ def train_inverse_dynamics(
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.steps, 1), eta_min=0.0)
     offsets = torch.arange(cfg.window - 1, device=dev)
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
+    key = state_key(
+        stage="invdyn", cfg=cfg.model_dump(mode="json"), seed=seed, data=data_fingerprint(dataset.observations)
+    )
+    state = StageState(resume, "invdyn", key, rng, dev, {"model": model, "opt": opt, "sched": sched}, log.rows)
     model.train()
-    for step in range(1, cfg.steps + 1):
+    for step in range(state.restore(), cfg.steps + 1):
         rows = (to_tensor(rng.choice(starts, size=cfg.batch_windows), dev)[:, None] + offsets).reshape(-1)
         pred = model(obs[rows], obs[rows + 1])
         loss = ((pred - act[rows]) ** 2).mean()
@@ -98,6 +105,7 @@ def train_inverse_dynamics(
         sched.step()
         if log.due(step):
             log.add(step, {"invdyn/loss": float(loss.detach()), "invdyn/lr": float(sched.get_last_lr()[0])})
+        state.after(step, cfg.steps)
     return InvDynResult(model.eval(), log.rows)
 
 

@@ -19,8 +19,10 @@ from scots_core.checkpoints import stitcher_from_state, stitcher_state
 from scots_core.device import DeviceLike, cpu_state, load_file, resolve_device
 
 
-def _gc_state(agent: GCAgent) -> dict[str, Any]:
-    return {"cfg": agent.cfg.model_dump(mode="json"), "state": cpu_state(agent)}
+def _gc_state(agent: GCAgent, cfg: Any = None) -> dict[str, Any]:
+    """The agent's weights and config (`cfg`: the config to record instead of the agent's own, e.g. a
+    snapshot's, whose step count is the snapshot's)."""
+    return {"cfg": (cfg or agent.cfg).model_dump(mode="json"), "state": cpu_state(agent)}
 
 
 def _gc_from_state(ck: dict[str, Any], dims: tuple[int, int], device: torch.device) -> GCAgent:
@@ -40,7 +42,7 @@ def save_checkpoint(out: Path, trained: Trained, meta: dict[str, Any] | None = N
         payload.update(high=stitcher_state(high, 2), low=stitcher_state(low, 2), controller=_gc_state(controller))
     else:
         assert trained.agent is not None
-        payload.update(_gc_state(trained.agent))
+        payload.update(_gc_state(trained.agent, trained.cfg))
     config = {"agent": trained.cfg.agent, "config": trained.cfg.model_dump(mode="json"), **(meta or {})}
     history = [{"step": s, **i} for s, i in trained.history]
     return [

@@ -21,7 +21,7 @@ from __future__ import annotations
 import copy
 import time
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -33,6 +33,7 @@ from torch import nn
 from scots_core.datasets import Dataset
 from scots_core.device import DeviceLike, native_bf16, resolve_device, to_tensor
 from scots_core.nets import MLP, polyak_, retain_freed_memory
+from scots_core.resume import Resume, StageState, data_fingerprint, state_key
 from scots_core.training import TrainLog
 
 
@@ -224,11 +225,19 @@ def train_agent(
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
     device: DeviceLike = None,
+    resume: Resume | None = None,
+    stage: str = "agent",
+    snapshot_steps: Sequence[int] = (),
+    on_snapshot: Callable[[int, GCAgent, list[tuple[int, dict[str, float]]]], None] | None = None,
 ) -> TrainResult:
     """Adam over all the agent's parameters on the sum of its losses, then the target update, every step.
 
     The agent is moved to `device` (`scots_core.device`) and stays there; batches are drawn on the CPU.
-    Adam is the fused implementation (the same update as the per-parameter loop, to float rounding)."""
+    Adam is the fused implementation (the same update as the per-parameter loop, to float rounding).
+    `resume` keeps the loop's state as `stage` (`scots_core.resume`): a killed training restarted with it ends
+    with the same weights. At each step of `snapshot_steps`, `on_snapshot(step, agent, rows)` sees the agent and
+    the logged rows as they stand then (no schedule depends on `cfg.steps`: it is the agent a training of that
+    many steps ends with)."""
     dev = resolve_device(device)
     if cfg.bf16 and dev.type == "cpu" and not native_bf16(dev):
         warnings.warn(
@@ -243,9 +252,17 @@ def train_agent(
     agent.to(dev)
     opt = torch.optim.Adam([p for p in agent.parameters() if p.requires_grad], lr=cfg.lr, fused=True)
     log = TrainLog(cfg.log_every, cfg.steps, on_log)
+    snapshot_at = {int(s) for s in snapshot_steps}
+    if bad := sorted(s for s in snapshot_at if not 1 <= s <= cfg.steps):
+        raise ValueError(f"{stage}: snapshot steps {bad} lie outside 1..{cfg.steps}")
+    key = state_key(
+        stage=stage, cfg=cfg.model_dump(mode="json"), seed=seed, data=data_fingerprint(sampler.observations)
+    )
+    state = StageState(resume, stage, key, rng, dev, {"agent": agent, "opt": opt}, log.rows)
     agent.train()
     t0 = time.perf_counter()
-    for step in range(1, cfg.steps + 1):
+    first = state.restore()
+    for step in range(first, cfg.steps + 1):
         batch = {k: to_tensor(v, dev) for k, v in sampler.sample(rng, cfg).items()}
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=cfg.bf16):
             loss, info = agent.losses(batch)
@@ -254,6 +271,11 @@ def train_agent(
         opt.step()
         agent.update_targets()
         if log.due(step):
-            log.add(step, {**as_floats(info), "train/steps_per_s": step / (time.perf_counter() - t0)})
+            log.add(step, {**as_floats(info), "train/steps_per_s": (step - first + 1) / (time.perf_counter() - t0)})
+        if on_snapshot is not None and step in snapshot_at:
+            agent.eval()
+            on_snapshot(step, agent, list(log.rows))
+            agent.train()
+        state.after(step, cfg.steps)
     agent.eval()
     return TrainResult(agent, log.rows, time.perf_counter() - t0)

@@ -54,6 +54,7 @@ from scots_core.config import StitcherConfig
 from scots_core.datasets import Dataset, Normalizer, XYSupport
 from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
 from scots_core.diffusion import StitcherModel, train_stitcher
+from scots_core.resume import Resume
 
 # planners never refine, so the low level keeps no xy support grid (StitcherConfig.support_resolution); the high
 # level keeps one (HIGH_SUPPORT) for plan selection (plan_samples > 1), fitted on the dense xy it trains on
@@ -195,8 +196,10 @@ def train_hd_diffusers(
     seed: int,
     on_log: Callable[[int, dict[str, float]], None] | None = None,
     device: DeviceLike = None,
+    resume: Resume | None = None,
 ) -> tuple[StitcherModel, StitcherModel, HDConfig]:
-    """(high, low, resolved cfg); both levels are trained on `dataset`'s xy, on `device`."""
+    """(high, low, resolved cfg); both levels are trained on `dataset`'s xy, on `device`; `resume` keeps each
+    level's loop state (stages "hd_high" and "hd_low", `scots_core.resume`)."""
     dev = resolve_device(device)
     torch.set_num_threads(cfg.threads)
     xy = xy_dataset(dataset)
@@ -205,9 +208,13 @@ def train_hd_diffusers(
         raise ValueError(f"episodes too short for the high level: need >= {2 * cfg.subgoal_stride + 1} rows")
     norm = Normalizer.fit(xy.observations)
     high_stride = cfg.high_strides or cfg.subgoal_stride
-    high = train_stitcher(xy, norm, cfg.high, seed, on_log, stride=high_stride, prefix="hd_high", device=dev).model
+    high = train_stitcher(
+        xy, norm, cfg.high, seed, on_log, stride=high_stride, prefix="hd_high", device=dev, resume=resume
+    ).model
     low_stride = cfg.low_strides or 1
-    low = train_stitcher(xy, norm, cfg.low, seed + 1, on_log, stride=low_stride, prefix="hd_low", device=dev).model
+    low = train_stitcher(
+        xy, norm, cfg.low, seed + 1, on_log, stride=low_stride, prefix="hd_low", device=dev, resume=resume
+    ).model
     return high, low, cfg
 
 
