@@ -2,6 +2,8 @@
 
     python experiments/hd_ceiling.py runs/repro-pm/large/{original,scots}/hd-s{0,1,2} --env pointmaze-large-v0 \
         --episodes 10 --out bench/results/hd_ceiling_large.json
+    python experiments/hd_ceiling.py --controllers RUN/crl-s0-300k/step-{22000,100000} RUN/crl-s0-300k \
+        --env antmaze-large-v0 --episodes 10 --out ceiling.json      # a controller's budget curve, no HD needed
 
 HD's success is bounded twice: by its plans (do they lead through the corridors?) and by its controller (does
 it reach the subgoals it is sent to?). For each HD checkpoint this evaluates its own controller, executed
@@ -12,8 +14,11 @@ the current cell to the goal's (OGBench's oracle rule, `MazeGeometry.oracle_next
 the goal, walked every `--spacing` units (the data's own step: a dense plan point per environment step). The
 maze map is read only here: this is an upper bound on what HD with this controller can do, not a planner.
 
-Same episodes as the cell's record (5 tasks x N, evaluation seed 1000 + training seed, the SCoTS step budget);
-the cell's own success (its `eval-<env>.json`, the diffusion plans) is printed beside it when N matches.
+Same episodes as the cell's record (5 tasks x N, the validation protocol's evaluation seed 1000 + training seed:
+a ceiling chooses budgets, so it never reads the test protocol; the SCoTS step budget); the cell's own success
+(its `eval-<env>.json`, the diffusion plans) is printed beside it when N matches. `--controllers` takes GCRL
+checkpoints instead (HD's controller trained alone, e.g. the snapshots of one long training): each follows the
+BFS plans with the execution settings of HD's `--profile` for its dataset.
 """
 
 from __future__ import annotations
@@ -33,10 +38,10 @@ from scots_core.agents.hd import HDConfig, HDPlanner
 from scots_core.atomic import atomic_write_json
 from scots_core.envs import make_env
 from scots_core.evaluate import episode_plan, run_episodes, summarize
-from scots_core.experiment import eval_seed
 from scots_core.mazes import MazeGeometry
 from scots_core.metrics import densify
 from scots_core.provenance import stamp
+from scots_core.suites import tuning_protocol
 
 
 def bfs_plan(geo: MazeGeometry, xy: np.ndarray, goal_xy: np.ndarray, spacing: float) -> np.ndarray:
@@ -60,10 +65,11 @@ def bfs_plan(geo: MazeGeometry, xy: np.ndarray, goal_xy: np.ndarray, spacing: fl
 
 class BFSPlanHD(HDPlanner):
     """`HDPlanner` whose plans are the maze's shortest path (`bfs_plan`) instead of diffusion samples; the
-    controller and the execution (pointer, tolerance, replanning) are HD's own."""
+    controller and the execution (pointer, tolerance, replanning) are HD's own (`high`/`low` may be None: no
+    diffusion level is read, and with `skip_outside` off no support either)."""
 
-    def __init__(self, hd: HDPlanner, geo: MazeGeometry, spacing: float):
-        super().__init__(hd.high, hd.low, hd.controller, hd.cfg)
+    def __init__(self, high: Any, low: Any, controller: Any, cfg: HDConfig, geo: MazeGeometry, spacing: float):
+        super().__init__(high, low, controller, cfg)
         self.geo, self.spacing = geo, spacing
 
     def plan(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -83,10 +89,12 @@ def ceiling(ck: Path, env_name: str, episodes: int, spacing: float, max_steps: i
     hd = trained.policy()
     assert isinstance(hd, HDPlanner)
     env = make_env(env_name, max_episode_steps=max_steps, terminate_at_goal=True)
-    seed = eval_seed(int(json.loads((ck / "config.json").read_text()).get("seed", 0)))
-    results = run_episodes(
-        BFSPlanHD(hd, env.geometry, spacing), env, episode_plan([1, 2, 3, 4, 5], episodes), seed, max_steps
-    )
+    seed = tuning_protocol().eval_seed(int(json.loads((ck / "config.json").read_text()).get("seed", 0)))
+    planner = BFSPlanHD(hd.high, hd.low, hd.controller, hd.cfg, env.geometry, spacing)
+    try:
+        results = run_episodes(planner, env, episode_plan([1, 2, 3, 4, 5], episodes), seed, max_steps)
+    finally:
+        env.close()
     summary = summarize(results)
     same = own is not None and own.get("episodes") == 5 * episodes and own.get("seed", seed) == seed
     cfg = trained.cfg
@@ -107,9 +115,67 @@ def ceiling(ck: Path, env_name: str, episodes: int, spacing: float, max_steps: i
     }
 
 
+def controller_ceiling(
+    ctrl: Path, env_name: str, episodes: int, spacing: float, max_steps: int | None, profile: str
+) -> dict[str, Any]:
+    """A GCRL checkpoint (HD's controller, trained alone: `scots train crl|gciql`) following BFS plans with the
+    execution settings of HD's `profile` for the controller's dataset (skip_outside off: no planner here). The
+    budget curve of a controller: its snapshots `OUT/step-N` evaluated one by one."""
+    from scots_core.agents import agent_config
+    from scots_core.hyperparams import dataset_kind, hd_step_budget
+
+    saved = json.loads((ctrl / "config.json").read_text())
+    dataset = saved["datasets"][0]
+    cfg = agent_config("hd", profile, dataset, {"controller": {"agent": saved["agent"]}})  # type: ignore[arg-type]
+    assert isinstance(cfg, HDConfig)
+    cfg = cfg.model_copy(update={"skip_outside": False})
+    agent = load_trained(ctrl, "cpu").agent
+    if agent is None:
+        raise SystemExit(f"{ctrl} is an HD checkpoint: pass it as a positional checkpoint")
+    if max_steps is None:
+        max_steps = hd_step_budget(dataset_kind(dataset))
+    env = make_env(env_name, max_episode_steps=max_steps, terminate_at_goal=True)
+    seed = tuning_protocol().eval_seed(int(saved.get("seed", 0)))
+    planner = BFSPlanHD(None, None, agent, cfg, env.geometry, spacing)
+    try:
+        results = run_episodes(planner, env, episode_plan([1, 2, 3, 4, 5], episodes), seed, max_steps)
+    finally:
+        env.close()
+    summary = summarize(results)
+    return {
+        "bfs_plans": {
+            "success": summary["success"],
+            "per_task": {t: v["success"] for t, v in summary["tasks"].items()},
+            "length_mean": {t: v["length_mean"] for t, v in summary["tasks"].items()},
+        },
+        "own_plans": None,
+        "controller": saved["agent"],
+        "controller_steps": saved["config"]["steps"],
+        "controller_seed": saved.get("seed"),
+        "controller_config_hash": saved.get("config_hash"),
+        "execution": {k: getattr(cfg, k) for k in ("pointer_step", "goal_tol", "replan_every")},
+        "eval": {
+            "protocol": "validation",
+            "episodes": episodes,
+            "seed": seed,
+            "max_steps": max_steps,
+            "spacing": spacing,
+        },
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("checkpoints", nargs="+", type=Path, help="HD checkpoint directories")
+    p.add_argument("checkpoints", nargs="*", type=Path, help="HD checkpoint directories")
+    p.add_argument(
+        "--controllers",
+        nargs="+",
+        type=Path,
+        default=[],
+        help="GCRL checkpoint directories (CRL/GCIQL, e.g. a training's step-N snapshots) to follow BFS plans "
+        "with HD's --profile execution settings, without an HD checkpoint",
+    )
+    p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"], help="HD profile (--controllers)")
     p.add_argument("--env", default="pointmaze-large-v0")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task")
     p.add_argument("--spacing", type=float, default=0.2, help="xy units between dense plan points")
@@ -119,9 +185,17 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     if args.spacing <= 0 or args.episodes <= 0:
         p.error("--spacing and --episodes must be positive")
+    if not args.checkpoints and not args.controllers:
+        p.error("give HD checkpoint directories or --controllers")
     provenance = stamp()
     torch.set_num_threads(args.threads)
     results = {str(ck): ceiling(ck, args.env, args.episodes, args.spacing, args.max_steps) for ck in args.checkpoints}
+    for ck in args.controllers:
+        results[str(ck)] = controller_ceiling(ck, args.env, args.episodes, args.spacing, args.max_steps, args.profile)
+        if args.out:  # what has landed, after every checkpoint
+            atomic_write_json(
+                args.out, {**provenance, "env": args.env, "results": results, "complete": False}, indent=1
+            )
     table = Table(
         title=f"HD's controller on {args.env}: its own plans vs the maze's shortest path ({args.episodes}/task)"
     )
@@ -134,7 +208,7 @@ def main(argv: list[str] | None = None) -> None:
         table.add_row(name, r["controller"], own_s, f"{100 * r['bfs_plans']['success']:.0f} %", per)
     Console(width=160).print(table)
     if args.out:
-        atomic_write_json(args.out, {**provenance, "env": args.env, "results": results}, indent=1)
+        atomic_write_json(args.out, {**provenance, "env": args.env, "results": results, "complete": True}, indent=1)
         print(f"wrote {args.out}")
 
 

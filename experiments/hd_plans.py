@@ -47,9 +47,9 @@ from scots_core.config import parse_overrides
 from scots_core.datasets import Dataset, concat, load_npz
 from scots_core.envs import maze_geometry
 from scots_core.evaluate import evaluate_checkpoint
-from scots_core.experiment import eval_seed
 from scots_core.metrics import path_metrics
 from scots_core.provenance import stamp
+from scots_core.suites import tuning_protocol
 
 
 @functools.cache
@@ -193,14 +193,18 @@ def main(argv: list[str] | None = None) -> None:
                     ck,
                     args.env,
                     args.episodes,
-                    seed=eval_seed(train_seed),
+                    seed=tuning_protocol().eval_seed(train_seed),
                     max_steps=args.max_steps,
                     workers=args.workers,
                     planning=planning or None,
                 )
                 r["success"] = summary["success"]
                 r["per_task_success"] = {t: v["success"] for t, v in summary["tasks"].items()}
-                r["eval"] = {"episodes": args.episodes, "seed": eval_seed(train_seed), "max_steps": args.max_steps}
+                r["eval"] = {
+                    "episodes": args.episodes,
+                    "seed": tuning_protocol().eval_seed(train_seed),
+                    "max_steps": args.max_steps,
+                }
             r["planning"] = planning
             succ = f", success {r['success']:.2f}" if "success" in r else ""
             Console(stderr=True).print(

@@ -49,6 +49,8 @@ from scots_core.experiment import eval_seed, train_checkpoint, write_eval
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.hyperparams import hd_controller, hd_step_budget
 from scots_core.provenance import git_commit, machine, run_commit, sha256_file
+from scots_core.resume import Resume
+from scots_core.suites import PROTOCOLS, SUITES, VALIDATION, Protocol, Suite, record_name
 
 # success rates (%) the papers report: the SCoTS paper's main table (HD), its GCRL table and rebuttal (HIQL/CRL
 # + SCoTS, the refinement ablation) and OGBench's paper (the GCRL agents on the original data)
@@ -373,22 +375,44 @@ def run_cell(
                 f"{ck} was trained with another config than `--profile {args.profile}` resolves to now"
                 f" ({config_hash(saved_cfg)[:10]} vs {config_hash(cfg)[:10]}): move it away or use another --out"
             )
-    if out.exists():
-        return json.loads(out.read_text())
+    records = {suite: ck / record_name(env, args.protocol, suite) for suite in args.suites}
+    if all(r.exists() for r in records.values()):
+        return dict(json.loads(next(iter(records.values())).read_text()))
     if not (ck / "agent.pt").exists():
         if before_training is not None:
             before_training()
         log(f"train {ck} ({config_hash(cfg)[:10]})")
-        trained = train_checkpoint(cfg, [data], seed, ck, controller)
-        log(f"  trained in {trained.seconds:.0f} s")
+        resume = Resume(ck / "resume")  # a stopped run resumes the training where its last state was written
+        trained = train_checkpoint(cfg, [data], seed, ck, controller, resume=resume)
+        resumed = ", ".join(f"{stage} from step {step}" for stage, step in resume.resumed.items())
+        log(f"  trained in {trained.seconds:.0f} s" + (f" (resumed: {resumed})" if resumed else ""))
     kind = parse_dataset_name(dataset_name(ck.parent.parent.name))
     budget = args.max_steps or (hd_step_budget(kind) if agent == "hd" else 1000)
-    summary, results = evaluate_checkpoint(
-        ck, env, args.episodes, seed=eval_seed(seed), max_steps=budget, workers=args.workers
-    )
-    write_eval(summary, results, out, ck / f"eval-{env}.png", f"{ck.parent.name}/{ck.name} on {env}")
-    log(f"  {ck.name}: success {summary['success']:.3f} ({summary['seconds']:.0f} s eval, {budget} steps)")
-    return summary
+    first: dict[str, Any] | None = None
+    for suite, record in records.items():
+        if record.exists():
+            first = first or json.loads(record.read_text())
+            continue
+        summary, results = evaluate_checkpoint(
+            ck,
+            env,
+            args.episodes,
+            seed=args.protocol.eval_seed(seed),
+            max_steps=budget,
+            workers=args.workers,
+            suite=suite,
+            pairs=args.protocol.pairs,
+            suite_seed=args.protocol.suite_seed,
+        )
+        title = f"{ck.parent.name}/{ck.name} on {env} ({args.protocol.name}, {suite})"
+        write_eval(summary, results, record, record.with_suffix(".png"), title)
+        log(
+            f"  {ck.name}: {args.protocol.name} {suite} success {summary['success']:.3f} "
+            f"({summary['seconds']:.0f} s eval, {budget} steps)"
+        )
+        first = first or summary
+    assert first is not None
+    return first
 
 
 def controller_record(hd_ck: Path, env: str, data: str, ctrl_agent: str, seed: int) -> Path:
@@ -540,7 +564,16 @@ def mean_std(vals: list[float]) -> str:
     return f"{np.mean(vals):.0f}±{sample_std(vals):.0f}" if vals else "–"
 
 
-def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, ...] = ("original", "scots")) -> str:
+def table(
+    out: Path,
+    mazes: list[str],
+    agents: list[str],
+    variants: tuple[str, ...] = ("original", "scots"),
+    protocol: Protocol = VALIDATION,
+    suite: Suite = "ogbench",
+) -> str:
+    """The success table of the cells' records under `protocol` on `suite` (also written as OUT/table.md and
+    table.json for the validation protocol's OGBench tasks, OUT/table-PROTOCOL-SUITE.* otherwise)."""
     head = " | ".join(f"{v} (ours)" for v in variants)
     paper_head = " | ".join(f"{v} (paper)" for v in variants)
     lines = [
@@ -557,7 +590,7 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
                 per_seed = {
                     f.parent.name.rsplit("-", 1)[1]: 100 * json.loads(f.read_text())["success"]
                     # the cell's record only (not eval-ENV.run.json, nor evaluations under other settings)
-                    for f in sorted((out / maze / data).glob(f"{agent}-s*/eval-{env}.json"))
+                    for f in sorted((out / maze / data).glob(f"{agent}-s*/{record_name(env, protocol, suite)}"))
                 }
                 cells[f"{maze}/{data}/{agent}"] = per_seed  # {"s0": success %, ...}
                 vals = list(per_seed.values())
@@ -567,7 +600,7 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
             paper = [PAPER.get((maze, d, agent), "–") for d in variants]
             name = dataset_name(maze).removesuffix("-v0")
             lines.append(f"| {name} | {agent} | {' | '.join(row)} | {n} | {' | '.join(paper)} |")
-            if agent == "hd":  # --hd-controllers: a row per controller data variant, HD cells in the columns
+            if agent == "hd" and protocol == VALIDATION and suite == "ogbench":  # --hd-controllers (validation)
                 swaps: dict[str, dict[str, dict[str, float]]] = {}
                 for data in variants:
                     for ck in sorted((out / maze / data).glob("hd-s*")):
@@ -583,9 +616,10 @@ def table(out: Path, mazes: list[str], agents: list[str], variants: tuple[str, .
                     lines.append(
                         f"| {name} | {label} | {' | '.join(row)} | {ns} | {' | '.join('–' for _ in variants)} |"
                     )
-    atomic_write_json(out / "table.json", cells, indent=2)
+    stem = "table" if (protocol, suite) == (VALIDATION, "ogbench") else f"table-{protocol.name}-{suite}"
+    atomic_write_json(out / f"{stem}.json", cells, indent=2)
     text = "\n".join(lines)
-    atomic_write_text(out / "table.md", text + "\n")
+    atomic_write_text(out / f"{stem}.md", f"{protocol.name} protocol, {suite} suite\n\n{text}\n")
     return text
 
 
@@ -597,13 +631,16 @@ def export(
     command: str,
     commit: str | None = None,
     data_dir: Path | None = None,
+    protocol: Protocol = VALIDATION,
 ) -> dict[str, Any]:
-    """Every finished cell's record in one self-describing dict: the commit (`commit`: the tree the run started
-    from, default the current one) and command that wrote the export, the sha256 of each original dataset file
-    found in `data_dir` (`data`: a dataset generated on another machine can differ in its bytes), and
-    per cell and seed the success, the per-task successes, the evaluation's seed, budget and planning settings,
-    the resolved training config and its hash, the training and evaluation seconds, and for SCoTS data the
-    augmentation's config hash, spec, stage timings, data metrics and file hashes."""
+    """Every finished cell's record under `protocol` (OGBench's tasks; its held-out suite's record under
+    `heldout` where the cell has one; each with its protocol fingerprint) in one self-describing dict: the
+    commit (`commit`: the tree the run started from, default the current one) and command that wrote the
+    export, the sha256 of each original dataset file found in `data_dir` (`data`: a dataset generated on
+    another machine can differ in its bytes), and per cell and seed the success, the per-task successes, the
+    evaluation's seed, budget and planning settings, the resolved training config and its hash, the training
+    and evaluation seconds, and for SCoTS data the augmentation's config hash, spec, stage timings, data
+    metrics and file hashes."""
     cells: dict[str, Any] = {}
     augmentations: dict[str, Any] = {}
     for maze in mazes:
@@ -621,8 +658,9 @@ def export(
         for agent in agents:
             for data in variants:
                 per_seed: dict[str, Any] = {}
-                for f in sorted((out / maze / data).glob(f"{agent}-s*/eval-{env}.json")):
+                for f in sorted((out / maze / data).glob(f"{agent}-s*/{record_name(env, protocol, 'ogbench')}")):
                     ev = json.loads(f.read_text())
+                    held = f.with_name(record_name(env, protocol, "heldout"))
                     meta = json.loads((f.parent / "config.json").read_text())
                     run = f.with_name(f"eval-{env}.run.json")
                     imported = meta.get("imported")
@@ -631,6 +669,7 @@ def export(
                         "success": 100 * ev["success"],
                         "per_task": {k: 100 * v["success"] for k, v in ev.get("tasks", {}).items()},
                         "eval": {k: ev.get(k) for k in ("episodes", "seed", "max_steps", "planning")},
+                        "fingerprint": ev.get("fingerprint", {}).get("hash"),
                         "eval_seconds": imported.get("eval_seconds") if imported else eval_seconds,
                         "train_seconds": meta.get("train_seconds"),
                         "config_hash": meta.get("config_hash"),
@@ -642,6 +681,13 @@ def export(
                         "record": {k: v for k, v in ev.items() if k != "imported"},  # eval-ENV.json as written
                         **({"imported": imported} if imported else {}),
                     }
+                    if held.exists():
+                        rec = json.loads(held.read_text())
+                        per_seed[f.parent.name.rsplit("-", 1)[1]]["heldout"] = {
+                            "success": 100 * rec["success"],
+                            "fingerprint": rec.get("fingerprint", {}).get("hash"),
+                            "record": rec,
+                        }
                     swaps = {}  # --hd-controllers: the same plans followed by the controller trained on other data
                     for run, path in _controller_runs(f.parent, env).items():
                         rec = json.loads(path.read_text())
@@ -664,6 +710,7 @@ def export(
         "commit": commit or git_commit(),
         "date": time.strftime("%Y-%m-%d"),
         "command": command,
+        "protocol": protocol.name,
         "machine": machine(),  # the CPU writing the export (its data digests are this machine's)
         "data": digests,
         "augmentations": augmentations,
@@ -736,7 +783,24 @@ def main(argv: list[str] | None = None) -> None:
         "and as an extra table row; the cell's own record keeps the original-data controller",
     )
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task (OGBench: 50)")
+    p.add_argument(
+        "--protocol",
+        default="validation",
+        choices=sorted(PROTOCOLS),
+        help="evaluation protocol (scots_core.suites): validation (seed 1000 + s, the records every setting is "
+        "chosen on, eval-ENV.json) or test (seed 7000 + s, 5 tasks x 50 episodes and the test held-out suite, "
+        "eval-ENV-test.json and eval-ENV-test-heldout.json): what the reported table holds",
+    )
+    p.add_argument(
+        "--suites",
+        nargs="+",
+        default=None,
+        choices=list(SUITES),
+        help="goal suites to evaluate each cell on (default: ogbench for validation, both for test)",
+    )
+    p.add_argument(
+        "--episodes", type=int, default=None, help="evaluation episodes per task (default: the protocol's, 10 / 50)"
+    )
     p.add_argument(
         "--max-steps", type=int, default=None, help="evaluation step budget (default: 1000; HD: the SCoTS budget)"
     )
@@ -775,6 +839,16 @@ def main(argv: list[str] | None = None) -> None:
         "the exports of slices run on several machines into one --export",
     )
     args = p.parse_args(argv)
+    args.protocol = PROTOCOLS[args.protocol]
+    if args.episodes is None:
+        args.episodes = args.protocol.episodes
+    elif args.protocol.name == "test" and args.episodes != args.protocol.episodes:
+        p.error(f"--episodes: the test protocol evaluates {args.protocol.episodes} episodes per task")
+    if args.suites is None:
+        args.suites = ["ogbench"] if args.protocol == VALIDATION else list(SUITES)
+    args.suites = [s for s in SUITES if s in args.suites]
+    if args.hd_controllers and args.protocol != VALIDATION:
+        p.error("--hd-controllers: controller swaps are a validation-protocol diagnosis")
     try:
         augment_overrides = parse_overrides(args.augment_set)
         augment_spec(args.augment_profile, 0, augment_overrides)  # fail on a bad field before any work
@@ -800,7 +874,9 @@ def main(argv: list[str] | None = None) -> None:
 
     def write_export() -> None:  # after every cell too, so a run stopped midway leaves its cells exported
         if args.export is not None:
-            exported = export(args.out, args.datasets, args.agents, variants, command, commit, args.data_dir)
+            exported = export(
+                args.out, args.datasets, args.agents, variants, command, commit, args.data_dir, args.protocol
+            )
             atomic_write_json(args.export, merge_export(exported, previous) if previous else exported, indent=1)
 
     if not args.table_only:
@@ -848,7 +924,9 @@ def main(argv: list[str] | None = None) -> None:
                 )
                 continue
             import_cells(args.import_cells, args.out, key, files, args)
-    print(table(args.out, args.datasets, args.agents, variants))
+    for suite in args.suites:
+        print(f"{args.protocol.name} protocol, {suite} suite")
+        print(table(args.out, args.datasets, args.agents, variants, args.protocol, suite))
     write_export()
     if args.export is not None:
         print(f"exported {args.export}")

@@ -316,13 +316,25 @@ def evaluate(
     json_out: Annotated[Path | None, typer.Option("--json", help="Write JSON here (default DIR/eval-ENV.json)")] = None,
     plot: Annotated[Path | None, typer.Option(help="Rollout PNG (default DIR/eval-ENV.png)")] = None,
     device: DeviceOption = None,
+    suite: Annotated[
+        str,
+        typer.Option(
+            help="ogbench: OGBench's tasks (--episodes each); heldout: --pairs start/goal pairs drawn with "
+            "--suite-seed at the tasks' median distance or more, one episode each (default files "
+            "DIR/eval-ENV-heldout-sS.json/.png)"
+        ),
+    ] = "ogbench",
+    pairs: Annotated[int, typer.Option(help="heldout: start/goal pairs")] = 50,
+    suite_seed: Annotated[int, typer.Option(help="heldout: the seed the pairs are drawn with")] = 0,
 ) -> None:
-    """MuJoCo success rate on OGBench's evaluation tasks; prints JSON (per task and overall) + a PNG."""
+    """MuJoCo success rate on OGBench's evaluation tasks or a held-out goal suite; prints JSON (per task and
+    overall, the suite, the protocol fingerprint) + a PNG."""
     from scots_core.agents.checkpoint import check_controller, check_planning
     from scots_core.config import parse_overrides
     from scots_core.envs import maze_geometry
     from scots_core.evaluate import ORACLE, evaluate_checkpoint, parse_tasks
     from scots_core.experiment import eval_seed, write_eval
+    from scots_core.suites import SUITES, heldout_pairs
 
     try:
         task_ids = parse_tasks(tasks)
@@ -351,8 +363,15 @@ def evaluate(
             # the HD's own eval-ENV.json is the cell's record: another controller's run goes beside it
             json_out = checkpoint / f"eval-{env}-controller-{controller.parent.name}-{controller.name}.json"
             plot = checkpoint / f"eval-{env}-controller-{controller.parent.name}-{controller.name}.png"
-    if episodes < 1 or max_steps < 1 or workers < 1:
-        _fail("--episodes, --max-steps and --workers must be >= 1")
+    if episodes < 1 or max_steps < 1 or workers < 1 or pairs < 1:
+        _fail("--episodes, --max-steps, --workers and --pairs must be >= 1")
+    if suite not in SUITES:
+        _fail(f"--suite: '{suite}' is not one of {', '.join(SUITES)}")
+    if suite == "heldout":
+        try:
+            heldout_pairs(maze_geometry(env), pairs, suite_seed)
+        except ValueError as exc:
+            _fail(f"--pairs: {exc}")
     if seed is None:  # the cell's evaluation seed, as the reproduction and the service's pipeline use it
         seed = 0 if oracle else eval_seed(json.loads((checkpoint / "config.json").read_text()).get("seed", 0))
     dev = _resolve_device(device)
@@ -369,11 +388,15 @@ def evaluate(
             device=dev,
             planning=planning or None,
             controller=controller,
+            suite=suite,  # type: ignore[arg-type]
+            pairs=pairs,
+            suite_seed=suite_seed,
         )
     summary["checkpoint"] = str(checkpoint)
     base = Path(".") if oracle else checkpoint
-    json_out = json_out or base / f"eval-{env}.json"
-    plot = plot or base / f"eval-{env}.png"
+    stem = f"eval-{env}" if suite == "ogbench" else f"eval-{env}-heldout-s{suite_seed}"
+    json_out = json_out or base / f"{stem}.json"
+    plot = plot or base / f"{stem}.png"
     write_eval(summary, results, json_out, plot, f"{checkpoint.name} on {env}")
     print(json.dumps(summary, indent=2))
     err_console.print(f"json: {json_out}\nplot: {plot}")

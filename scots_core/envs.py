@@ -111,6 +111,13 @@ class MazeEnv:
         """Reset to evaluation task `task_id` (1..5); returns (observation, goal observation)."""
         raise NotImplementedError
 
+    def reset_pair(
+        self, init_ij: tuple[int, int], goal_ij: tuple[int, int], seed: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Reset to start cell `init_ij` and goal cell `goal_ij` with the noise and success check of a task;
+        returns (observation, goal observation)."""
+        raise NotImplementedError
+
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool, bool]:
         """Returns (next observation, success, episode over by the time limit)."""
         raise NotImplementedError
@@ -189,6 +196,14 @@ class OgbenchMaze(MazeEnv):
         obs, info = self._env.reset(seed=seed % 2**32, options={"task_id": int(task_id)})
         return np.asarray(obs, dtype=np.float64), np.asarray(info["goal"], dtype=np.float64)
 
+    def reset_pair(
+        self, init_ij: tuple[int, int], goal_ij: tuple[int, int], seed: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        self._seed(seed)
+        task_info = {"init_ij": tuple(int(v) for v in init_ij), "goal_ij": tuple(int(v) for v in goal_ij)}
+        obs, info = self._env.reset(seed=seed % 2**32, options={"task_info": task_info})
+        return np.asarray(obs, dtype=np.float64), np.asarray(info["goal"], dtype=np.float64)
+
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool, bool]:
         obs, _, terminated, truncated, info = self._env.step(action)
         return np.asarray(obs, dtype=np.float64), bool(info["success"]), bool(terminated or truncated)
@@ -251,7 +266,12 @@ class GymRoboticsPointMaze(MazeEnv):
 
     def reset_task(self, task_id: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         task = self.geometry.tasks[task_id - 1]
-        obs = self.reset_to(task.init_ij, task.goal_ij, seed)
+        return self.reset_pair(task.init_ij, task.goal_ij, seed)
+
+    def reset_pair(
+        self, init_ij: tuple[int, int], goal_ij: tuple[int, int], seed: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        obs = self.reset_to(init_ij, goal_ij, seed)
         goal = np.zeros(self.obs_dim)
         goal[:2] = self._u.goal
         return obs, goal

@@ -23,12 +23,19 @@ from scots_core.agents.checkpoint import check_controller, check_planning
 from scots_core.device import DeviceLike, resolve_device
 from scots_core.envs import MazeEnv, make_env
 from scots_core.expert import AntExpert, load_expert
+from scots_core.fingerprint import eval_fingerprint
+from scots_core.mazes import MazeGeometry
+from scots_core.suites import SUITES, Pair, Suite, heldout_pairs
 
 
 @dataclass(frozen=True)
 class Episode:
-    task_id: int
+    task_id: int  # OGBench's task id; in a held-out suite, the pair's number (1..N)
     index: int
+    pair: Pair | None = None  # held-out suites: the (start, goal) cells this episode resets to
+
+
+HELDOUT_STREAM = 0x4E1D  # held-out episodes draw from SeedSequence([seed, HELDOUT_STREAM, pair, index])
 
 
 @dataclass
@@ -84,6 +91,56 @@ def episode_plan(tasks: Sequence[int], episodes: int) -> list[Episode]:
     return [Episode(t, i) for t in tasks for i in range(episodes)]
 
 
+@dataclass(frozen=True)
+class EvalPlan:
+    """The episodes of one evaluation, its goal suite's record and its protocol fingerprint."""
+
+    episodes: list[Episode]
+    suite: dict[str, Any]
+    fingerprint: dict[str, Any]
+
+
+def suite_plan(
+    suite: Suite, geo: MazeGeometry, episodes: int, tasks: Sequence[int], pairs: int, suite_seed: int
+) -> tuple[list[Episode], dict[str, Any]]:
+    """The episodes of a goal suite (`scots_core.suites`) and what its record keeps of it: `ogbench`, `episodes`
+    per task of `tasks`; `heldout`, one episode per pair of `pairs` drawn with `suite_seed` (the record lists
+    the pairs)."""
+    if suite == "ogbench":
+        return episode_plan(tasks, episodes), {"name": "ogbench", "tasks": list(tasks)}
+    if suite != "heldout":
+        raise ValueError(f"suite '{suite}' is not one of {', '.join(SUITES)}")
+    drawn = heldout_pairs(geo, pairs, suite_seed)
+    plan = [Episode(k + 1, 0, p) for k, p in enumerate(drawn)]
+    record = {"name": "heldout", "suite_seed": int(suite_seed), "pairs": [[list(a), list(b)] for a, b in drawn]}
+    return plan, record
+
+
+def evaluation_plan(
+    checkpoint: Path | None,
+    env_name: str,
+    seed: int,
+    max_steps: int,
+    episodes: int = 50,
+    tasks: Sequence[int] = (1, 2, 3, 4, 5),
+    suite: Suite = "ogbench",
+    pairs: int = 50,
+    suite_seed: int = 0,
+    planning: dict[str, Any] | None = None,
+    controller: dict[str, Any] | None = None,
+) -> EvalPlan:
+    """What an evaluation of `checkpoint` (None: the oracle) runs and what its record says it ran: the suite's
+    episodes and record, and the fingerprint (`scots_core.fingerprint`; `controller`: the record of a
+    controller that replaces an HD's own). The CLI, the reproduction and the service's evaluate job all build
+    their evaluation here."""
+    from scots_core.envs import maze_geometry
+
+    plan, record = suite_plan(suite, maze_geometry(env_name), episodes, tasks, pairs, suite_seed)
+    per_task = episodes if suite == "ogbench" else len(plan)
+    fp = eval_fingerprint(checkpoint, record, seed, per_task, max_steps, planning, controller)
+    return EvalPlan(plan, record, fp)
+
+
 def parse_tasks(spec: str) -> list[int]:
     """`1-5`, `2`, `1,3,5` or `1-2,5` -> sorted task ids, each in 1..5."""
     out: set[int] = set()
@@ -106,9 +163,16 @@ def run_episodes(
     """Roll out `episodes` one after another on the one `env`."""
     results = []
     for ep in episodes:
-        ss = np.random.SeedSequence([seed, ep.task_id, ep.index])
+        if ep.pair is None:
+            ss = np.random.SeedSequence([seed, ep.task_id, ep.index])
+        else:
+            ss = np.random.SeedSequence([seed, HELDOUT_STREAM, ep.task_id, ep.index])
         env_seed, policy_seed = ss.spawn(2)
-        obs, goal = env.reset_task(ep.task_id, int(env_seed.generate_state(1)[0]))
+        reset_seed = int(env_seed.generate_state(1)[0])
+        if ep.pair is None:
+            obs, goal = env.reset_task(ep.task_id, reset_seed)
+        else:
+            obs, goal = env.reset_pair(ep.pair[0], ep.pair[1], reset_seed)
         policy.reset(goal, np.random.default_rng(policy_seed))
         keep = ep.index < keep_paths
         path = [obs[:2].tolist()] if keep else None
@@ -189,11 +253,16 @@ def evaluate_checkpoint(
     device: DeviceLike = None,
     planning: dict[str, Any] | None = None,
     controller: Path | None = None,
+    suite: Suite = "ogbench",
+    pairs: int = 50,
+    suite_seed: int = 0,
 ) -> tuple[dict[str, Any], list[EpisodeResult]]:
     """Evaluate a checkpoint directory; `workers` > 1 runs episode chunks in that many processes. The policy
     runs on `device` (`scots_core.device`, resolved here so a missing GPU fails before any process starts);
     `planning` overrides an HD checkpoint's planning-time settings and `controller` (a GCIQL or CRL checkpoint
-    directory) its low-level controller, both checked here, before any episode."""
+    directory) its low-level controller, both checked here, before any episode. `suite`: OGBench's `tasks`
+    with `episodes` each, or `pairs` held-out pairs drawn with `suite_seed` (`scots_core.suites`), one
+    episode each. The summary carries the suite's record and the protocol fingerprint (`scots_core.fingerprint`)."""
     dev = str(resolve_device(device))
     if planning and checkpoint != Path(ORACLE):
         check_planning(checkpoint, planning)  # a bad key or value fails now, not in every worker
@@ -201,7 +270,11 @@ def evaluate_checkpoint(
         raise ValueError("--controller: the oracle has no controller to replace")
     ctrl_record = check_controller(checkpoint, controller) if controller is not None else None
     ctrl = str(controller) if controller is not None else None
-    plan = episode_plan(tasks, episodes)
+    ck = None if checkpoint == Path(ORACLE) else checkpoint
+    ev = evaluation_plan(
+        ck, env_name, seed, max_steps, episodes, tasks, suite, pairs, suite_seed, planning, ctrl_record
+    )
+    plan = ev.episodes
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
     if workers <= 1:
@@ -237,6 +310,7 @@ def evaluate_checkpoint(
         summary["planning"] = dict(planning)  # part of the record: it changes what the cell measures
     if ctrl_record is not None:
         summary["controller"] = ctrl_record  # so is who followed the plans
+    summary.update(suite=ev.suite, fingerprint=ev.fingerprint)
     return summary, results
 
 

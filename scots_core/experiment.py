@@ -5,8 +5,8 @@
 seed, evaluation settings) gives the same `eval-ENV.json` bytes whichever way it was run:
 
 - `train_checkpoint`: train and write the checkpoint directory with one kind of metadata (`checkpoint_meta`).
-- `eval_seed`: the evaluation seed of a cell trained with seed s is `EVAL_SEED_OFFSET + s`, so evaluation
-  episodes never reuse the training seed's streams.
+- `eval_seed`: the validation evaluation seed of a cell trained with seed s is `EVAL_SEED_OFFSET + s`, so
+  evaluation episodes never reuse the training seed's streams (`scots_core.suites`: the two protocols).
 - `eval_record`: what `eval-ENV.json` holds — the success per task and overall, the episodes, and the settings
   that decide them (env, seed, step budget). How it was run (wall time, worker processes, device) is left
   out of it and written beside it (`eval-ENV.run.json`).
@@ -28,17 +28,19 @@ from scots_core.atomic import atomic_write_json
 from scots_core.config import config_hash
 from scots_core.datasets import Dataset, load_npz
 from scots_core.device import DeviceLike
-from scots_core.evaluate import EpisodeResult, summarize, write_report
+from scots_core.evaluate import EpisodeResult, EvalPlan, summarize, write_report
 from scots_core.provenance import machine, run_commit, sha256_file
 from scots_core.resume import Resume
+from scots_core.suites import VALIDATION
 
-EVAL_SEED_OFFSET = 1000
+EVAL_SEED_OFFSET = VALIDATION.eval_seed_offset  # the validation protocol's (`scots_core.suites`)
 # the fields of an evaluation summary that describe how it was run, not what it measured
 RUN_FIELDS = ("workers", "device", "seconds", "episodes_per_s", "checkpoint")
 
 
 def eval_seed(train_seed: int) -> int:
-    """The evaluation seed of the cell trained with `train_seed`."""
+    """The validation evaluation seed of the cell trained with `train_seed` (`scots evaluate`'s default; the
+    test protocol's is `suites.TEST.eval_seed`)."""
     return EVAL_SEED_OFFSET + int(train_seed)
 
 
@@ -47,9 +49,10 @@ def checkpoint_meta(
 ) -> dict[str, Any]:
     """What a checkpoint's config.json records beside the resolved config: the dataset file names (not their
     location) and the sha256 of each (a dataset regenerated on another machine can differ in its bytes), the
-    seed, the config hash, the training time, the commit of the code that trained it (`provenance.run_commit`), the
-    CPU it ran on (`provenance.machine`) and, for HD driven by a trained controller, that controller's agent,
-    config hash and seed."""
+    config hash of the augmentation that wrote each (when one did), the seed, the config hash, the training
+    time, the commit of the code that trained it (`provenance.run_commit`), the CPU it ran on
+    (`provenance.machine`) and, for HD driven by a trained controller, that controller's agent, config hash
+    and seed."""
     meta: dict[str, Any] = {
         "datasets": [Path(p).name for p in datasets],
         "dataset_sha256": [sha256_file(Path(p)) for p in datasets],
@@ -59,10 +62,28 @@ def checkpoint_meta(
         "commit": run_commit(),
         "machine": machine(),
     }
+    augment_hashes = [augment_config_hash(Path(p)) for p in datasets]
+    if any(h is not None for h in augment_hashes):
+        meta["augment_config_hash"] = augment_hashes
     if controller is not None:
         saved = json.loads((Path(controller) / "config.json").read_text())
         meta["controller"] = {k: saved.get(k) for k in ("agent", "config_hash", "seed")}
     return meta
+
+
+def augment_config_hash(dataset: Path) -> str | None:
+    """The config hash of the augmentation that wrote `dataset` (its folder's manifest.json lists the file), or
+    None for data no augmentation wrote."""
+    manifest = Path(dataset).parent / "manifest.json"
+    if not manifest.is_file():
+        return None
+    try:
+        saved = json.loads(manifest.read_text())
+    except json.JSONDecodeError:
+        return None
+    if saved.get("kind") != "augment" or Path(dataset).name not in saved.get("files", {}):
+        return None
+    return str(saved.get("config_hash"))
 
 
 def train_checkpoint(
@@ -112,10 +133,14 @@ def snapshot_dir(out: Path, step: int) -> Path:
     return Path(out) / f"step-{int(step)}"
 
 
-def eval_record(results: Sequence[EpisodeResult], env: str, seed: int, max_steps: int) -> dict[str, Any]:
+def eval_record(
+    results: Sequence[EpisodeResult], env: str, seed: int, max_steps: int, plan: EvalPlan
+) -> dict[str, Any]:
     """The summary `eval-ENV.json` holds (see the module docstring), from episodes in any order; the same keys,
-    in the same order, as `evaluate_checkpoint`'s summary without its `RUN_FIELDS`."""
-    return {**summarize(results), "env": env, "seed": int(seed), "max_steps": int(max_steps)}
+    in the same order, as `evaluate_checkpoint`'s summary without its `RUN_FIELDS` (`plan`: the evaluation's
+    `evaluate.evaluation_plan`, whose suite record and fingerprint it carries)."""
+    record = {**summarize(results), "env": env, "seed": int(seed), "max_steps": int(max_steps)}
+    return {**record, "suite": plan.suite, "fingerprint": plan.fingerprint}
 
 
 def write_eval(

@@ -25,6 +25,7 @@ artifacts_app = typer.Typer(no_args_is_help=True, help="Artefacts and datasets")
 app.add_typer(results_app, name="results")
 app.add_typer(artifacts_app, name="artifacts")
 console = Console()
+err_console = Console(stderr=True)
 TERMINAL = {"SUCCEEDED", "FAILED", "CANCELLED"}
 
 UrlOpt = Annotated[str, typer.Option("--url", envvar="SCOTS_URL", help="Server URL")]
@@ -213,7 +214,9 @@ def results_table(
     url: UrlOpt = "http://127.0.0.1:8000",
     token: TokenOpt = None,
 ) -> None:
-    """The ablation table: runs grouped by params, the metric aggregated over seeds (mean ± std, n)."""
+    """The ablation table: runs grouped by params, the metric aggregated over seeds (mean ± std, n). Rows
+    measured under different protocol fingerprints are kept apart; the fields in which they differ are
+    printed below the table (on stderr)."""
     params = {"metric": metric, "group_by": group_by, "reduce": reduce, "format": format_}
     if filter_:
         params["filter"] = filter_
@@ -221,7 +224,23 @@ def results_table(
         params["kind"] = kind
     with _client(url, token) as client:
         out = _check(client.get("/v1/results/table", params=params))
+        rows = (
+            out if format_ == "json" else _check(client.get("/v1/results/table", params={**params, "format": "json"}))
+        )
     print(json.dumps(out, indent=2) if not isinstance(out, str) else out, end="" if isinstance(out, str) else "\n")
+    for line in fingerprint_notes(rows):
+        err_console.print(line)
+
+
+def fingerprint_notes(rows: list[dict[str, Any]]) -> list[str]:
+    """Lines naming, per group of rows measured under several protocol fingerprints, the fields that differ
+    and each row's values of them."""
+    lines = []
+    for r in rows:
+        if r.get("fingerprint_differs"):
+            values = ", ".join(f"{k}={json.dumps(v)}" for k, v in r["fingerprint_values"].items())
+            lines.append(f"fingerprint {str(r.get('eval.fingerprint'))[:8]} differs in {values}")
+    return lines
 
 
 @artifacts_app.command("get")

@@ -13,6 +13,7 @@ from typing import Any, Literal
 from sqlalchemy import and_, func, null, or_, select
 from sqlalchemy.orm import Session, aliased
 
+from scots_core.fingerprint import differing_fields
 from service import repo
 from service.models import Job, JobStatus, Metric, MetricSummary, Param
 
@@ -175,7 +176,64 @@ def _equal_texts(value: Any) -> list[str]:
     return sorted(texts)
 
 
+FINGERPRINT = "eval.fingerprint"  # the param holding an evaluation's protocol fingerprint hash
+FINGERPRINT_FIELDS = "eval.fingerprint_fields"  # and its fields (`scots_core.fingerprint`)
+
+
 def table_rows(
+    session: Session,
+    kind: str | None,
+    conditions: list[Condition],
+    metric: str,
+    group_by: list[str],
+    how: Reduce = "last",
+) -> list[dict[str, Any]]:
+    """The ablation table (`_grouped_rows`), where runs of different protocol fingerprints never share a row:
+    the fingerprint is a group key of its own. Each row of evaluation runs carries its `eval.fingerprint`;
+    where a group's runs were measured under several, each of its rows also names the fields that differ
+    (`fingerprint_differs`) and its values of them (`fingerprint_values`). Tables of runs without a
+    fingerprint (data metrics, evaluations recorded before fingerprints) are unchanged."""
+    if FINGERPRINT in group_by:
+        return _grouped_rows(session, kind, conditions, metric, group_by, how)
+    rows = _grouped_rows(session, kind, conditions, metric, [*group_by, FINGERPRINT], how)
+    if all(r[FINGERPRINT] is None for r in rows):
+        for r in rows:
+            del r[FINGERPRINT]
+        return rows
+    fields = _fingerprint_fields(session, sorted({r[FINGERPRINT] for r in rows if r[FINGERPRINT] is not None}))
+    groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[json.dumps([r[g] for g in group_by])].append(r)
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        differs = differing_fields([fields.get(r[FINGERPRINT]) or {} for r in members])
+        for r in members:
+            own = fields.get(r[FINGERPRINT]) or {}
+            r["fingerprint_differs"] = differs
+            r["fingerprint_values"] = {k: own.get(k) for k in differs}
+    return rows
+
+
+def _fingerprint_fields(session: Session, hashes: list[str]) -> dict[str, dict[str, Any]]:
+    """fingerprint hash -> its fields, one indexed lookup per hash."""
+    out: dict[str, dict[str, Any]] = {}
+    fp, ff = aliased(Param, name="fp"), aliased(Param, name="ff")
+    for h in hashes:
+        q = (
+            select(ff.value)
+            .select_from(fp)
+            .join(ff, and_(ff.job_id == fp.job_id, ff.key == FINGERPRINT_FIELDS))
+            .where(fp.key == FINGERPRINT, fp.value == json.dumps(h))
+            .limit(1)
+        )
+        value = session.scalar(q)
+        if value is not None:
+            out[h] = json.loads(value)
+    return out
+
+
+def _grouped_rows(
     session: Session,
     kind: str | None,
     conditions: list[Condition],
@@ -240,8 +298,13 @@ def table_rows(
 
 
 def render(rows: list[dict[str, Any]], group_by: list[str], fmt: str, digits: int = 3) -> str:
+    """The table as text; when its rows were measured under several protocol fingerprints, a `fingerprint`
+    column (the hash's first 8 characters) tells them apart."""
     if fmt == "json":
         return json.dumps(rows, indent=2)
+    if FINGERPRINT not in group_by and len({r.get(FINGERPRINT) for r in rows}) > 1:
+        rows = [{**r, "fingerprint": str(r.get(FINGERPRINT))[:8]} for r in rows]
+        group_by = [*group_by, "fingerprint"]
     if fmt == "csv":
         buf = io.StringIO()
         writer = csv.writer(buf)

@@ -110,6 +110,13 @@ class EvaluateJob(_Spec):
     seed: int = Field(0, ge=0, description="Seed of env resets and planner noise")
     max_steps: int = Field(1000, gt=0, description="Step budget per episode (OGBench: 1000)")
     chunk_episodes: int = Field(25, gt=0, description="Episodes per chunk task (one env per worker)")
+    suite: Literal["ogbench", "heldout"] = Field(
+        "ogbench",
+        description="Goal suite: OGBench's tasks (`episodes` each), or `pairs` held-out start/goal pairs drawn "
+        "with `suite_seed` at the tasks' median distance or more (one episode each)",
+    )
+    pairs: int = Field(50, gt=0, le=1000, description="heldout: start/goal pairs")
+    suite_seed: int = Field(0, ge=0, description="heldout: the seed the pairs are drawn with")
 
     @field_validator("tasks")
     @classmethod

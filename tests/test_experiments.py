@@ -15,6 +15,9 @@ from typer.testing import CliRunner
 from scots_core import provenance
 from scots_core.cli import app
 from scots_core.datasets import save_npz
+from scots_core.suites import VALIDATION
+
+VALIDATION_ARGS = {"protocol": VALIDATION, "suites": ["ogbench"]}  # reproduce.py's defaults, for run_cell
 
 
 def _script(name: str) -> ModuleType:
@@ -155,12 +158,30 @@ def test_hd_ceiling_sends_the_cells_own_controller_along_the_mazes_shortest_path
     assert r["execution"] == {"pointer_step": 10, "goal_tol": 1.0, "replan_every": 50}
     # the policy is HD's execution with the BFS path as its plan
     env = make_env("pointmaze-medium-v0")
-    policy = hd_ceiling.BFSPlanHD(load_trained(ck, "cpu").policy(), env.geometry, 0.2)
+    hd = load_trained(ck, "cpu").policy()
+    policy = hd_ceiling.BFSPlanHD(hd.high, hd.low, hd.controller, hd.cfg, env.geometry, 0.2)
     obs, goal = env.reset_task(2, 0)
     policy.reset(goal, np.random.default_rng(0))
     assert policy.act(obs).shape == (2,)
     assert np.allclose(policy.plan_xy, hd_ceiling.bfs_plan(env.geometry, obs[:2], goal[:2], 0.2))
     assert policy.pointer == 10
+    env.close()
+
+    # a controller's budget curve: its snapshots follow the BFS plans without any HD checkpoint
+    ctrl = tmp_path / "gciql"
+    args = ["train", "gciql", "--dataset", str(data), "--out", str(ctrl), "--profile", "smoke", "--seed", "1"]
+    res = CliRunner().invoke(app, [*args, "--snapshot-steps", "10"])
+    assert res.exit_code == 0, res.output
+    curve = tmp_path / "curve.json"
+    argv = ["--controllers", str(ctrl / "step-10"), str(ctrl), "--env", "pointmaze-medium-v0", "--episodes", "1"]
+    hd_ceiling.main([*argv, "--max-steps", "30", "--out", str(curve)])
+    saved = json.loads(curve.read_text())
+    assert saved["complete"] is True
+    steps = {k: r["controller_steps"] for k, r in saved["results"].items()}
+    assert steps == {str(ctrl / "step-10"): 10, str(ctrl): 20}
+    for r in saved["results"].values():
+        assert r["controller"] == "gciql" and r["eval"]["seed"] == 1001 and r["eval"]["protocol"] == "validation"
+        assert r["execution"] == {"pointer_step": 10, "goal_tol": 1.0, "replan_every": 50}
 
 
 def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, stitch_small):
@@ -333,7 +354,7 @@ def test_reproduce_resumes_a_cell_whose_config_lacks_a_field_added_since_and_ref
     from scots_core.agents import agent_config
 
     reproduce = _script("reproduce")
-    args = argparse.Namespace(threads=1, profile="smoke", max_steps=None, episodes=1, workers=1)
+    args = argparse.Namespace(threads=1, profile="smoke", max_steps=None, episodes=1, workers=1, **VALIDATION_ARGS)
     data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
     ck = tmp_path / "medium" / "original" / "hd-s0"
     ck.mkdir(parents=True)
@@ -372,7 +393,7 @@ def test_reproduce_evaluates_an_hd_cell_again_when_only_its_planning_settings_ch
 
     reproduce = _script("reproduce")
     env = "pointmaze-medium-v0"
-    args = argparse.Namespace(threads=1, profile="smoke", max_steps=None, episodes=1, workers=1)
+    args = argparse.Namespace(threads=1, profile="smoke", max_steps=None, episodes=1, workers=1, **VALIDATION_ARGS)
     data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
     ck = tmp_path / "medium" / "scots" / "hd-s0"
     ck.mkdir(parents=True)
@@ -388,13 +409,13 @@ def test_reproduce_evaluates_an_hd_cell_again_when_only_its_planning_settings_ch
 
     calls = []
 
-    def fake_train(cfg, datasets, seed, out, controller=None):
+    def fake_train(cfg, datasets, seed, out, controller=None, **kw):
         calls.append("train")
         (out / "agent.pt").write_bytes(b"weights")
         (out / "config.json").write_text(json.dumps({"agent": "hd", "config": cfg.model_dump(mode="json")}))
         return argparse.Namespace(seconds=1.0)
 
-    def fake_eval(path, env_id, episodes, seed, max_steps, workers):
+    def fake_eval(path, env_id, episodes, seed, max_steps, workers, **kw):
         calls.append(json.loads((path / "config.json").read_text())["config"]["plan_samples"])
         return {"success": 0.9, "env": env_id, "seconds": 1.0}, []
 
@@ -503,7 +524,7 @@ def test_reproduce_imports_matching_cells_of_an_export_and_retrains_a_controller
         (new / "medium" / variant / "manifest.json").write_text(json.dumps({"config_hash": h, "spec": sp}))
     args = argparse.Namespace(
         threads=1, profile="smoke", max_steps=None, episodes=1, workers=1, data=list(reproduce.VARIANTS),
-        agents=["gciql"], seeds=[0, 1],
+        agents=["gciql"], seeds=[0, 1], **VALIDATION_ARGS,
     )  # fmt: skip
     files = {v: data for v in reproduce.VARIANTS}
     done = reproduce.import_cells([tmp_path / "export.json"], new, "medium", files, args)
@@ -520,14 +541,14 @@ def test_reproduce_imports_matching_cells_of_an_export_and_retrains_a_controller
 
     calls = []
 
-    def fake_train(cfg, datasets, seed, out, controller=None):
+    def fake_train(cfg, datasets, seed, out, controller=None, **kw):
         calls.append(("train", out.name))
         out.mkdir(parents=True, exist_ok=True)
         (out / "agent.pt").write_bytes(b"w")
         (out / "config.json").write_text(json.dumps({"agent": "gciql", "config": cfg.model_dump(mode="json")}))
         return argparse.Namespace(seconds=1.0)
 
-    def fake_eval(ck, env_id, episodes, seed, max_steps, workers):
+    def fake_eval(ck, env_id, episodes, seed, max_steps, workers, **kw):
         calls.append(("eval", ck.name))
         return {"success": 0.3, "env": env_id, "seconds": 1.0}, []
 
@@ -560,7 +581,7 @@ def test_reproduce_hd_controllers_follows_each_hd_cells_plans_with_the_controlle
     def name(ck):
         return f"{ck.parent.name}/{ck.name}"
 
-    def fake_train(cfg, datasets, seed, out, controller=None):
+    def fake_train(cfg, datasets, seed, out, controller=None, **kw):
         calls.append(("train", name(out), controller and name(controller)))
         out.mkdir(parents=True, exist_ok=True)
         (out / "agent.pt").write_bytes(b"w")
@@ -568,7 +589,7 @@ def test_reproduce_hd_controllers_follows_each_hd_cells_plans_with_the_controlle
         (out / "config.json").write_text(json.dumps(meta))
         return argparse.Namespace(seconds=1.0)
 
-    def fake_eval(ck, env_id, episodes, seed, max_steps, workers, controller=None):
+    def fake_eval(ck, env_id, episodes, seed, max_steps, workers, controller=None, **kw):
         key = name(ck) + (f"+{controller.parent.name}" if controller is not None else "")
         calls.append(("eval", key, seed, max_steps, controller and name(controller)))
         s = success.get(key, 0.1)
@@ -615,7 +636,7 @@ def test_reproduce_hd_controllers_follows_each_hd_cells_plans_with_the_controlle
     new = tmp_path / "new"  # runs/ lost: the export's HD cells come back with their controller runs
     args = argparse.Namespace(
         threads=1, profile="smoke", max_steps=None, episodes=1, workers=1, data=["original", "scots"],
-        agents=["hd"], seeds=[0],
+        agents=["hd"], seeds=[0], **VALIDATION_ARGS,
     )  # fmt: skip
     files = {"original": data, "scots": data}
     assert reproduce.import_cells([export], new, "medium", files, args) == ["original/hd-s0", "scots/hd-s0"]
@@ -682,14 +703,14 @@ def test_reproduce_agent_set_changes_every_cell_of_that_agent_and_rejects_a_bad_
     monkeypatch.setattr(reproduce, "dataset_files", lambda *a, **k: {"original": data})
     trained = {}
 
-    def fake_train(cfg, datasets, seed, out, controller=None):
+    def fake_train(cfg, datasets, seed, out, controller=None, **kw):
         trained[f"{out.parent.name}/{out.name}"] = cfg
         out.mkdir(parents=True, exist_ok=True)
         (out / "agent.pt").write_bytes(b"w")
         (out / "config.json").write_text(json.dumps({"agent": cfg.agent, "config": cfg.model_dump(mode="json")}))
         return argparse.Namespace(seconds=1.0)
 
-    def fake_eval(ck, env_id, episodes, seed, max_steps, workers, controller=None):
+    def fake_eval(ck, env_id, episodes, seed, max_steps, workers, controller=None, **kw):
         return {"success": 0.1, "env": env_id, "seconds": 1.0, "tasks": {"1": {"success": 0.1}}}, []
 
     monkeypatch.setattr(reproduce, "train_checkpoint", fake_train)
@@ -896,3 +917,62 @@ def test_reproduce_export_does_not_carry_cells_made_on_another_augmentation_than
     assert {s: c["success"] for s, c in res["cells"]["medium/scots/hiql"]["seeds"].items()} == {"s2": 60.0}
     assert res["cells"]["medium/original/hiql"]["seeds"]["s0"]["success"] == 10.0  # original data: carried
     assert res["augmentations"]["medium/augmented"]["config_hash"] == "c"
+
+
+def test_reproduce_test_protocol_evaluates_fresh_seeds_on_the_tasks_and_the_heldout_suite(
+    tmp_path, monkeypatch, stitch_small, capsys
+):
+    """`--protocol test`: every cell gets a test record on OGBench's tasks (seed 7000 + s, 50 episodes) and one on
+    the test held-out suite, beside its validation record; the export and the tables read the test records."""
+    import argparse
+
+    reproduce = _script("reproduce")
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
+    env = "pointmaze-medium-v0"
+    monkeypatch.setattr(reproduce, "dataset_files", lambda *a, **k: {"original": data})
+    calls = []
+
+    def fake_train(cfg, datasets, seed, out, controller=None, **kw):
+        calls.append(("train", out.name))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "agent.pt").write_bytes(b"w")
+        (out / "config.json").write_text(json.dumps({"agent": cfg.agent, "config": cfg.model_dump(mode="json")}))
+        return argparse.Namespace(seconds=1.0)
+
+    def fake_eval(ck, env_id, episodes, seed, max_steps, workers, suite="ogbench", pairs=50, suite_seed=0, **kw):
+        calls.append(("eval", ck.name, suite, seed, episodes, pairs, suite_seed))
+        s = 0.3 if suite == "ogbench" else 0.6
+        fp = {"hash": f"{suite}-{seed}", "fields": {}}
+        return {"success": s, "env": env_id, "seconds": 1.0, "tasks": {"1": {"success": s}}, "fingerprint": fp}, []
+
+    monkeypatch.setattr(reproduce, "train_checkpoint", fake_train)
+    monkeypatch.setattr(reproduce, "evaluate_checkpoint", fake_eval)
+    monkeypatch.setattr(reproduce, "write_eval", lambda s, r, out, png, title: out.write_text(json.dumps(s)))
+    out, export = tmp_path / "runs", tmp_path / "export.json"
+    argv = ["--profile", "smoke", "--datasets", "medium", "--agents", "gciql", "--data", "original",
+            "--seeds", "1", "--out", str(out), "--export", str(export)]  # fmt: skip
+    reproduce.main(argv)  # the validation protocol first: the record settings are chosen on
+    assert calls == [("train", "gciql-s1"), ("eval", "gciql-s1", "ogbench", 1001, 10, 50, 1)]
+    calls.clear()
+    reproduce.main([*argv, "--protocol", "test"])  # the trained cell, evaluated again on the test protocol
+    assert calls == [("eval", "gciql-s1", "ogbench", 7001, 50, 50, 2), ("eval", "gciql-s1", "heldout", 7001, 50, 50, 2)]
+    ck = out / "medium" / "original" / "gciql-s1"
+    assert {p.name for p in ck.glob("eval-*.json")} == {
+        f"eval-{env}.json",
+        f"eval-{env}-test.json",
+        f"eval-{env}-test-heldout.json",
+    }
+    saved = json.loads(export.read_text())
+    assert saved["protocol"] == "test"
+    seed = saved["cells"]["medium/original/gciql"]["seeds"]["s1"]
+    assert seed["success"] == 30.0 and seed["fingerprint"] == "ogbench-7001"
+    assert seed["heldout"]["success"] == 60.0 and seed["heldout"]["fingerprint"] == "heldout-7001"
+    printed = capsys.readouterr().out
+    assert "test protocol, ogbench suite" in printed and "test protocol, heldout suite" in printed
+    assert "| pointmaze-medium-stitch | gciql | 60±0 |" in printed
+    calls.clear()
+    reproduce.main([*argv, "--protocol", "test"])  # resumed: both records are there
+    assert calls == []
+    with pytest.raises(SystemExit):
+        reproduce.main([*argv, "--protocol", "test", "--episodes", "10"])  # the test protocol fixes 50
+    assert "50 episodes per task" in capsys.readouterr().err

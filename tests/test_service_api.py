@@ -448,3 +448,47 @@ def test_ray_worker_niceness_out_of_range_names_the_variable(monkeypatch, raw):
         Settings()
     monkeypatch.setenv("SCOTS_RAY_WORKER_NICENESS", "7")
     assert Settings().ray_worker_niceness == 7
+
+
+def test_evaluations_of_different_protocols_never_share_a_cell(client):
+    """Two evaluations that differ only in episodes per task land in different rows, each naming the field."""
+    from scots_core.evaluate import evaluation_plan
+
+    factory = client.app.state.session_factory
+    fps = {n: evaluation_plan(None, "pointmaze-medium-v0", 1000, 1000, episodes=n).fingerprint for n in (10, 50)}
+    with factory.begin() as s:
+        for i, (episodes, seed, value) in enumerate([(10, 0, 0.6), (10, 1, 0.8), (50, 0, 0.3), (50, 1, 0.5)]):
+            job, _ = repo.create_job(s, "evaluate", {}, f"e{i}", f"ke{i}")
+            fp = fps[episodes]
+            params = {"agent": "hd", "seed": seed, "eval.episodes": episodes}
+            params |= {"eval.fingerprint": fp["hash"], "eval.fingerprint_fields": fp["fields"]}
+            repo.write_params(s, job.id, params)
+            repo.append_metrics(s, job.id, [("eval/success", 0, value)])
+            repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.SUCCEEDED)
+        job, _ = repo.create_job(s, "augment", {}, "a0", "ka0")  # a run without a fingerprint: tables unchanged
+        repo.write_params(s, job.id, {"agent": "none"})
+        repo.append_metrics(s, job.id, [("data/coverage", 0, 1.0)])
+        repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.SUCCEEDED)
+    rows = client.get("/v1/results/table", params={"metric": "eval/success", "group_by": "agent"}).json()
+    assert len(rows) == 2 and all(r["agent"] == "hd" and r["n"] == 2 for r in rows)
+    by_fp = {r["eval.fingerprint"]: r for r in rows}
+    assert by_fp[fps[10]["hash"]]["mean"] == pytest.approx(0.7) and by_fp[fps[50]["hash"]]["mean"] == pytest.approx(0.4)
+    assert all(r["fingerprint_differs"] == ["episodes"] for r in rows)
+    assert sorted(r["fingerprint_values"]["episodes"] for r in rows) == [10, 50]
+    md = client.get(
+        "/v1/results/table", params={"metric": "eval/success", "group_by": "agent", "format": "markdown"}
+    ).text
+    assert "| agent | fingerprint | eval/success | n |" in md and fps[10]["hash"][:8] in md
+    # one protocol only: no fingerprint column, no notes
+    one = client.get(
+        "/v1/results/table", params={"metric": "eval/success", "group_by": "agent", "filter": "eval.episodes=50"}
+    ).json()
+    assert len(one) == 1 and "fingerprint_differs" not in one[0]
+    plain = client.get("/v1/results/table", params={"metric": "data/coverage", "group_by": "agent"}).json()
+    assert plain == [{"agent": "none", "metric": "data/coverage", "mean": 1.0, "std": 0.0, "n": 1, "seeds": []}]
+    from service.client import fingerprint_notes
+
+    assert fingerprint_notes(rows) == [
+        f"fingerprint {r['eval.fingerprint'][:8]} differs in episodes={r['fingerprint_values']['episodes']}"
+        for r in rows
+    ]

@@ -264,31 +264,44 @@ def _policy_and_env(checkpoint_dir: str, env: str, max_steps: int) -> tuple[Any,
     return _EVAL_CACHE[key]
 
 
+def _pair(cells: Any) -> tuple[tuple[int, int], tuple[int, int]]:
+    (a, b), (c, d) = cells
+    return (int(a), int(b)), (int(c), int(d))
+
+
 def evaluate_chunk(
-    checkpoint_dir: str, env: str, episodes: list[list[int]], seed: int, max_steps: int, keep_paths: int = 2
+    checkpoint_dir: str, env: str, episodes: list[list[Any]], seed: int, max_steps: int, keep_paths: int = 2
 ) -> dict[str, Any]:
-    """Roll out `episodes` ([task_id, index] pairs) of a checkpoint on `env`; one env per worker, reused."""
+    """Roll out `episodes` ([task_id, index], or [pair number, index, [start cell, goal cell]] in a held-out
+    suite) of a checkpoint on `env`; one env per worker, reused."""
     from dataclasses import asdict
 
     from scots_core.evaluate import Episode, run_episodes
 
     t0 = time.perf_counter()
     policy, maze_env = _policy_and_env(checkpoint_dir, env, max_steps)
-    plan = [Episode(int(t), int(i)) for t, i in episodes]
+    plan = [Episode(int(e[0]), int(e[1]), _pair(e[2]) if len(e) > 2 else None) for e in episodes]
     results = run_episodes(policy, maze_env, plan, seed, max_steps, keep_paths)
     return {"episodes": [asdict(r) for r in results], "seconds": time.perf_counter() - t0, "files": []}
 
 
 def evaluate_summarize(
-    parts: list[list[dict[str, Any]]], env: str, title: str, out_dir: str, seed: int, max_steps: int
+    parts: list[list[dict[str, Any]]],
+    env: str,
+    title: str,
+    out_dir: str,
+    seed: int,
+    max_steps: int,
+    suite: dict[str, Any],
+    fingerprint: dict[str, Any],
 ) -> dict[str, Any]:
     """Per-task and overall success from the chunks' episodes; eval.json (the cell's record,
-    `scots_core.experiment.eval_record`) + eval.png."""
-    from scots_core.evaluate import EpisodeResult
+    `scots_core.experiment.eval_record`, with the suite's record and the fingerprint) + eval.png."""
+    from scots_core.evaluate import EpisodeResult, EvalPlan
     from scots_core.experiment import eval_record, write_eval
 
     results = [EpisodeResult(**e) for part in parts for e in part]
-    summary = eval_record(results, env, seed, max_steps)
+    summary = eval_record(results, env, seed, max_steps, EvalPlan([], suite, fingerprint))
     out = Path(out_dir)
     stage = _staging(out, "evaluate_summarize")
     write_eval(summary, results, stage / "eval.json", stage / "eval.png", title)

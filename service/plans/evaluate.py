@@ -7,6 +7,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from scots_core.evaluate import evaluation_plan
 from service import repo
 from service.models import Artifact, Job
 from service.plans.common import PlanError, Stage, chunk, job_dir
@@ -21,8 +22,19 @@ def plan_evaluate(
     if ck is None or not (data_dir / ck.path).is_file():
         raise PlanError(f"checkpoint artefact '{spec['checkpoint_id']}' is gone")
     ck_dir = str((data_dir / ck.path).resolve().parent)
+    ev = evaluation_plan(
+        Path(ck_dir),
+        spec["env"],
+        int(spec["seed"]),
+        int(spec["max_steps"]),
+        int(spec["episodes"]),
+        spec["tasks"],
+        spec.get("suite", "ogbench"),
+        int(spec.get("pairs", 50)),
+        int(spec.get("suite_seed", 0)),
+    )
     if stage is None:
-        plan = [[t, i] for t in spec["tasks"] for i in range(int(spec["episodes"]))]
+        plan = [[e.task_id, e.index] if e.pair is None else [e.task_id, e.index, e.pair] for e in ev.episodes]
         step = int(spec["chunk_episodes"])
         return "episodes", [
             chunk(
@@ -45,6 +57,8 @@ def plan_evaluate(
                 out_dir=str(job_dir(data_dir, job.id) / "out"),
                 seed=int(spec["seed"]),
                 max_steps=int(spec["max_steps"]),
+                suite=ev.suite,
+                fingerprint=ev.fingerprint,
             )
         ]
     return None
@@ -75,7 +89,13 @@ def finish_evaluate(session: Session, job: Job, data_dir: Path, results: dict[st
         "eval.tasks": job.spec["tasks"],
         "eval.seed": job.spec["seed"],
         "eval.max_steps": job.spec["max_steps"],
+        "eval.suite": job.spec.get("suite", "ogbench"),
     }
+    fingerprint = summary.get("fingerprint")
+    if fingerprint is not None:  # tables put only runs of one fingerprint in a cell (service.results)
+        params |= {"eval.fingerprint": fingerprint["hash"], "eval.fingerprint_fields": fingerprint["fields"]}
+        if job.spec.get("suite") == "heldout":
+            params |= {"eval.pairs": job.spec["pairs"], "eval.suite_seed": job.spec["suite_seed"]}
     if job.parent_id is not None:
         params["pipeline"] = job.parent_id
     repo.write_params(session, job.id, params)

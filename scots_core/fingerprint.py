@@ -1,0 +1,99 @@
+"""Protocol fingerprints: what an evaluation's number was measured under, as fields plus one hash.
+
+Two success rates belong in one table cell only when they were measured the same way: the same goal suite
+(and suite seed), evaluation seed, episodes, step budget, HD planning settings and controller, on agents
+trained from the same data (dataset sha256, augmentation config hash), with the same OGBench. The fields come
+from the evaluation's settings and the checkpoint's config.json; the hash is the sha256 of their canonical
+JSON, and tables group by it (`service.results`, `experiments/reproduce.py`'s export).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+FINGERPRINT_FIELDS = (
+    "suite",
+    "suite_seed",
+    "eval_seed",
+    "episodes",
+    "tasks",
+    "max_steps",
+    "planning",
+    "controller",
+    "dataset_sha256",
+    "augment_config_hash",
+    "ogbench",
+)
+
+
+def ogbench_version() -> str:
+    try:
+        return metadata.version("ogbench")
+    except metadata.PackageNotFoundError:
+        return "absent"
+
+
+def fingerprint_hash(fields: dict[str, Any]) -> str:
+    text = json.dumps({k: fields.get(k) for k in FINGERPRINT_FIELDS}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def checkpoint_inputs(checkpoint: Path | None) -> dict[str, Any]:
+    """The planning settings, controller and training data of a checkpoint directory (None for the oracle)."""
+    if checkpoint is None or not (Path(checkpoint) / "config.json").is_file():
+        return {"planning": None, "controller": None, "dataset_sha256": None, "augment_config_hash": None}
+    saved = json.loads((Path(checkpoint) / "config.json").read_text())
+    planning = controller = None
+    if saved.get("agent") == "hd":
+        from scots_core.agents.hd import PLANNING_FIELDS
+
+        cfg = saved.get("config", {})
+        planning = {k: cfg[k] for k in sorted(PLANNING_FIELDS) if k in cfg}
+        own = saved.get("controller") or {"agent": cfg.get("controller", {}).get("agent")}
+        controller = {"agent": own.get("agent"), "config_hash": own.get("config_hash"), "seed": own.get("seed")}
+    return {
+        "planning": planning,
+        "controller": controller,
+        "dataset_sha256": saved.get("dataset_sha256"),
+        "augment_config_hash": saved.get("augment_config_hash"),
+    }
+
+
+def eval_fingerprint(
+    checkpoint: Path | None,
+    suite: dict[str, Any],
+    eval_seed: int,
+    episodes: int,
+    max_steps: int,
+    planning: dict[str, Any] | None = None,
+    controller: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """{"fields": ..., "hash": ...} of an evaluation of `checkpoint` (a directory, or None for the oracle) on
+    `suite` (the record `evaluate.suite_plan` returns). `planning`: planning overrides of this evaluation;
+    `controller`: the record of a controller that replaces the HD's own (`check_controller`)."""
+    inputs = checkpoint_inputs(checkpoint)
+    if planning and inputs["planning"] is not None:
+        inputs["planning"] = dict(sorted({**inputs["planning"], **planning}.items()))
+    if controller is not None:
+        inputs["controller"] = {k: controller.get(k) for k in ("agent", "config_hash", "seed")}
+    heldout = suite.get("name") == "heldout"
+    fields = {
+        "suite": suite.get("name"),
+        "suite_seed": suite.get("suite_seed") if heldout else None,
+        "eval_seed": int(eval_seed),
+        "episodes": int(episodes),
+        "tasks": None if heldout else list(suite.get("tasks", [])),
+        "max_steps": int(max_steps),
+        **inputs,
+        "ogbench": ogbench_version(),
+    }
+    return {"fields": fields, "hash": fingerprint_hash(fields)}
+
+
+def differing_fields(fingerprints: list[dict[str, Any]]) -> list[str]:
+    """The fingerprint fields whose values are not all equal across `fingerprints` (each a `fields` dict)."""
+    return [k for k in FINGERPRINT_FIELDS if len({json.dumps(f.get(k), sort_keys=True) for f in fingerprints}) > 1]
