@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Generate every published antmaze dataset at OGBench's size with the shipped expert, timing each and writing
-# its metrics to bench/results/generate_<name>.json; the files are kept in runs/data/. Resumable: a dataset
+# its metrics to bench/results/data/generate_<name>.json; the files are kept in runs/data/. Resumable: a dataset
 # whose results file exists is skipped. antmaze-medium-stitch is timed on 1 and on 2 workers (same bytes).
 #   bash bench/antmaze_datasets.sh [NAME ...]
 set -euo pipefail
@@ -12,7 +12,7 @@ if [ ${#names[@]} -eq 0 ]; then
          antmaze-medium-explore-v0 antmaze-large-explore-v0)
 fi
 for name in "${names[@]}"; do
-  out="bench/results/generate_${name}.json"
+  out="bench/results/data/generate_${name}.json"
   if [ -f "$out" ]; then echo "skip $name ($out exists)"; continue; fi
   workers="2"
   if [ "$name" = antmaze-medium-stitch-v0 ]; then workers="1 2"; fi

@@ -1,7 +1,7 @@
-"""Markdown tables of the ant expert's figures and of every generated antmaze dataset (from bench/results/).
+"""Markdown tables of the ant expert's figures and of every generated antmaze dataset (from bench/results/data/).
 
 .venv/bin/python bench/antmaze_report.py        # prints the tables docs/datasets.md shows
-.venv/bin/python bench/antmaze_report.py --augment bench/results/augment_cpu_antmaze_medium_stitch.json [...]
+.venv/bin/python bench/antmaze_report.py --augment bench/results/augment/augment_cpu_antmaze_medium_stitch.json [...]
                                                 # the metrics table of augment manifests (original / unrefined /
                                                 # refined of the first; refined of the others)
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-RESULTS = Path(__file__).parent / "results"
+RESULTS = Path(__file__).parent / "results" / "data"
 KEYS = [
     ("trajectories × length", None),
     ("coverage (all cells)", "data/coverage"),
@@ -46,7 +46,7 @@ def cell(m: dict[str, float], key: str | tuple[str, ...] | None) -> str:
 def expert_table() -> str:
     path = RESULTS / "expert_ant.json"
     if not path.is_file():
-        return "(no bench/results/expert_ant.json yet)"
+        return "(no bench/results/data/expert_ant.json yet)"
     e = json.loads(path.read_text())
     lines = ["| figure | value |", "|---|---|"]
     lines.append(

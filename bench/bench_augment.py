@@ -1,7 +1,7 @@
 """Benchmark: one whole SCoTS augmentation from scratch, wall time per stage and peak RSS.
 
     .venv/bin/python bench/bench_augment.py runs/data/antmaze-medium-stitch-v0.npz --profile cpu --threads 2 \
-        --out bench/results/augment_2core_antmaze_medium_stitch.json
+        --out bench/results/speed/augment_2core_antmaze_medium_stitch.json
 
 Runs `scots_core.augment.augment` in this process with the profile's spec (every model trained anew, nothing
 reused), on `--threads` torch threads, into a scratch folder (`--work`, removed afterwards unless `--keep`).

@@ -65,7 +65,7 @@ def walk_dataset(episodes: int = 200, length: int = 201) -> Dataset:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "compute.json")
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "speed" / "compute.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)

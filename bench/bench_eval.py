@@ -5,7 +5,7 @@
 
 Without --checkpoint it trains two small checkpoints (GCIQL and HD, `smoke` profile) on a freshly generated
 20-episode dataset; their policies fail most tasks, so episodes run the full step budget (the worst case).
-Prints a table and writes bench/results/eval.json. Results of the two worker counts must be identical.
+Prints a table and writes bench/results/speed/eval.json. Results of the two worker counts must be identical.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def main() -> None:
     p.add_argument("--env", default="pointmaze-medium-v0")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task (5 tasks)")
     p.add_argument("--max-steps", type=int, default=1000)
-    p.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "eval.json")
+    p.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "speed" / "eval.json")
     args = p.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-eval-"))
     checkpoints = args.checkpoint or small_checkpoints(tmp)

@@ -1,7 +1,7 @@
 """Benchmark: full OGBench-protocol dataset generation on 1 and 2 worker processes, then the dataset metrics.
 
 Each worker count runs alone, pinned to that many cores; the files of every run must be byte-identical.
-Prints a table and writes bench/results/generate.json (or --out). Usage:
+Prints a table and writes bench/results/data/generate_<dataset>.json (or --out). Usage:
     .venv/bin/python bench/bench_generate.py [--dataset pointmaze-medium-stitch-v0] [--episodes N] \
         [--workers 1 2] [--keep DIR]
 """
@@ -41,8 +41,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1], help="worker counts to time, one run each")
     parser.add_argument("--chunk", type=int, default=250, help="episodes per chunk")
     parser.add_argument("--keep", type=Path, default=None, help="copy the generated files here")
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "generate.json")
+    parser.add_argument("--out", type=Path, default=None, help="default: bench/results/data/generate_<dataset>.json")
     args = parser.parse_args()
+    if args.out is None:
+        args.out = Path(__file__).parent / "results" / "data" / f"generate_{args.dataset}.json"
     cores = sorted(os.sched_getaffinity(0))
     cfg = default_generate_config(args.dataset, episodes=args.episodes)
 

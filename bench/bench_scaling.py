@@ -6,7 +6,7 @@
 Dataset sizes are the first 1000 / 2500 / 5000 episodes of the dataset; trajectory counts 100 / 300 / 1000
 (40 segments each). Training stages are timed per step (their cost does not depend on the dataset size: a
 step samples a fixed batch) at the smallest and largest size. Pool = φ of every window's endpoints + the
-KNN index; stitching and refinement are timed end to end. Prints a table, writes bench/results/scaling.json.
+KNN index; stitching and refinement are timed end to end. Prints a table, writes bench/results/speed/scaling.json.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def main() -> None:
     p.add_argument("--checkpoints", type=Path, default=Path("runs/aug-medium-cpu2/checkpoints"))
     p.add_argument("--sizes", type=int, nargs="+", default=[1000, 2500, 5000])
     p.add_argument("--trajectories", type=int, nargs="+", default=[100, 300, 1000])
-    p.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "scaling.json")
+    p.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "speed" / "scaling.json")
     args = p.parse_args()
     torch.set_num_threads(2)
     full = load_npz(args.dataset)

@@ -8,7 +8,7 @@
 - Ray: the same 4 stitching chunks on a local Ray of 1 and then 2 CPUs (bit-identical outputs checked).
 
 Load generators: Debian's `wrk` and `hey` (apt-get install wrk hey), on loopback. Prints a table and writes
-bench/results/service.json (service_postgresql.json with --database postgresql). Usage:
+bench/results/speed/service.json (service_postgresql.json with --database postgresql). Usage:
     .venv/bin/python bench/bench_service.py [--database sqlite|postgresql] [--runs 10000] [--skip-ray]
 """
 
@@ -262,7 +262,7 @@ def main() -> None:
     for tool in ("wrk", "hey"):
         if shutil.which(tool) is None:
             sys.exit(f"{tool} not found: apt-get install -y wrk hey")
-    out_path = args.out or ROOT / "bench" / "results" / (
+    out_path = args.out or ROOT / "bench" / "results" / "speed" / (
         "service.json" if args.database == "sqlite" else f"service_{args.database}.json"
     )
     data_dir = Path(tempfile.mkdtemp(prefix="scots-bench-"))

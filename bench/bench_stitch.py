@@ -15,7 +15,7 @@ The baseline is timed on a subset of trajectories (it would take hours on all), 
 segment steps per second. Usage:
     .venv/bin/python bench/bench_stitch.py [--pools 100000 300000 1000000] [--trajs 100 1000 5500]
     .venv/bin/python bench/bench_stitch.py --datasets antmaze-medium-stitch-v0 --pools 875000 \
-        --trajs 100 1000 --out bench/results/stitch_antmaze.json     # the antmaze pool: 5000 x 175 windows, 29-d
+        --trajs 100 1000 --out bench/results/speed/stitch_antmaze.json     # the antmaze pool: 5000 x 175 windows, 29-d
 Data: the generated npz files in runs/data (default pointmaze-{medium,large}-stitch-v0; `scots generate`).
 """
 
@@ -82,7 +82,7 @@ def main() -> None:
     parser.add_argument("--segments", type=int, default=40)
     parser.add_argument("--data", type=Path, default=Path("runs/data"))
     parser.add_argument("--datasets", nargs="+", default=["pointmaze-medium-stitch-v0", "pointmaze-large-stitch-v0"])
-    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "stitch.json")
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "speed" / "stitch.json")
     parser.add_argument(
         "--phi", type=Path, default=None, help="a trained φ checkpoint (phi.pt) instead of the untrained paper-size MLP"
     )

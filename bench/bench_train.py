@@ -16,7 +16,7 @@ steps. Each measurement runs `--repeats` times in fresh processes, round-robin w
 model and size (before, after, bf16, ...), so that outside load falls on all alike; the best round is
 reported (the least disturbed) and the JSON keeps every round and the median.
 
-    .venv/bin/python bench/bench_train.py                  # everything (writes bench/results/train.json)
+    .venv/bin/python bench/bench_train.py                  # everything (writes bench/results/speed/train.json)
     .venv/bin/python bench/bench_train.py --quick          # cpu size only, fewer steps
     .venv/bin/python bench/bench_train.py --models hiql gciql --sizes paper --no-baseline
 """
@@ -424,7 +424,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-pair", action="store_true", help="skip the two-side-by-side column")
     p.add_argument("--no-bf16", action="store_true")
     p.add_argument("--cores", type=int, nargs="+", default=None, help="CPUs for the workers (default: this process's)")
-    p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "train.json")
+    p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "speed" / "train.json")
     p.add_argument("--profile", action="store_true", help="only the time breakdown of a step (float32, 1 thread)")
     p.add_argument("--markdown", type=Path, default=None, help="print a results file as a markdown table")
     p.add_argument("--worker", help=argparse.SUPPRESS)
@@ -447,7 +447,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     peak = {"float32": matmul_peak("float32", threads=1), "bfloat16": matmul_peak("bfloat16", threads=1)}
     # rounds of a few seconds: 30-step rounds at cpu size (under 1 s) put the bf16/float32 ratio anywhere in
-    # 0.8-1.5x between runs (bench/results/train.json vs train_cpu_long_rounds.json)
+    # 0.8-1.5x between runs (bench/results/speed/train.json vs train_cpu_long_rounds.json)
     default_steps = {"cpu": 10 if args.quick else 150, "paper": 6 if args.quick else 10}
     rows: list[dict[str, Any]] = []
     started = time.strftime("%Y-%m-%d %H:%M:%S")

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU path in one prepared run (issue 15 §4): on a machine with one GPU, the `paper` profile on
 # pointmaze-medium-stitch — SCoTS augmentation, then HD's controller (GCIQL) and HD on the augmented data, then
-# MuJoCo evaluation — with the time of every stage, written to bench/results/gpu_<tag>.json.
+# MuJoCo evaluation — with the time of every stage, written to bench/results/speed/gpu_<tag>.json.
 #
 #   bash bench/gpu_check.sh                                   # paper profile on CUDA (the real check)
 #   PROFILE=smoke DEVICE=cpu EPISODES=40 TAG=smoke_cpu bash bench/gpu_check.sh   # the same script, seconds, on CPU
@@ -84,6 +84,6 @@ result = {
     "hd_success_per_task": {t: v["success"] for t, v in evaluation["tasks"].items()},
     "augmented_metrics": manifest["metrics"],
 }
-save(Path("bench/results") / f"gpu_{os.environ['TAG']}.json", result)
+save(Path("bench/results/speed") / f"gpu_{os.environ['TAG']}.json", result)
 print(json.dumps({k: result[k] for k in ("stage_seconds", "augment_stage_seconds", "hd_success")}, indent=2))
 EOF

@@ -1,7 +1,7 @@
 """How far does an HD cell's controller get when the plan is perfect? The planner's share and the controller's.
 
     python experiments/hd_ceiling.py runs/repro-pm/large/{original,scots}/hd-s{0,1,2} --env pointmaze-large-v0 \
-        --episodes 10 --out bench/results/hd_ceiling_large.json
+        --episodes 10 --out bench/results/hd/hd_ceiling_large.json
     python experiments/hd_ceiling.py --controllers RUN/crl-s0-300k/step-{22000,100000} RUN/crl-s0-300k \
         --env antmaze-large-v0 --episodes 10 --out ceiling.json      # a controller's budget curve, no HD needed
 

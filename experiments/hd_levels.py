@@ -3,7 +3,7 @@
     python experiments/hd_levels.py runs/repro-pm/medium/augmented/pointmaze-medium-stitch-v0-augmented.npz \
         --env pointmaze-medium-v0 --variant cpu= \
         --variant mlp512=denoiser=mlp,d_model=512,depth=3,batch_size=256,steps=20000,lr=1e-3 \
-        --sampling "" --sampling temperature=1.0 --out bench/results/hd_levels_medium_scots.json
+        --sampling "" --sampling temperature=1.0 --out bench/results/hd/hd_levels_medium_scots.json
 
 HD's plans cross walls because of its high level (docs/results/hd-plans.md): the low level only fills in the
 25 steps between two consecutive subgoals. Training a whole HD cell (controller, both levels, MuJoCo

@@ -1,7 +1,7 @@
 """Are a Hierarchical Diffuser's plans physically possible? Plans sampled for OGBench's 5 tasks, judged on the grid.
 
     python experiments/hd_plans.py runs/repro/large/original/hd-s0 runs/repro/large/scots/hd-s0 \
-        runs/repro-v2/large/scots/hd-s0 --env pointmaze-large-v0 --out bench/results/hd_plans_large.json
+        runs/repro-v2/large/scots/hd-s0 --env pointmaze-large-v0 --out bench/results/hd/hd_plans_large.json
 
 For each HD checkpoint, sample `--plans` dense plans per task from the task's start cell centre to its goal
 cell centre (what the planner does at step 0 of an episode) and measure them with
@@ -17,13 +17,13 @@ settings of the trained planner (`HDConfig`'s `PLANNING_FIELDS`), and `--episode
 setting in MuJoCo (5 tasks x N episodes, the cell's evaluation seed 1000 + training seed; the checkpoint's
 own settings are read from its eval-<env>.json where one exists):
     python experiments/hd_plans.py runs/repro-pm/medium/scots/hd-s0 --env pointmaze-medium-v0 \
-        --planning "" --planning plan_samples=8 --episodes 10 --out bench/results/hd_plan_selection.json
+        --planning "" --planning plan_samples=8 --episodes 10 --out bench/results/hd/hd_plan_selection.json
 
-The table of docs/results/hd-plans.md (`bench/results/hd_plans_{medium,large}.json`):
+The table of docs/results/hd-plans.md (`bench/results/hd/hd_plans_{medium,large}.json`):
     python experiments/hd_plans.py runs/repro/medium/{original,scots}/hd-s{0,1,2} --env pointmaze-medium-v0 \
-        --out bench/results/hd_plans_medium.json
+        --out bench/results/hd/hd_plans_medium.json
     python experiments/hd_plans.py runs/repro/large/{original,scots}/hd-s{0,1,2} runs/repro-v2/large/scots/hd-s0 \
-        runs/hd-exp/v2-start-s0 --env pointmaze-large-v0 --out bench/results/hd_plans_large.json
+        runs/hd-exp/v2-start-s0 --env pointmaze-large-v0 --out bench/results/hd/hd_plans_large.json
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """How close the windows φ retrieves are to where the trajectory stands: junction gaps of stitched trajectories.
 
     python experiments/phi_retrieval.py runs/data/antmaze-medium-stitch-v0.npz --steps 3000 10000 \
-        --out bench/results/phi_retrieval_antmaze_medium.json
+        --out bench/results/ablations/phi_retrieval_antmaze_medium.json
 
 For each φ training length, train φ (the `--profile` settings with `embed.steps` = that length, seed 0), build
 the stitching pool, stitch `--trajectories` trajectories and measure, at every junction (the last state of a

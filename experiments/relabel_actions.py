@@ -2,7 +2,8 @@
 
     python experiments/relabel_actions.py runs/data/antmaze-medium-stitch-v0.npz \
         --invdyn runs/repro-ant-med/antmaze-medium-stitch-v0/augmented/checkpoints/invdyn.pt \
-        --out runs/relabel/antmaze-medium-stitch-v0.npz --json bench/results/relabel_antmaze_medium_stitch.json
+        --out runs/relabel/antmaze-medium-stitch-v0.npz \
+        --json bench/results/ablations/relabel_antmaze_medium_stitch.json
 
 A diagnostic that separates the two things SCoTS data changes for an agent: the states (stitched, refined
 trajectories) and the actions (labelled by the inverse-dynamics model, §7 of the method). The states and

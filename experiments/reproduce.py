@@ -824,7 +824,7 @@ def main(argv: list[str] | None = None) -> None:
         type=Path,
         default=None,
         help="also write every finished cell (per seed and task, with its resolved config) and the commit and "
-        "command to this JSON file (e.g. bench/results/...), rewritten after every cell; cells of an existing "
+        "command to this JSON file (e.g. bench/results/reproduce/), rewritten after every cell; cells of an existing "
         "file that this --out does not hold are kept (marked carried)",
     )
     p.add_argument(

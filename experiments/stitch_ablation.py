@@ -1,7 +1,7 @@
 """Stitching ablations on fixed learned parts: how the score and the novelty memory shape the trajectories.
 
     python experiments/stitch_ablation.py runs/data/pointmaze-medium-stitch-v0.npz \
-        --checkpoints runs/aug-medium-cpu2/checkpoints --out bench/results/stitch_ablation_medium.json
+        --checkpoints runs/aug-medium-cpu2/checkpoints --out bench/results/ablations/stitch_ablation_medium.json
 
 φ, inverse dynamics and the stitcher come from an augment run's `checkpoints/` (nothing is trained), so every
 variant stitches over the same pool and index with the same seed, and only the stitching options differ:

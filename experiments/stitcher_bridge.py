@@ -1,15 +1,16 @@
 """How well a trained stitcher bridges two states: windows sampled between real endpoints, replayed in MuJoCo.
 
     python experiments/stitcher_bridge.py runs/data/pointmaze-medium-stitch-v0.npz \
-        runs/aug-medium-cpu2/checkpoints runs/aug-medium-cpu3/checkpoints --out bench/results/stitcher_bridge.json
+        runs/aug-medium-cpu2/checkpoints runs/aug-medium-cpu3/checkpoints \
+        --out bench/results/ablations/stitcher_bridge.json
 
-    # bench/results/stitcher_bridge_medium_moving.json: the cpu run (runs/aug) and the previous cpu stitcher
-    # (runs/aug-medium-cpu3) against variants trained here, on the windows refinement bridges
+    # bench/results/ablations/stitcher_bridge_medium_moving.json: the cpu run (runs/aug) and the previous cpu
+    # stitcher (runs/aug-medium-cpu3) against variants trained here, on the windows refinement bridges
     python experiments/stitcher_bridge.py runs/data/pointmaze-medium-stitch-v0.npz runs/aug/checkpoints \
         runs/aug-medium-cpu3/checkpoints --min-xy-displacement 2 \
         --train mask_moving:mask_strategy=true,temperature=0.5 \
         --train nomask_all:min_xy_displacement=0,temperature=0.5 --sampler 20:0.5 --sampler 20:0.2 \
-        --out bench/results/stitcher_bridge_medium_moving.json
+        --out bench/results/ablations/stitcher_bridge_medium_moving.json
 
 For each checkpoint folder (an augment run's `checkpoints/`: stitcher + inverse dynamics), draw `--windows`
 real H-state windows of the dataset, keep their first and last state, and let the stitcher regenerate the

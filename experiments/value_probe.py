@@ -1,7 +1,8 @@
 """Does a goal-conditioned agent's value know the maze? Its goal score ranked against BFS distances.
 
     python experiments/value_probe.py runs/repro-ant/antmaze-medium-stitch-v0/{original,scots}/gciql-s0 \
-        --data runs/data/antmaze-medium-stitch-v0.npz --env antmaze-medium-v0 --out bench/results/value_probe.json
+        --data runs/data/antmaze-medium-stitch-v0.npz --env antmaze-medium-v0 \
+        --out bench/results/ablations/value_probe.json
 
 For each checkpoint, `--pairs` pairs of states (s, g) are drawn from `--data` (the same pairs for every
 checkpoint: by default the original data, the states an agent meets in evaluation), and the agent's goal score

@@ -71,7 +71,8 @@ def evaluate(
 ) -> None:
     """Speed along a fixed direction, fall rate, and BFS-oracle success on OGBench's antmaze tasks."""
     from scots_core.errors import ExpertError
-    from scots_core.expert import direction_speed, load_expert, oracle_success
+    from scots_core.evaluate import oracle_success
+    from scots_core.expert import direction_speed, load_expert
 
     _robot(robot)
     names = [m for m in mazes.split(",") if m]

@@ -290,7 +290,7 @@ _PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000, "knn_backend": "kdtree"},
         # a briefly trained stitcher cuts wall corners: 5.7 % of refined states lie in a wall, holding 64 % of
         # the replay error (docs/results/refinement-error.md)
-        # bf16 where the device has it natively: 1.44x on an AMX CPU (compute.json), 8x slower on an AVX2-only one
+        # bf16 where the device has it natively: 1.44x on an AMX CPU (speed/compute.json), 8x slower on an AVX2-only one
         "refine": {"batch_windows": 200, "resample_invalid": 2, "bf16": "auto"},
     },
     "smoke": {
@@ -336,7 +336,7 @@ _FAMILY_PROFILES: dict[tuple[str, str], dict[str, dict[str, Any]]] = {
         # the support: the xy grid plus the torso height and joint angles' range in the data (min / max);
         # clamp each position to the displacement range data windows show that many steps from either endpoint:
         # bridging real windows, the first step shrinks 0.65 -> 0.33 (data 0.16), its xy replay error 0.59 -> 0.28
-        # (bench/results/stitcher_bridge_antmaze_medium.json)
+        # (bench/results/ablations/stitcher_bridge_antmaze_medium.json)
         # 29-d windows need more steps than 2-d ones: bridging real windows, xy replay error per step 0.136 after
         # 4000 steps, 0.082 after 12000 (the paper trains 1M on antmaze)
         "stitcher": {

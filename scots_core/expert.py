@@ -209,38 +209,6 @@ def direction_speed(expert: AntExpert, directions: int = 8, steps: int = 1000, s
     }
 
 
-def oracle_success(
-    expert: AntExpert,
-    env_id: str,
-    episodes_per_task: int = 4,
-    max_steps: int = 1000,
-    noise: float = 0.2,
-    seed: int = 0,
-    progress: Callable[[int, int], None] | None = None,
-) -> dict[str, float]:
-    """Success of the expert driven by the BFS oracle (OGBench's collection policy) on the 5 evaluation tasks,
-    through the evaluation loop every agent is scored with (`scots_core.evaluate.run_episodes`)."""
-    from scots_core.envs import make_env
-    from scots_core.evaluate import OraclePolicy, episode_plan, run_episodes, summarize
-
-    env = make_env(env_id, max_episode_steps=max_steps, terminate_at_goal=True)
-    policy = OraclePolicy(env, expert=expert, noise=noise)
-    results = []
-    plan = episode_plan(range(1, 6), episodes_per_task)
-    try:
-        for n, ep in enumerate(plan):
-            results += run_episodes(policy, env, [ep], seed, max_steps, keep_paths=0)
-            if progress is not None:
-                progress(n + 1, len(plan))
-    finally:
-        env.close()
-    summary = summarize(results)
-    out = {f"oracle/task{t}_success": float(v["success"]) for t, v in summary["tasks"].items()}
-    out["oracle/success"] = float(summary["success"])
-    out["oracle/length_mean"] = float(np.mean([r.length for r in results]))
-    return out
-
-
 # --- training ---------------------------------------------------------------------------------------------
 
 

@@ -440,9 +440,11 @@ def test_hd_strides_are_validated_and_reach_both_levels(stitch_small, monkeypatc
     seen = {}
     real = hd.train_stitcher
 
-    def spy(dataset, normalizer, level_cfg, seed, on_log=None, stride=1, prefix="", device=None):
+    def spy(dataset, normalizer, level_cfg, seed, on_log=None, stride=1, prefix="", device=None, resume=None):
         seen[prefix] = stride
-        return real(dataset, normalizer, level_cfg, seed, on_log, stride=stride, prefix=prefix, device=device)
+        return real(
+            dataset, normalizer, level_cfg, seed, on_log, stride=stride, prefix=prefix, device=device, resume=resume
+        )
 
     monkeypatch.setattr(hd, "train_stitcher", spy)
     train_hd_diffusers(stitch_small[1], cfg, seed=0)

@@ -35,8 +35,8 @@ AGENTS: tuple[str, ...] = (*GC_AGENTS, "hd")
 _GC_PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     # 22k steps: the training-loop changes of issue 18 run GCIQL / HIQL / CRL 1.07-1.22x the float32 steps/s of
-    # the 20k-step budget this profile had (bench/results/train.json); bf16 does not pay at this width (256³:
-    # 0.8-1.1x in 200-step rounds, train_cpu_long_rounds.json), so the profile stays float32
+    # the 20k-step budget this profile had (bench/results/speed/train.json); bf16 does not pay at this width (256³:
+    # 0.8-1.1x in 200-step rounds, speed/train_cpu_long_rounds.json), so the profile stays float32
     "cpu": {"hidden": (256, 256, 256), "batch_size": 256, "steps": 22_000, "log_every": 1000},
     "smoke": {"hidden": (32, 32), "batch_size": 64, "steps": 20, "log_every": 10},
 }
