@@ -470,7 +470,7 @@ def import_cells(
     for path in exports:
         exp = json.loads(path.read_text())
         source = {"file": str(path), "commit": exp.get("commit"), "command": exp.get("command")}
-        # the original data the export's run had (exports since session 17 say): a dataset regenerated on another
+        # the original data the export's run had (where the export says): a dataset regenerated on another
         # machine can differ in its bytes (another draw of the same protocol); its cells still count, with the
         # digest they were trained on kept under `imported`
         theirs_sha = exp.get("data", {}).get(key, {}).get("original", {}).get("sha256")
@@ -673,9 +673,9 @@ def export(
                         "eval_seconds": imported.get("eval_seconds") if imported else eval_seconds,
                         "train_seconds": meta.get("train_seconds"),
                         "config_hash": meta.get("config_hash"),
-                        "dataset_sha256": meta.get("dataset_sha256"),  # the bytes it trained on (since session 17)
-                        "trained_at": meta.get("commit"),  # the code that trained the cell (since session 14)
-                        "machine": meta.get("machine"),  # the CPU that trained it (since session 18)
+                        "dataset_sha256": meta.get("dataset_sha256"),  # the bytes it trained on
+                        "trained_at": meta.get("commit"),  # the code that trained the cell
+                        "machine": meta.get("machine"),  # the CPU that trained it
                         "config": meta.get("config"),
                         "controller": meta.get("controller"),
                         "record": {k: v for k, v in ev.items() if k != "imported"},  # eval-ENV.json as written
@@ -724,8 +724,8 @@ def merge_export(current: dict[str, Any], previous: dict[str, Any]) -> dict[str,
     rewriting one from a run over fewer seeds must not drop the others. A carried seed keeps its record and says
     which export it was carried from (`carried`); a seed this run holds is this run's. Augmentation and data
     entries this run lacks are carried the same way. Cells on augmented data whose augmentation this run made
-    again with another spec are not carried: they would sit under this run's augmentation record (session 20: a
-    GCIQL cell on the φ 3000 data carried under the φ 10 000 augmentation); the file being replaced keeps them."""
+    again with another spec are not carried: they would sit under this run's augmentation record (a GCIQL cell on
+    φ 3000 data carried under a φ 10 000 augmentation); the file being replaced keeps them."""
     merged = {**current, "cells": dict(current["cells"])}
     source = {"commit": previous.get("commit"), "command": previous.get("command")}
     ours_aug, theirs_aug = current.get("augmentations", {}), previous.get("augmentations", {})

@@ -58,7 +58,7 @@ def resolve_device(name: DeviceLike = None) -> torch.device:
 def native_bf16(device: torch.device) -> bool:
     """Whether `device` multiplies bfloat16 natively, where bf16 autocast pays: a CUDA GPU with bf16 support, or a
     CPU with AVX512-BF16 or AMX (elsewhere a CPU emulates bf16 matmuls: refinement sampling ran 8x slower than
-    float32 on an AVX2-only EPYC, session 11)."""
+    float32 on an AVX2-only EPYC)."""
     if device.type == "cuda":
         return bool(torch.cuda.is_bf16_supported())
     if device.type != "cpu":

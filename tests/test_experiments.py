@@ -247,7 +247,7 @@ def _fake_augmented(out_dir, original, spec):
 
 def test_reproduce_augments_with_the_runs_thread_count(tmp_path, monkeypatch, stitch_small):
     """`--threads 1` (a run pinned to one core) reaches the augmentation too: two torch threads time-sharing one
-    core ran the cpu augmentation several times slower (session 11)."""
+    core ran the cpu augmentation several times slower."""
     reproduce = _script("reproduce")
     _, ds = stitch_small
     save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
@@ -658,8 +658,8 @@ def test_reproduce_hd_controllers_follows_each_hd_cells_plans_with_the_controlle
 
 
 def test_reproduce_export_rewritten_by_a_run_over_other_seeds_keeps_the_cells_it_does_not_hold(tmp_path):
-    """Session 18: a run over seed 2 rewrote the export it had imported seed 1 from (not imported there: other
-    seeds), and seed 1's cells were gone from the file. Cells the run does not hold are carried over now."""
+    """A run over seed 2 rewriting the export it had imported seed 1 from (not imported there: other seeds) keeps
+    seed 1's cells: cells the run does not hold are carried over."""
     reproduce = _script("reproduce")
     env = "pointmaze-medium-v0"
 
@@ -879,9 +879,9 @@ def test_reproduce_table_only_with_import_cells_merges_slice_exports_into_one_an
 
 
 def test_reproduce_export_does_not_carry_cells_made_on_another_augmentation_than_this_runs(tmp_path):
-    """Session 20: the φ 3000 data's GCIQL cell was carried into an export under the φ 10 000 augmentation's
-    record. A carried SCoTS cell whose augmentation this run made again with another spec is left out now;
-    one made with the same spec (thread counts aside) and the original-data cells are carried."""
+    """A SCoTS cell made on another augmentation (φ 3000 data under a φ 10 000 augmentation's record) is not
+    carried: a carried SCoTS cell whose augmentation this run made again with another spec is left out; one
+    made with the same spec (thread counts aside) and the original-data cells are carried."""
     reproduce = _script("reproduce")
     env = "pointmaze-medium-v0"
 

@@ -28,7 +28,7 @@ With `cut_at_goal`, every sampled plan arrives, then stays: from its first point
 windows (high.mask_strategy off) spends a whole plan's length moving, so a goal nearer than that is passed and
 reached again by a loop; the cut stops the controller there. Plan selection judges the cut plans. (Measured
 on pointmaze large it changes little: such a planner's loops rarely pass the goal, and one trained with
-high.mask_fraction = 0.5 already stops; docs/results/hd-plans.md, session 31.) `arrive_tol` widens the cut's
+high.mask_fraction = 0.5 already stops; docs/results/hd-plans.md.) `arrive_tol` widens the cut's
 radius alone (the pointer keeps goal_tol): a plan that crosses the goal's cell off its centre has arrived too.
 With plan_select=arrival, the followed plan is, among the drawn plans no more outside the xy support than their
 median, the one whose first point within `arrive_tol` of the goal comes soonest (then the least outside). Near
