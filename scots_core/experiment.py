@@ -25,7 +25,7 @@ from scots_core.agents.common import GCAgent
 from scots_core.agents.registry import AnyAgentConfig
 from scots_core.agents.trained import Trained, train
 from scots_core.atomic import atomic_write_json
-from scots_core.config import config_hash
+from scots_core.config import canonical_hash, config_hash
 from scots_core.datasets import Dataset, load_npz
 from scots_core.device import DeviceLike
 from scots_core.evaluate import EpisodeResult, EvalPlan, summarize, write_report
@@ -49,7 +49,7 @@ def checkpoint_meta(
 ) -> dict[str, Any]:
     """What a checkpoint's config.json records beside the resolved config: the dataset file names (not their
     location) and the sha256 of each (a dataset regenerated on another machine can differ in its bytes), the
-    config hash of the augmentation that wrote each (when one did), the seed, the config hash, the training
+    augmentation that wrote each (when one did: `augmentation_of`), the seed, the config hash, the training
     time, the commit of the code that trained it (`provenance.run_commit`), the CPU it ran on
     (`provenance.machine`) and, for HD driven by a trained controller, that controller's agent, config hash
     and seed."""
@@ -62,18 +62,20 @@ def checkpoint_meta(
         "commit": run_commit(),
         "machine": machine(),
     }
-    augment_hashes = [augment_config_hash(Path(p)) for p in datasets]
-    if any(h is not None for h in augment_hashes):
-        meta["augment_config_hash"] = augment_hashes
+    augmentations = [augmentation_of(Path(p)) for p in datasets]
+    if any(a is not None for a in augmentations):
+        meta["augmentation"] = augmentations
     if controller is not None:
         saved = json.loads((Path(controller) / "config.json").read_text())
         meta["controller"] = {k: saved.get(k) for k in ("agent", "config_hash", "seed")}
     return meta
 
 
-def augment_config_hash(dataset: Path) -> str | None:
-    """The config hash of the augmentation that wrote `dataset` (its folder's manifest.json lists the file), or
-    None for data no augmentation wrote."""
+def augmentation_of(dataset: Path) -> dict[str, Any] | None:
+    """What the augmentation that wrote `dataset` was (its folder's manifest.json lists the file): its config
+    hash, that hash with the augmentation's seed and thread count left out (the recipe: the per-seed
+    augmentations of one spec share it), and the sha256 of the data it augmented; None for data no augmentation
+    wrote."""
     manifest = Path(dataset).parent / "manifest.json"
     if not manifest.is_file():
         return None
@@ -83,7 +85,12 @@ def augment_config_hash(dataset: Path) -> str | None:
         return None
     if saved.get("kind") != "augment" or Path(dataset).name not in saved.get("files", {}):
         return None
-    return str(saved.get("config_hash"))
+    recipe = {k: v for k, v in saved.get("spec", {}).items() if k not in ("seed", "threads")}
+    return {
+        "config_hash": saved.get("config_hash"),
+        "recipe_hash": canonical_hash(recipe),
+        "input_sha256": saved.get("input", {}).get("sha256"),
+    }
 
 
 def train_checkpoint(

@@ -100,3 +100,45 @@ def test_records_carry_the_suite_and_a_fingerprint_that_changes_with_the_protoco
         assert differing_fields([base["fields"], other["fields"]]), change
     same = evaluation_plan(None, "pointmaze-medium-v0", 1000, 1000, episodes=10).fingerprint
     assert same == base and json.dumps(same) == json.dumps(base)
+
+
+def test_the_seeds_of_one_cell_share_a_fingerprint_and_per_seed_augmentations_share_their_recipe(tmp_path):
+    """A cell's seeds are averaged in one table row only if their fingerprints are equal: the evaluation seed
+    counts as its offset from the training seed, augmented data as the data it augmented and the spec without
+    its seed."""
+    from scots_core.experiment import augmentation_of
+
+    fps = {}
+    for seed in (0, 1, 2):
+        folder = tmp_path / f"aug-s{seed}"
+        folder.mkdir()
+        spec = {"seed": seed, "threads": 1, "stitch": {"beta": 2.0}}
+        files = {"d-augmented.npz": {}}
+        manifest = {
+            "kind": "augment",
+            "spec": spec,
+            "config_hash": f"h{seed}",
+            "files": files,
+            "input": {"sha256": "o"},
+        }
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+        aug = augmentation_of(folder / "d-augmented.npz")
+        assert aug is not None and aug["config_hash"] == f"h{seed}" and aug["input_sha256"] == "o"
+        ck = tmp_path / f"ck-s{seed}"
+        ck.mkdir()
+        saved = {"agent": "gciql", "seed": seed, "dataset_sha256": [f"aug{seed}"], "augmentation": [aug]}
+        (ck / "config.json").write_text(json.dumps(saved))
+        fps[seed] = evaluation_plan(ck, "pointmaze-medium-v0", VALIDATION.eval_seed(seed), 1000, 10).fingerprint
+    assert fps[0] == fps[1] == fps[2]
+    assert fps[0]["fields"]["eval_seed_offset"] == 1000 and fps[0]["fields"]["dataset_sha256"] == ["o"]
+    test = evaluation_plan(tmp_path / "ck-s1", "pointmaze-medium-v0", TEST.eval_seed(1), 1000, 10).fingerprint
+    assert differing_fields([fps[1]["fields"], test["fields"]]) == ["eval_seed_offset"]
+    other = tmp_path / "aug-s0" / "manifest.json"
+    spec = json.loads(other.read_text())
+    spec["spec"]["stitch"]["beta"] = 4.0  # another recipe
+    other.write_text(json.dumps(spec))
+    assert (
+        augmentation_of(tmp_path / "aug-s0" / "d-augmented.npz")["recipe_hash"]
+        != augmentation_of(tmp_path / "aug-s1" / "d-augmented.npz")["recipe_hash"]
+    )
+    assert augmentation_of(tmp_path / "nothing.npz") is None
