@@ -113,6 +113,11 @@ VARIANTS = ("original", "scots", "scots-norefine")
 AUG_FOLDERS = {"scots": "augmented", "scots-norefine": "augmented-norefine"}  # each augmented variant's folder
 
 
+def aug_folder(data: str, augment_seed: int = 0) -> str:
+    """The folder of an augmented variant made with `augment_seed` (seed 0: the variant's own folder)."""
+    return AUG_FOLDERS[data] + (f"-s{augment_seed}" if augment_seed else "")
+
+
 def dataset_name(key: str) -> str:
     return f"pointmaze-{key}-stitch-v0" if key in SHORT else key
 
@@ -129,10 +134,13 @@ def dataset_files(
     variants: list[str],
     threads: int = 2,
     augment_overrides: dict[str, Any] | None = None,
+    augment_seed: int = 0,
 ) -> dict[str, Path]:
     """The original file (generated if missing) and each asked-for augmented variant (augmented if missing), the
     augmentation with `threads` torch threads (`--threads`: a run pinned to one core must not run two) and the
-    profile changed by `augment_overrides` (`--augment-set`, e.g. an ablation of one switch in its own --out)."""
+    profile changed by `augment_overrides` (`--augment-set`, e.g. an ablation of one switch in its own --out).
+    `augment_seed`: the augmentation's seed; seed 0's folders are `augmented`, `augmented-norefine`, seed k's
+    `augmented-sK`, `augmented-norefine-sK` (`aug_folder`)."""
     over = {**(augment_overrides or {}), "threads": threads}
     name = dataset_name(key)
     original = data_dir / f"{name}.npz"
@@ -140,19 +148,19 @@ def dataset_files(
         log(f"generating {name} (OGBench protocol)")
         generate_dataset(default_generate_config(name), data_dir, workers=2)
     files = {"original": original}
-    aug_dir = aug_root / AUG_FOLDERS["scots"]
+    aug_dir = aug_root / aug_folder("scots", augment_seed)
     if "scots" in variants or "scots-norefine" in variants:
         files["scots"] = aug_dir / f"{name}-augmented.npz"
-        spec = augment_spec(augment_profile, 0, over, original.name)  # type: ignore[arg-type]
+        spec = augment_spec(augment_profile, augment_seed, over, original.name)  # type: ignore[arg-type]
         if not files["scots"].exists():
             log(f"augmenting {name} with the {augment_profile} profile")
             augment(original, aug_dir, spec)
         check_augmentation(aug_dir, spec)
     if "scots-norefine" in variants:
-        nr_dir = aug_root / AUG_FOLDERS["scots-norefine"]
+        nr_dir = aug_root / aug_folder("scots-norefine", augment_seed)
         files["scots-norefine"] = nr_dir / f"{name}-augmented.npz"
         no_refine = {**over, "refine": {**over.get("refine", {}), "enabled": False}}
-        spec = augment_spec(augment_profile, 0, no_refine, original.name)  # type: ignore[arg-type]
+        spec = augment_spec(augment_profile, augment_seed, no_refine, original.name)  # type: ignore[arg-type]
         if not files["scots-norefine"].exists():
             log(f"stitching {name} without refinement (the scots run's φ and inverse dynamics)")
             ck = {k: aug_dir / "checkpoints" / f"{k}.pt" for k in ("phi", "invdyn", "stitcher")}
@@ -645,11 +653,12 @@ def export(
     augmentations: dict[str, Any] = {}
     for maze in mazes:
         env = parse_dataset_name(dataset_name(maze)).env_id
-        for variant in AUG_FOLDERS.values():
-            manifest = out / maze / variant / "manifest.json"
+        folders = [f for v in AUG_FOLDERS.values() for f in [out / maze / v, *sorted((out / maze).glob(f"{v}-s*"))]]
+        for folder in folders:
+            manifest = folder / "manifest.json"
             if manifest.exists():
                 m = json.loads(manifest.read_text())
-                augmentations[f"{maze}/{variant}"] = {
+                augmentations[f"{maze}/{folder.name}"] = {
                     "config_hash": m["config_hash"],
                     "spec": m["spec"],
                     # what it made from which file, how fast
@@ -784,6 +793,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument(
+        "--augment-per-seed",
+        action="store_true",
+        help="the SCoTS cells of seed s train on an augmentation made with seed s (KEY/augmented-sS; seed 0's is "
+        "KEY/augmented), so the seed spread includes the augmentation's; give it its own --out",
+    )
+    p.add_argument(
         "--protocol",
         default="validation",
         choices=sorted(PROTOCOLS),
@@ -884,15 +899,21 @@ def main(argv: list[str] | None = None) -> None:
             kind = parse_dataset_name(dataset_name(key))
             ctrl_agent = hd_controller(kind)
             order = [a for a in ("gciql", "gcbc", "hiql", "crl", "qrl", "hd") if a in args.agents]
-            files = dataset_files(
-                key, args.data_dir, args.out / key, args.augment_profile, args.data, args.threads, augment_overrides
-            )
+
+            def files_of(seed: int, key: str = key) -> dict[str, Path]:
+                aug_seed = seed if args.augment_per_seed else 0
+                aug = (args.augment_profile, args.data, args.threads, augment_overrides, aug_seed)
+                return dataset_files(key, args.data_dir, args.out / key, *aug)
+
             if args.prepare_only:
-                log(f"{key}: data ready: " + ", ".join(f"{d} {f}" for d, f in files.items()))
+                for seed in args.seeds if args.augment_per_seed else args.seeds[:1]:
+                    log(f"{key}: data ready: " + ", ".join(f"{d} {f}" for d, f in files_of(seed).items()))
                 continue
+            files = files_of(args.seeds[0])
             if args.import_cells:
                 import_cells(args.import_cells, args.out, key, files, args)
             for seed in args.seeds:
+                files = files_of(seed)  # with --augment-per-seed, this seed's augmentation (made here if missing)
                 for data in args.data:
                     for agent in order:
                         controller = args.out / key / "original" / f"{ctrl_agent}-s{seed}" if agent == "hd" else None

@@ -238,11 +238,18 @@ def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, sti
     assert [r["train_seconds"] for r in json.loads(out.read_text())["variants"].values()] == secs
 
 
+def reproduce_hash(spec):
+    from scots_core.config import config_hash
+
+    return config_hash(spec)
+
+
 def _fake_augmented(out_dir, original, spec):
     """What an augmentation leaves for the runner to find: the augmented file and its manifest's spec."""
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / f"{Path(original).stem}-augmented.npz").write_bytes(b"")
-    (out_dir / "manifest.json").write_text(json.dumps({"spec": spec.model_dump(mode="json")}))
+    manifest = {"spec": spec.model_dump(mode="json"), "config_hash": reproduce_hash(spec)}
+    (out_dir / "manifest.json").write_text(json.dumps(manifest))
 
 
 def test_reproduce_augments_with_the_runs_thread_count(tmp_path, monkeypatch, stitch_small):
@@ -976,3 +983,44 @@ def test_reproduce_test_protocol_evaluates_fresh_seeds_on_the_tasks_and_the_held
     with pytest.raises(SystemExit):
         reproduce.main([*argv, "--protocol", "test", "--episodes", "10"])  # the test protocol fixes 50
     assert "50 episodes per task" in capsys.readouterr().err
+
+
+def test_reproduce_augment_per_seed_trains_each_seeds_scots_cells_on_its_own_augmentation(
+    tmp_path, monkeypatch, stitch_small
+):
+    """`--augment-per-seed`: seed s's SCoTS cells train on an augmentation made with seed s (seed 0's folder is
+    the usual `augmented`, seed k's `augmented-sK`); the original-data cells are unchanged."""
+    import argparse
+
+    reproduce = _script("reproduce")
+    save_npz(tmp_path / "data" / "pointmaze-medium-stitch-v0.npz", stitch_small[1])
+    made, trained = [], []
+
+    def fake_augment(original, out_dir, spec, checkpoints=None):
+        made.append((out_dir.name, spec.seed))
+        _fake_augmented(out_dir, original, spec)
+
+    def fake_train(cfg, datasets, seed, out, controller=None, **kw):
+        trained.append((out.parent.name, seed, datasets[0].parent.name))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "agent.pt").write_bytes(b"w")
+        (out / "config.json").write_text(json.dumps({"agent": cfg.agent, "config": cfg.model_dump(mode="json")}))
+        return argparse.Namespace(seconds=1.0)
+
+    def fake_eval(ck, env_id, episodes, seed, max_steps, workers, **kw):
+        return {"success": 0.5, "env": env_id, "seconds": 1.0, "tasks": {}}, []
+
+    monkeypatch.setattr(reproduce, "augment", fake_augment)
+    monkeypatch.setattr(reproduce, "train_checkpoint", fake_train)
+    monkeypatch.setattr(reproduce, "evaluate_checkpoint", fake_eval)
+    monkeypatch.setattr(reproduce, "write_eval", lambda s, r, out, png, title: out.write_text(json.dumps(s)))
+    out = tmp_path / "out"
+    argv = ["--profile", "smoke", "--augment-profile", "smoke", "--datasets", "medium", "--agents", "gciql",
+            "--data", "original", "scots", "--seeds", "0", "2", "--out", str(out),
+            "--data-dir", str(tmp_path / "data"), "--augment-per-seed"]  # fmt: skip
+    reproduce.main(argv)
+    assert made == [("augmented", 0), ("augmented-s2", 2)]
+    assert trained == [("original", 0, "data"), ("scots", 0, "augmented"), ("original", 2, "data"),
+                       ("scots", 2, "augmented-s2")]  # fmt: skip
+    exported = reproduce.export(out, ["medium"], ["gciql"], ("original", "scots"), "cmd")
+    assert set(exported["augmentations"]) == {"medium/augmented", "medium/augmented-s2"}
