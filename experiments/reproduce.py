@@ -45,7 +45,7 @@ from scots_core.config import AugmentSpec, augment_spec, config_hash, parse_over
 from scots_core.datasets import load_npz
 from scots_core.envs import parse_dataset_name
 from scots_core.evaluate import evaluate_checkpoint
-from scots_core.experiment import eval_seed, train_checkpoint, write_eval
+from scots_core.experiment import eval_seed, step_budget, train_checkpoint, write_eval
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.hyperparams import hd_controller, hd_step_budget
 from scots_core.provenance import git_commit, machine, run_commit, sha256_file
@@ -394,8 +394,7 @@ def run_cell(
         trained = train_checkpoint(cfg, [data], seed, ck, controller, resume=resume)
         resumed = ", ".join(f"{stage} from step {step}" for stage, step in resume.resumed.items())
         log(f"  trained in {trained.seconds:.0f} s" + (f" (resumed: {resumed})" if resumed else ""))
-    kind = parse_dataset_name(dataset_name(ck.parent.parent.name))
-    budget = args.max_steps or (hd_step_budget(kind) if agent == "hd" else 1000)
+    budget = args.max_steps or step_budget(agent, dataset_name(ck.parent.parent.name))
     first: dict[str, Any] | None = None
     for suite, record in records.items():
         if record.exists():

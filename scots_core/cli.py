@@ -300,7 +300,13 @@ def evaluate(
         int | None,
         typer.Option(help="Seed of env resets and planner noise (default: 1000 + the checkpoint's training seed)"),
     ] = None,
-    max_steps: Annotated[int, typer.Option(help="Step budget per episode (OGBench: 1000)")] = 1000,
+    max_steps: Annotated[
+        int | None,
+        typer.Option(
+            help="Step budget per episode (default: OGBench's 1000; HD: the SCoTS code's for its training data, "
+            "2000 on giant mazes and antmaze large and explore, as the reproduction and the pipeline use)"
+        ),
+    ] = None,
     workers: Annotated[int, typer.Option(help="Parallel worker processes, one env each")] = 1,
     set_: Annotated[
         list[str] | None,
@@ -333,7 +339,7 @@ def evaluate(
     from scots_core.config import parse_overrides
     from scots_core.envs import maze_geometry
     from scots_core.evaluate import ORACLE, evaluate_checkpoint, parse_tasks
-    from scots_core.experiment import eval_seed, write_eval
+    from scots_core.experiment import checkpoint_step_budget, eval_seed, write_eval
     from scots_core.suites import SUITES, heldout_pairs
 
     try:
@@ -363,6 +369,8 @@ def evaluate(
             # the HD's own eval-ENV.json is the cell's record: another controller's run goes beside it
             json_out = checkpoint / f"eval-{env}-controller-{controller.parent.name}-{controller.name}.json"
             plot = checkpoint / f"eval-{env}-controller-{controller.parent.name}-{controller.name}.png"
+    if max_steps is None:
+        max_steps = 1000 if oracle else checkpoint_step_budget(checkpoint)
     if episodes < 1 or max_steps < 1 or workers < 1 or pairs < 1:
         _fail("--episodes, --max-steps, --workers and --pairs must be >= 1")
     if suite not in SUITES:

@@ -44,6 +44,23 @@ def eval_seed(train_seed: int) -> int:
     return EVAL_SEED_OFFSET + int(train_seed)
 
 
+def step_budget(agent: str, dataset: str | Path | None) -> int:
+    """The evaluation step budget of a cell: OGBench's 1000 for the GCRL agents, the SCoTS code's for HD
+    (`hyperparams.hd_step_budget`: 2000 on giant mazes and antmaze large and explore) on its training data."""
+    from scots_core.hyperparams import dataset_kind, hd_step_budget
+
+    if agent != "hd":
+        return 1000
+    return hd_step_budget(dataset_kind(str(dataset)) if dataset is not None else None)
+
+
+def checkpoint_step_budget(checkpoint: Path) -> int:
+    """`step_budget` of a checkpoint directory, from its config.json (the agent and its first dataset)."""
+    saved = json.loads((Path(checkpoint) / "config.json").read_text())
+    datasets = saved.get("datasets") or [None]
+    return step_budget(str(saved.get("agent")), datasets[0])
+
+
 def checkpoint_meta(
     cfg: AnyAgentConfig, datasets: Sequence[Path], seed: int, trained: Trained, controller: Path | None = None
 ) -> dict[str, Any]:

@@ -142,3 +142,19 @@ def test_the_seeds_of_one_cell_share_a_fingerprint_and_per_seed_augmentations_sh
         != augmentation_of(tmp_path / "aug-s1" / "d-augmented.npz")["recipe_hash"]
     )
     assert augmentation_of(tmp_path / "nothing.npz") is None
+
+
+def test_scots_evaluate_defaults_to_the_cells_step_budget(tmp_path):
+    """`scots evaluate` without --max-steps gives HD the budget the reproduction and the pipeline give it."""
+    from scots_core.experiment import checkpoint_step_budget
+
+    for agent, data, budget in (
+        ("hd", "pointmaze-giant-stitch-v0-augmented.npz", 2000),
+        ("hd", "antmaze-large-stitch-v0.npz", 2000),
+        ("hd", "pointmaze-large-stitch-v0.npz", 1000),
+        ("crl", "antmaze-large-stitch-v0.npz", 1000),
+    ):
+        ck = tmp_path / f"{agent}-{data}"
+        ck.mkdir()
+        (ck / "config.json").write_text(json.dumps({"agent": agent, "datasets": [data]}))
+        assert checkpoint_step_budget(ck) == budget, (agent, data)
