@@ -176,3 +176,24 @@ def test_scots_train_killed_outright_and_rerun_writes_the_uninterrupted_checkpoi
     assert "resumed from step" in done.stdout
     assert (out / "agent.pt").read_bytes() == (tmp_path / "plain" / "agent.pt").read_bytes()
     assert not (out / "resume").exists()
+
+
+def test_a_retried_train_chunk_resumes_the_training_its_lost_attempt_left(tmp_path, data):
+    """The service's train chunk keeps its state beside the job's out folder: an attempt lost mid-training
+    (here stopped at step 12) leaves it, and the retry ends with the uninterrupted checkpoint's bytes."""
+    from workers import tasks
+
+    path = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", data)
+    cfg = agent_config("gciql", "smoke", path, {"steps": 25, "log_every": 1, "threads": 1})
+    plain = tmp_path / "plain" / "out"
+    tasks.agent_train(cfg.model_dump(mode="json"), [str(path)], 4, str(plain))
+    out = tmp_path / "job" / "out"
+    lost = tasks._resume(out, "agent_train")
+    lost.every_steps = 5
+    with pytest.raises(Stop):
+        train_checkpoint(cfg, [path], 4, tmp_path / "lost-attempt", on_log=_stopper(12), resume=lost)
+    assert torch.load(lost.path("agent"), weights_only=True)["step"] == 10
+    result = tasks.agent_train(cfg.model_dump(mode="json"), [str(path)], 4, str(out))
+    assert [s for s, _ in result["history"]] == list(range(1, 26))  # the resumed rows, restored with the state
+    assert (out / "agent.pt").read_bytes() == (plain / "agent.pt").read_bytes()
+    assert not lost.dir.exists()

@@ -49,6 +49,7 @@ from scots_core.datasets import concat, load_npz, save_npz, val_path
 from scots_core.envs import make_env
 from scots_core.generate import GenerateConfig, generate_episodes
 from scots_core.metrics import MetricsConfig, dataset_metrics
+from scots_core.resume import Resume
 
 # Chunks whose time goes into torch training or sampling. Evaluation stays on the CPU: it steps a MuJoCo env
 # with one batch-1 policy call per step, and its many parallel chunks would queue for a shared GPU.
@@ -70,6 +71,14 @@ def _staging(dest: Path, task: str) -> Path:
     root = next((p.parent for p in (dest, *dest.parents) if p.name == "out"), dest.parent) / ".staging"
     root.mkdir(parents=True, exist_ok=True)
     return Path(tempfile.mkdtemp(prefix=f"{task}-", dir=root))
+
+
+def _resume(dest: Path, chunk: str) -> Resume:
+    """The training state of one chunk, beside the job's `out` folder and shared by the chunk's attempts: a
+    chunk retried after a lost worker resumes its training where the last attempt's state was written (every
+    attempt draws the same steps, so whichever attempt wrote it, the state is the one the training reaches)."""
+    root = next((p.parent for p in (dest, *dest.parents) if p.name == "out"), dest.parent) / ".resume"
+    return Resume(root / chunk)
 
 
 def _publish(stage: Path, dest: Path, names: list[str]) -> list[Path]:
@@ -134,6 +143,7 @@ def augment_train(
     s = AugmentSpec.model_validate(spec)
     history: list[tuple[str, int, dict[str, float]]] = []
     stage_dir = _staging(Path(ck_dir), "augment_train")
+    resume = _resume(Path(ck_dir), "augment_train-" + "-".join(sorted(only or CHECKPOINT_FILES)))
     timings = train_models(
         load_npz(dataset),
         s,
@@ -141,9 +151,11 @@ def augment_train(
         {k: Path(v) for k, v in checkpoints.items()},
         on_metrics=lambda stage, step, info: history.append((stage, step, info)),
         only=only,
+        resume=resume,
     )
     names = [CHECKPOINT_FILES[k] for k in (only or CHECKPOINT_FILES)]
     files = [_file_entry(p) for p in _publish(stage_dir, Path(ck_dir), names)]
+    resume.clear()
     return {"files": files, "timings": timings, "history": history}
 
 
@@ -231,7 +243,8 @@ def agent_train(
     out = Path(out_dir)
     stage = _staging(out, "agent_train")
     ctrl = Path(controller).parent if controller else None  # the controller's agent.pt -> its checkpoint dir
-    trained = train_checkpoint(config_model(cfg), [Path(p) for p in datasets], seed, stage, ctrl)
+    resume = _resume(out, "agent_train")  # cleared by train_checkpoint once the checkpoint is written
+    trained = train_checkpoint(config_model(cfg), [Path(p) for p in datasets], seed, stage, ctrl, resume=resume)
     files = [_file_entry(p) for p in _publish(stage, out, ["agent.pt", "config.json", "train_metrics.json"])]
     return {
         "files": files,
