@@ -238,6 +238,47 @@ def test_results_page_builds_the_table_and_the_bar_chart(page, server):
         page.screenshot(path=str(ROOT / "docs" / "dashboard-results.png"), full_page=False)
 
 
+def seed_evaluations(server) -> dict[int, str]:
+    """Evaluate runs of one agent under two protocols that differ only in episodes per task."""
+    from scots_core.evaluate import evaluation_plan
+
+    fps = {n: evaluation_plan(None, "pointmaze-medium-v0", 1000, 1000, episodes=n).fingerprint for n in (10, 50)}
+    engine = make_engine(Settings(data_dir=server.data_dir, token=TOKEN).db_url)
+    try:
+        with session_factory(engine)() as s, s.begin():
+            for episodes, fp in fps.items():
+                for seed in (0, 1):
+                    job, _ = repo.create_job(
+                        s, "evaluate", {"seeded": True}, f"fp{episodes}-{seed}", f"fp:{episodes}:{seed}"
+                    )
+                    repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.SUCCEEDED, "seeded")
+                    params = {"agent": "dash-hd", "seed": seed, "eval.episodes": episodes}
+                    repo.write_params(
+                        s, job.id, {**params, "eval.fingerprint": fp["hash"], "eval.fingerprint_fields": fp["fields"]}
+                    )
+                    repo.append_metrics(s, job.id, [("dash/success", 0, episodes / 100 + 0.1 * seed)])
+    finally:
+        engine.dispose()
+    return {n: fp["hash"] for n, fp in fps.items()}
+
+
+@needs_browser
+def test_the_table_builder_keeps_runs_of_different_protocols_apart_and_names_the_field(page, server):
+    hashes = seed_evaluations(server)
+    page.goto(server.url + "/#/results")
+    page.fill("input[name=metric]", "dash/success")
+    page.fill("input[name=group_by]", "agent")
+    page.click(".builder button[type=submit]")
+    rows = page.locator("#results tbody tr")
+    expect(rows).to_have_count(2)
+    expect(page.locator("#results thead th").nth(1)).to_have_text("fingerprint")
+    expect(page.locator("#fingerprint-note")).to_contain_text("differ in episodes")
+    for n, h in hashes.items():
+        row = page.locator("#results tbody tr", has_text=h[:8])
+        expect(row).to_contain_text(f"episodes={n}")
+        expect(row.locator("td").nth(4)).to_have_text("2")  # n: the two seeds of that protocol only
+
+
 @needs_browser
 def test_private_reads_send_the_token_on_reads_too(browser, tmp_path):
     settings = settings_for(tmp_path, token=TOKEN, public_reads=False)

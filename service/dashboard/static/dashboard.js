@@ -316,13 +316,24 @@ async function buildTable(params, out) {
       const e = new URLSearchParams(q); e.set("format", f);
       return h("a", { href: "/v1/results/table?" + e, target: "_blank", class: "export", "data-format": f, style: "margin-right:1em" }, f.toUpperCase());
     });
+    // rows measured under different protocol fingerprints are never averaged together (service/results.py):
+    // when the table holds several, a column tells them apart and a note names the fields that differ
+    const fps = new Set(rows.map((r) => r["eval.fingerprint"]).filter((f) => f != null));
+    const showFp = fps.size > 1 && !keys.includes("eval.fingerprint");
+    const differs = [...new Set(rows.flatMap((r) => r.fingerprint_differs || []))];
+    const fpCell = (r) => h("td", { class: "mono fingerprint" }, String(r["eval.fingerprint"]).slice(0, 8),
+      r.fingerprint_values ? h("span", { class: "muted" }, " " + Object.entries(r.fingerprint_values).map(([k, v]) => `${k}=${JSON.stringify(v)}`).join(", ")) : null);
+    const note = showFp ? h("p", { class: "msg", id: "fingerprint-note" },
+      `Runs measured under ${fps.size} protocol fingerprints are kept in separate rows` + (differs.length ? `; they differ in ${differs.join(", ")}` : "") + ".") : null;
+    const cols = [...keys, ...(showFp ? ["fingerprint"] : []), "mean", "std", "n", "seeds"];
     out.replaceChildren(
-      h("p", {}, "Export: ", exports),
-      h("table", { id: "results" }, h("thead", {}, h("tr", {}, [...keys, "mean", "std", "n", "seeds"].map((c) => h("th", {}, c)))),
+      h("p", {}, "Export: ", exports), note,
+      h("table", { id: "results" }, h("thead", {}, h("tr", {}, cols.map((c) => h("th", {}, c)))),
         h("tbody", {}, rows.map((r) => h("tr", {}, keys.map((k) => h("td", {}, JSON.stringify(r[k]))),
+          showFp ? fpCell(r) : null,
           h("td", { class: "num" }, fmtNum(r.mean)), h("td", { class: "num" }, fmtNum(r.std)), h("td", { class: "num" }, r.n),
           h("td", {}, (r.seeds || []).join(" ")))))),
-      h("h3", {}, `${rows[0].metric}: mean ± std`), barChart(rows, keys));
+      h("h3", {}, `${rows[0].metric}: mean ± std`), barChart(showFp ? rows.map((r) => ({ ...r, fingerprint: String(r["eval.fingerprint"]).slice(0, 8) })) : rows, showFp ? [...keys, "fingerprint"] : keys));
   } catch (e) { out.replaceChildren(errorEl(e)); }
 }
 
