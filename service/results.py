@@ -298,11 +298,11 @@ def _grouped_rows(
 
 
 def render(rows: list[dict[str, Any]], group_by: list[str], fmt: str, digits: int = 3) -> str:
-    """The table as text; when its rows were measured under several protocol fingerprints, a `fingerprint`
-    column (the hash's first 8 characters) tells them apart."""
+    """The table as text; when a group's runs were measured under several protocol fingerprints (its rows name
+    `fingerprint_differs`), a `fingerprint` column (the hash's first 8 characters) tells them apart."""
     if fmt == "json":
         return json.dumps(rows, indent=2)
-    if FINGERPRINT not in group_by and len({r.get(FINGERPRINT) for r in rows}) > 1:
+    if FINGERPRINT not in group_by and any(r.get("fingerprint_differs") for r in rows):
         rows = [{**r, "fingerprint": str(r.get(FINGERPRINT))[:8]} for r in rows]
         group_by = [*group_by, "fingerprint"]
     if fmt == "csv":

@@ -317,9 +317,9 @@ async function buildTable(params, out) {
       return h("a", { href: "/v1/results/table?" + e, target: "_blank", class: "export", "data-format": f, style: "margin-right:1em" }, f.toUpperCase());
     });
     // rows measured under different protocol fingerprints are never averaged together (service/results.py):
-    // when the table holds several, a column tells them apart and a note names the fields that differ
+    // where a group holds several, a column tells them apart and a note names the fields that differ
     const fps = new Set(rows.map((r) => r["eval.fingerprint"]).filter((f) => f != null));
-    const showFp = fps.size > 1 && !keys.includes("eval.fingerprint");
+    const showFp = rows.some((r) => r.fingerprint_differs) && !keys.includes("eval.fingerprint");
     const differs = [...new Set(rows.flatMap((r) => r.fingerprint_differs || []))];
     const fpCell = (r) => h("td", { class: "mono fingerprint" }, String(r["eval.fingerprint"]).slice(0, 8),
       r.fingerprint_values ? h("span", { class: "muted" }, " " + Object.entries(r.fingerprint_values).map(([k, v]) => `${k}=${JSON.stringify(v)}`).join(", ")) : null);
