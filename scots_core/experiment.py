@@ -158,13 +158,13 @@ def snapshot_dir(out: Path, step: int) -> Path:
 
 
 def eval_record(
-    results: Sequence[EpisodeResult], env: str, seed: int, max_steps: int, plan: EvalPlan
+    results: Sequence[EpisodeResult], env: str, seed: int, max_steps: int, plan: EvalPlan | None = None
 ) -> dict[str, Any]:
     """The summary `eval-ENV.json` holds (see the module docstring), from episodes in any order; the same keys,
     in the same order, as `evaluate_checkpoint`'s summary without its `RUN_FIELDS` (`plan`: the evaluation's
     `evaluate.evaluation_plan`, whose suite record and fingerprint it carries)."""
     record = {**summarize(results), "env": env, "seed": int(seed), "max_steps": int(max_steps)}
-    return {**record, "suite": plan.suite, "fingerprint": plan.fingerprint}
+    return record if plan is None else {**record, "suite": plan.suite, "fingerprint": plan.fingerprint}
 
 
 def write_eval(

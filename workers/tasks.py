@@ -305,8 +305,8 @@ def evaluate_summarize(
     out_dir: str,
     seed: int,
     max_steps: int,
-    suite: dict[str, Any],
-    fingerprint: dict[str, Any],
+    suite: dict[str, Any] | None = None,
+    fingerprint: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Per-task and overall success from the chunks' episodes; eval.json (the cell's record,
     `scots_core.experiment.eval_record`, with the suite's record and the fingerprint) + eval.png."""
@@ -314,7 +314,9 @@ def evaluate_summarize(
     from scots_core.experiment import eval_record, write_eval
 
     results = [EpisodeResult(**e) for part in parts for e in part]
-    summary = eval_record(results, env, seed, max_steps, EvalPlan([], suite, fingerprint))
+    # a summary chunk queued by an older server carries neither: its record then has no fingerprint
+    plan = EvalPlan([], suite, fingerprint) if suite is not None and fingerprint is not None else None
+    summary = eval_record(results, env, seed, max_steps, plan)
     out = Path(out_dir)
     stage = _staging(out, "evaluate_summarize")
     write_eval(summary, results, stage / "eval.json", stage / "eval.png", title)
