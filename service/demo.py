@@ -63,7 +63,11 @@ def main() -> None:
                     "--kind", "augment", "--format", "markdown", env=env,
                 )  # fmt: skip
                 print(f"{label:20} {metric:32} {table.strip().splitlines()[-1]}")
-        print("\nSuccess on OGBench's evaluation tasks (GET /v1/results/table over the evaluate jobs):")
+        print(
+            "\nSuccess on OGBench's evaluation tasks (GET /v1/results/table over the evaluate jobs). A plumbing check,"
+            "\nnot a result: smoke-sized agents trained for seconds on one seed. What SCoTS does for the agents is"
+            "\nin the README's results table (experiments/reproduce.py, docs/results/pointmaze-reproduction.md):"
+        )
         success = client(
             "results", "table", "--metric", "eval/success", "--group-by", "agent,augmented",
             "--kind", "evaluate", "--filter", f"pipeline={pipeline['id']}", "--format", "markdown", env=env,
@@ -73,6 +77,7 @@ def main() -> None:
             arts = httpx.get(f"{url}/v1/artifacts", params={"kind": kind}).json()
             for a in arts:
                 print(f"{kind} artefact {a['id']}: {data_dir / 'jobs' / a['job_id'] / 'out' / a['name']}")
+        print(f"dashboard (while the server runs): {url}/ ; the data and the plots stay in {data_dir}")
         rc, log = server.stop()
     if not server.stopped_cleanly(rc, log):
         raise SystemExit(f"server did not shut down cleanly (exit code {rc}); see {server.log_path}")
