@@ -36,8 +36,9 @@ from rich.table import Table
 from scots_core.agents.checkpoint import load_trained
 from scots_core.agents.hd import HDConfig, HDPlanner
 from scots_core.atomic import atomic_write_json
-from scots_core.envs import make_env
+from scots_core.envs import make_env, maze_geometry
 from scots_core.evaluate import episode_plan, run_episodes, summarize
+from scots_core.experiment import checkpoint_step_budget, step_budget
 from scots_core.mazes import MazeGeometry
 from scots_core.metrics import densify
 from scots_core.provenance import stamp
@@ -76,41 +77,52 @@ class BFSPlanHD(HDPlanner):
         return bfs_plan(self.geo, xy, goal_xy, self.spacing)
 
 
-def ceiling(ck: Path, env_name: str, episodes: int, spacing: float, max_steps: int | None) -> dict[str, Any]:
-    """One HD checkpoint's controller following BFS plans: the summary, with its cell's own record beside it.
-    `max_steps` None: the budget of the cell's record (else HD's: 2000 on giant mazes, 1000 otherwise)."""
-    own_path = ck / f"eval-{env_name}.json"
-    own = json.loads(own_path.read_text()) if own_path.exists() else None
-    if max_steps is None:
-        max_steps = int(own["max_steps"]) if own and "max_steps" in own else (2000 if "giant" in env_name else 1000)
-    trained = load_trained(ck, "cpu")
-    if not isinstance(trained.cfg, HDConfig):
-        raise SystemExit(f"{ck} is a {trained.cfg.agent} checkpoint, not HD")
-    hd = trained.policy()
-    assert isinstance(hd, HDPlanner)
+def follow_bfs(
+    planner: BFSPlanHD, env_name: str, episodes: int, seed: int, max_steps: int
+) -> dict[str, dict[str, Any] | float]:
+    """`planner` on OGBench's 5 tasks x `episodes` (in an env of its own, closed after): success overall and
+    per task, and the mean episode length per task."""
     env = make_env(env_name, max_episode_steps=max_steps, terminate_at_goal=True)
-    seed = tuning_protocol().eval_seed(int(json.loads((ck / "config.json").read_text()).get("seed", 0)))
-    planner = BFSPlanHD(hd.high, hd.low, hd.controller, hd.cfg, env.geometry, spacing)
     try:
         results = run_episodes(planner, env, episode_plan([1, 2, 3, 4, 5], episodes), seed, max_steps)
     finally:
         env.close()
     summary = summarize(results)
-    same = own is not None and own.get("episodes") == 5 * episodes and own.get("seed", seed) == seed
-    cfg = trained.cfg
     return {
-        "bfs_plans": {
-            "success": summary["success"],
-            "per_task": {t: v["success"] for t, v in summary["tasks"].items()},
-            "length_mean": {t: v["length_mean"] for t, v in summary["tasks"].items()},
-        },
+        "success": summary["success"],
+        "per_task": {t: v["success"] for t, v in summary["tasks"].items()},
+        "length_mean": {t: v["length_mean"] for t, v in summary["tasks"].items()},
+    }
+
+
+def execution(cfg: HDConfig) -> dict[str, Any]:
+    return {k: getattr(cfg, k) for k in ("pointer_step", "goal_tol", "replan_every")}
+
+
+def ceiling(ck: Path, env_name: str, episodes: int, spacing: float, max_steps: int | None) -> dict[str, Any]:
+    """One HD checkpoint's controller following BFS plans: the summary, with its cell's own record beside it.
+    `max_steps` None: the budget of the cell's record (else the cell's HD budget, `experiment.step_budget`)."""
+    own_path = ck / f"eval-{env_name}.json"
+    own = json.loads(own_path.read_text()) if own_path.exists() else None
+    if max_steps is None:
+        max_steps = int(own["max_steps"]) if own and "max_steps" in own else checkpoint_step_budget(ck)
+    trained = load_trained(ck, "cpu")
+    if not isinstance(trained.cfg, HDConfig):
+        raise SystemExit(f"{ck} is a {trained.cfg.agent} checkpoint, not HD")
+    hd = trained.policy()
+    assert isinstance(hd, HDPlanner)
+    seed = tuning_protocol().eval_seed(int(json.loads((ck / "config.json").read_text()).get("seed", 0)))
+    planner = BFSPlanHD(hd.high, hd.low, hd.controller, hd.cfg, maze_geometry(env_name), spacing)
+    same = own is not None and own.get("episodes") == 5 * episodes and own.get("seed", seed) == seed
+    return {
+        "bfs_plans": follow_bfs(planner, env_name, episodes, seed, max_steps),
         "own_plans": (
             {"success": own["success"], "per_task": {t: v["success"] for t, v in own["tasks"].items()}}
             if same and own is not None
             else None
         ),
-        "controller": cfg.controller.agent,
-        "execution": {k: getattr(cfg, k) for k in ("pointer_step", "goal_tol", "replan_every")},
+        "controller": trained.cfg.controller.agent,
+        "execution": execution(trained.cfg),
         "eval": {"episodes": episodes, "seed": seed, "max_steps": max_steps, "spacing": spacing},
     }
 
@@ -122,7 +134,6 @@ def controller_ceiling(
     execution settings of HD's `profile` for the controller's dataset (skip_outside off: no planner here). The
     budget curve of a controller: its snapshots `OUT/step-N` evaluated one by one."""
     from scots_core.agents import agent_config
-    from scots_core.hyperparams import dataset_kind, hd_step_budget
 
     saved = json.loads((ctrl / "config.json").read_text())
     dataset = saved["datasets"][0]
@@ -132,28 +143,17 @@ def controller_ceiling(
     agent = load_trained(ctrl, "cpu").agent
     if agent is None:
         raise SystemExit(f"{ctrl} is an HD checkpoint: pass it as a positional checkpoint")
-    if max_steps is None:
-        max_steps = hd_step_budget(dataset_kind(dataset))
-    env = make_env(env_name, max_episode_steps=max_steps, terminate_at_goal=True)
+    max_steps = max_steps or step_budget("hd", dataset)
     seed = tuning_protocol().eval_seed(int(saved.get("seed", 0)))
-    planner = BFSPlanHD(None, None, agent, cfg, env.geometry, spacing)
-    try:
-        results = run_episodes(planner, env, episode_plan([1, 2, 3, 4, 5], episodes), seed, max_steps)
-    finally:
-        env.close()
-    summary = summarize(results)
+    planner = BFSPlanHD(None, None, agent, cfg, maze_geometry(env_name), spacing)
     return {
-        "bfs_plans": {
-            "success": summary["success"],
-            "per_task": {t: v["success"] for t, v in summary["tasks"].items()},
-            "length_mean": {t: v["length_mean"] for t, v in summary["tasks"].items()},
-        },
+        "bfs_plans": follow_bfs(planner, env_name, episodes, seed, max_steps),
         "own_plans": None,
         "controller": saved["agent"],
         "controller_steps": saved["config"]["steps"],
         "controller_seed": saved.get("seed"),
         "controller_config_hash": saved.get("config_hash"),
-        "execution": {k: getattr(cfg, k) for k in ("pointer_step", "goal_tol", "replan_every")},
+        "execution": execution(cfg),
         "eval": {
             "protocol": "validation",
             "episodes": episodes,

@@ -24,7 +24,6 @@ from scots_core.device import DeviceLike, resolve_device
 from scots_core.envs import MazeEnv, make_env
 from scots_core.expert import AntExpert, load_expert
 from scots_core.fingerprint import eval_fingerprint
-from scots_core.mazes import MazeGeometry
 from scots_core.suites import SUITES, Pair, Suite, heldout_pairs
 
 
@@ -101,16 +100,18 @@ class EvalPlan:
 
 
 def suite_plan(
-    suite: Suite, geo: MazeGeometry, episodes: int, tasks: Sequence[int], pairs: int, suite_seed: int
+    suite: Suite, env_name: str, episodes: int, tasks: Sequence[int], pairs: int, suite_seed: int
 ) -> tuple[list[Episode], dict[str, Any]]:
     """The episodes of a goal suite (`scots_core.suites`) and what its record keeps of it: `ogbench`, `episodes`
-    per task of `tasks`; `heldout`, one episode per pair of `pairs` drawn with `suite_seed` (the record lists
-    the pairs)."""
+    per task of `tasks`; `heldout`, one episode per pair of `pairs` drawn with `suite_seed` on `env_name`'s maze
+    (the record lists the pairs; only this suite reads the maze, so planning OGBench's tasks builds no env)."""
     if suite == "ogbench":
         return episode_plan(tasks, episodes), {"name": "ogbench", "tasks": list(tasks)}
     if suite != "heldout":
         raise ValueError(f"suite '{suite}' is not one of {', '.join(SUITES)}")
-    drawn = heldout_pairs(geo, pairs, suite_seed)
+    from scots_core.envs import maze_geometry
+
+    drawn = heldout_pairs(maze_geometry(env_name), pairs, suite_seed)
     plan = [Episode(k + 1, 0, p) for k, p in enumerate(drawn)]
     record = {"name": "heldout", "suite_seed": int(suite_seed), "pairs": [[list(a), list(b)] for a, b in drawn]}
     return plan, record
@@ -133,9 +134,7 @@ def evaluation_plan(
     episodes and record, and the fingerprint (`scots_core.fingerprint`; `controller`: the record of a
     controller that replaces an HD's own). The CLI, the reproduction and the service's evaluate job all build
     their evaluation here."""
-    from scots_core.envs import maze_geometry
-
-    plan, record = suite_plan(suite, maze_geometry(env_name), episodes, tasks, pairs, suite_seed)
+    plan, record = suite_plan(suite, env_name, episodes, tasks, pairs, suite_seed)
     per_task = episodes if suite == "ogbench" else len(plan)
     fp = eval_fingerprint(checkpoint, record, seed, per_task, max_steps, planning, controller)
     return EvalPlan(plan, record, fp)
@@ -163,16 +162,10 @@ def run_episodes(
     """Roll out `episodes` one after another on the one `env`."""
     results = []
     for ep in episodes:
-        if ep.pair is None:
-            ss = np.random.SeedSequence([seed, ep.task_id, ep.index])
-        else:
-            ss = np.random.SeedSequence([seed, HELDOUT_STREAM, ep.task_id, ep.index])
-        env_seed, policy_seed = ss.spawn(2)
+        stream = [ep.task_id, ep.index] if ep.pair is None else [HELDOUT_STREAM, ep.task_id, ep.index]
+        env_seed, policy_seed = np.random.SeedSequence([seed, *stream]).spawn(2)
         reset_seed = int(env_seed.generate_state(1)[0])
-        if ep.pair is None:
-            obs, goal = env.reset_task(ep.task_id, reset_seed)
-        else:
-            obs, goal = env.reset_pair(ep.pair[0], ep.pair[1], reset_seed)
+        obs, goal = env.reset_task(ep.task_id, reset_seed) if ep.pair is None else env.reset_pair(*ep.pair, reset_seed)
         policy.reset(goal, np.random.default_rng(policy_seed))
         keep = ep.index < keep_paths
         path = [obs[:2].tolist()] if keep else None

@@ -28,7 +28,7 @@ from scots_core.atomic import atomic_write_json
 from scots_core.config import canonical_hash, config_hash
 from scots_core.datasets import Dataset, load_npz
 from scots_core.device import DeviceLike
-from scots_core.evaluate import EpisodeResult, EvalPlan, summarize, write_report
+from scots_core.evaluate import EpisodeResult, summarize, write_report
 from scots_core.provenance import machine, run_commit, sha256_file
 from scots_core.resume import Resume
 from scots_core.suites import VALIDATION
@@ -158,13 +158,20 @@ def snapshot_dir(out: Path, step: int) -> Path:
 
 
 def eval_record(
-    results: Sequence[EpisodeResult], env: str, seed: int, max_steps: int, plan: EvalPlan | None = None
+    results: Sequence[EpisodeResult],
+    env: str,
+    seed: int,
+    max_steps: int,
+    suite: dict[str, Any] | None = None,
+    fingerprint: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The summary `eval-ENV.json` holds (see the module docstring), from episodes in any order; the same keys,
-    in the same order, as `evaluate_checkpoint`'s summary without its `RUN_FIELDS` (`plan`: the evaluation's
-    `evaluate.evaluation_plan`, whose suite record and fingerprint it carries)."""
+    in the same order, as `evaluate_checkpoint`'s summary without its `RUN_FIELDS` (`suite` and `fingerprint`:
+    the evaluation's `evaluate.evaluation_plan` records; a record made without them has neither)."""
     record = {**summarize(results), "env": env, "seed": int(seed), "max_steps": int(max_steps)}
-    return record if plan is None else {**record, "suite": plan.suite, "fingerprint": plan.fingerprint}
+    if suite is None or fingerprint is None:
+        return record
+    return {**record, "suite": suite, "fingerprint": fingerprint}
 
 
 def write_eval(

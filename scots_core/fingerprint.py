@@ -15,11 +15,12 @@ three per-seed augmentations of one spec share it).
 
 from __future__ import annotations
 
-import hashlib
 import json
 from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+from scots_core.config import canonical_hash
 
 FINGERPRINT_FIELDS = (
     "suite",
@@ -44,8 +45,7 @@ def ogbench_version() -> str:
 
 
 def fingerprint_hash(fields: dict[str, Any]) -> str:
-    text = json.dumps({k: fields.get(k) for k in FINGERPRINT_FIELDS}, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return canonical_hash({k: fields.get(k) for k in FINGERPRINT_FIELDS})[:16]
 
 
 def checkpoint_inputs(checkpoint: Path | None) -> dict[str, Any]:

@@ -200,20 +200,28 @@ def test_job_list_updates_live_then_job_page_shows_stages_chunks_logs_and_the_pl
     assert metrics.locator("tbody tr").count() > 3
 
 
-def seed_runs(server) -> None:
-    """Finished runs with params and one metric, written straight into the server's database."""
-    settings = Settings(data_dir=server.data_dir, token=TOKEN)
-    engine = make_engine(settings.db_url)
+def write_runs(server, kind: str, runs: dict[str, tuple[dict, str, float]]) -> None:
+    """Finished runs (idempotency key -> params, metric, value), written straight into the server's database."""
+    engine = make_engine(Settings(data_dir=server.data_dir, token=TOKEN).db_url)
     try:
         with session_factory(engine)() as s, s.begin():
-            for beta, base in ((0.5, 0.4), (1.0, 0.6), (2.0, 0.7)):
-                for seed in (0, 1, 2):
-                    job, _ = repo.create_job(s, "augment", {"seeded": True}, f"h{beta}-{seed}", f"dash:{beta}:{seed}")
-                    repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.SUCCEEDED, "seeded")
-                    repo.write_params(s, job.id, {"augment.stitch.beta": beta, "augment.seed": seed})
-                    repo.append_metrics(s, job.id, [("dash/score", 0, base + 0.05 * seed)])
+            for key, (params, metric, value) in runs.items():
+                job, _ = repo.create_job(s, kind, {"seeded": True}, key, key)
+                repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.SUCCEEDED, "seeded")
+                repo.write_params(s, job.id, params)
+                repo.append_metrics(s, job.id, [(metric, 0, value)])
     finally:
         engine.dispose()
+
+
+def seed_runs(server) -> None:
+    """Augment runs of three stitching betas x three seeds with one metric."""
+    runs = {
+        f"dash:{beta}:{seed}": ({"augment.stitch.beta": beta, "augment.seed": seed}, "dash/score", base + 0.05 * seed)
+        for beta, base in ((0.5, 0.4), (1.0, 0.6), (2.0, 0.7))
+        for seed in (0, 1, 2)
+    }
+    write_runs(server, "augment", runs)
 
 
 @needs_browser
@@ -243,22 +251,13 @@ def seed_evaluations(server) -> dict[int, str]:
     from scots_core.evaluate import evaluation_plan
 
     fps = {n: evaluation_plan(None, "pointmaze-medium-v0", 1000, 1000, episodes=n).fingerprint for n in (10, 50)}
-    engine = make_engine(Settings(data_dir=server.data_dir, token=TOKEN).db_url)
-    try:
-        with session_factory(engine)() as s, s.begin():
-            for episodes, fp in fps.items():
-                for seed in (0, 1):
-                    job, _ = repo.create_job(
-                        s, "evaluate", {"seeded": True}, f"fp{episodes}-{seed}", f"fp:{episodes}:{seed}"
-                    )
-                    repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.SUCCEEDED, "seeded")
-                    params = {"agent": "dash-hd", "seed": seed, "eval.episodes": episodes}
-                    repo.write_params(
-                        s, job.id, {**params, "eval.fingerprint": fp["hash"], "eval.fingerprint_fields": fp["fields"]}
-                    )
-                    repo.append_metrics(s, job.id, [("dash/success", 0, episodes / 100 + 0.1 * seed)])
-    finally:
-        engine.dispose()
+    runs = {}
+    for episodes, fp in fps.items():
+        for seed in (0, 1):
+            params = {"agent": "dash-hd", "seed": seed, "eval.episodes": episodes}
+            params |= {"eval.fingerprint": fp["hash"], "eval.fingerprint_fields": fp["fields"]}
+            runs[f"fp:{episodes}:{seed}"] = (params, "dash/success", episodes / 100 + 0.1 * seed)
+    write_runs(server, "evaluate", runs)
     return {n: fp["hash"] for n, fp in fps.items()}
 
 

@@ -310,13 +310,12 @@ def evaluate_summarize(
 ) -> dict[str, Any]:
     """Per-task and overall success from the chunks' episodes; eval.json (the cell's record,
     `scots_core.experiment.eval_record`, with the suite's record and the fingerprint) + eval.png."""
-    from scots_core.evaluate import EpisodeResult, EvalPlan
+    from scots_core.evaluate import EpisodeResult
     from scots_core.experiment import eval_record, write_eval
 
     results = [EpisodeResult(**e) for part in parts for e in part]
     # a summary chunk queued by an older server carries neither: its record then has no fingerprint
-    plan = EvalPlan([], suite, fingerprint) if suite is not None and fingerprint is not None else None
-    summary = eval_record(results, env, seed, max_steps, plan)
+    summary = eval_record(results, env, seed, max_steps, suite, fingerprint)
     out = Path(out_dir)
     stage = _staging(out, "evaluate_summarize")
     write_eval(summary, results, stage / "eval.json", stage / "eval.png", title)

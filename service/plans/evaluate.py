@@ -22,6 +22,8 @@ def plan_evaluate(
     if ck is None or not (data_dir / ck.path).is_file():
         raise PlanError(f"checkpoint artefact '{spec['checkpoint_id']}' is gone")
     ck_dir = str((data_dir / ck.path).resolve().parent)
+    if stage not in (None, "episodes"):
+        return None
     ev = evaluation_plan(
         Path(ck_dir),
         spec["env"],
