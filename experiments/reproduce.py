@@ -38,14 +38,25 @@ import numpy as np
 from pydantic import ValidationError
 
 from scots_core.agents import agent_config
-from scots_core.agents.hd import PLANNING_FIELDS, HDConfig, fitted_config, with_planning
+from scots_core.agents.hd import HDConfig, fitted_config
 from scots_core.atomic import atomic_write_json, atomic_write_text
 from scots_core.augment import augment
 from scots_core.config import AugmentSpec, augment_spec, config_hash, parse_overrides
 from scots_core.datasets import load_npz
 from scots_core.envs import parse_dataset_name
 from scots_core.evaluate import evaluate_checkpoint
-from scots_core.experiment import eval_seed, step_budget, train_checkpoint, write_eval
+from scots_core.experiment import (
+    Cell,
+    cell_evaluation,
+    eval_seed,
+    plan_cells,
+    planning_change,
+    replan_cell,
+    same_cell,
+    train_checkpoint,
+    without_threads,
+    write_eval,
+)
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.hyperparams import hd_controller, hd_step_budget
 from scots_core.provenance import git_commit, machine, run_commit, sha256_file
@@ -199,8 +210,8 @@ def check_augmentation(aug_dir: Path, spec: Any) -> None:
             f"{aug_dir}: its manifest's spec cannot be read ({e}); remove the folder to augment again"
         ) from e
     if not same:
-        ours = _without_threads(spec.model_dump(mode="json"))
-        theirs = _without_threads(type(spec).model_validate(saved).model_dump(mode="json"))
+        ours = without_threads(spec.model_dump(mode="json"))
+        theirs = without_threads(type(spec).model_validate(saved).model_dump(mode="json"))
         diff = sorted(_diff_keys(theirs, ours))
         raise SystemExit(
             f"{aug_dir}: made with another augmentation spec than --augment-profile resolves to (differs in "
@@ -217,7 +228,7 @@ def same_augmentation(theirs: dict[str, Any], ours: dict[str, Any]) -> bool:
             a, b = (AugmentSpec.model_validate(r["spec"]).model_dump(mode="json") for r in (theirs, ours))
         except (ValidationError, TypeError):
             return False
-        return bool(_without_threads(a) == _without_threads(b))
+        return bool(without_threads(a) == without_threads(b))
     return theirs.get("config_hash") is not None and theirs.get("config_hash") == ours.get("config_hash")
 
 
@@ -229,78 +240,6 @@ def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
             out += _diff_keys(a.get(k), b.get(k), f"{prefix}{k}.")
         return out
     return [] if a == b else [prefix.rstrip(".")]
-
-
-def _without_threads(config: Any) -> Any:
-    """A resolved config without its `threads` fields (how many cores trained it does not change the cell)."""
-    if isinstance(config, dict):
-        return {k: _without_threads(v) for k, v in config.items() if k != "threads"}
-    return config
-
-
-def same_cell(cfg: Any, saved: Any) -> tuple[Any, bool]:
-    """A saved cell's config validated as `cfg`'s model (so a field added since, whose default is the old
-    behaviour, does not make it another cell; raises ValidationError when it cannot be read), and whether it is
-    `cfg` with the thread counts aside."""
-    saved_cfg = type(cfg).model_validate(saved)
-    return saved_cfg, _without_threads(saved_cfg.model_dump(mode="json")) == _without_threads(
-        cfg.model_dump(mode="json")
-    )
-
-
-def planning_change(cfg: Any, saved_cfg: Any) -> dict[str, Any] | None:
-    """The planning settings (`hd.PLANNING_FIELDS`) in which `cfg` differs from an HD cell's `saved_cfg`, when
-    that is all they differ in (thread counts aside): what it learnt is the same, only how it plans changed,
-    so its weights can be evaluated again. None for any other difference, or when they do not differ."""
-    if not isinstance(cfg, HDConfig) or not isinstance(saved_cfg, HDConfig):
-        return None
-    ours, theirs = (_without_threads(c.model_dump(mode="json")) for c in (cfg, saved_cfg))
-    changed = {k: ours[k] for k in PLANNING_FIELDS if ours[k] != theirs[k]}
-    rest_same = {k: v for k, v in ours.items() if k not in PLANNING_FIELDS} == {
-        k: v for k, v in theirs.items() if k not in PLANNING_FIELDS
-    }
-    return changed if changed and rest_same else None
-
-
-def replan_cell(ck: Path, env: str, saved: dict[str, Any], saved_cfg: HDConfig, changed: dict[str, Any]) -> None:
-    """Make the HD cell `ck` the cell of the planning settings `changed` (`planning_change`): its evaluation
-    records made with the old settings move to `ck/replanned/<old settings>/`, and its config.json gets the new
-    settings (and a `replanned` entry: from what, to what, when, by which commit), so the cell is evaluated
-    again with its own weights, nothing retrained or lost. A cell without weights (imported from an export)
-    has nothing to plan with: its config.json moves there too, and the cell is trained anew."""
-    before = {k: v for k, v in saved_cfg.model_dump(mode="json").items() if k in changed}
-    tag = ",".join(f"{k}={v}" for k, v in sorted(before.items()))
-    dest = ck / "replanned" / tag
-    weights = (ck / "agent.pt").exists()
-    old = sorted(ck.glob(f"eval-{env}*")) + ([] if weights else [ck / "config.json"])
-    n = 1
-    while any((dest / f.name).exists() for f in old):  # planned this way before: keep those records too
-        n += 1
-        dest = ck / "replanned" / f"{tag}~{n}"
-    if old:  # moved first: stopped midway, the cell is still the old one, and a rerun finishes the move
-        dest.mkdir(parents=True, exist_ok=True)
-        for f in old:
-            f.replace(dest / f.name)
-    if not weights:
-        log(f"{ck}: planning {tag} changed, and it holds no weights (imported): trained anew; old records in {dest}")
-        return
-    history = [
-        *saved.get("replanned", []),
-        {
-            "from": before,
-            "to": changed,
-            "date": time.strftime("%Y-%m-%d"),
-            "commit": git_commit(),
-            "records": str(dest.relative_to(ck)) if dest.is_dir() else None,
-        },
-    ]
-    cfg = with_planning(saved_cfg, changed).model_dump(mode="json")
-    atomic_write_json(ck / "config.json", {**saved, "config": cfg, "replanned": history}, indent=2, sort_keys=True)
-    log(
-        f"{ck}: planning {tag} -> "
-        + ",".join(f"{k}={v}" for k, v in sorted(changed.items()))
-        + (f" (its weights evaluated again; the old records in {dest})" if dest.is_dir() else "")
-    )
 
 
 def cell_config(agent: str, data: Path, args: argparse.Namespace, controller_agent: str | None) -> Any:
@@ -356,10 +295,13 @@ def run_cell(
     controller: Path | None,
     need_weights: bool = False,
     before_training: Callable[[], Any] | None = None,
+    cell: Cell | None = None,
 ) -> dict[str, Any]:
     """Train and evaluate one cell, or return its record when it is done. `need_weights`: the cell's checkpoint
     is needed (HD's controller), so a cell imported without weights is trained and evaluated anew.
-    `before_training` runs only when the cell is about to be trained (HD: make sure its controller has weights)."""
+    `before_training` runs only when the cell is about to be trained (HD: make sure its controller has weights).
+    `cell`: the plan's cell (`plan_cells`), whose evaluations it runs; without one, `cell_evaluation`'s for
+    `args`' protocol, suites, episodes and step budget."""
     out = ck / f"eval-{env}.json"
     # the controller's agent (its cell directory is AGENT-sSEED: an HD cell done or imported may not need it trained)
     ctrl_agent = controller.name.rsplit("-", 1)[0] if controller is not None else None
@@ -377,15 +319,23 @@ def run_cell(
             ) from e
         changed = None if same else planning_change(cfg, saved_cfg)
         if changed is not None:  # only how HD plans changed: evaluate its weights again (train them if none)
-            replan_cell(ck, env, saved, saved_cfg, changed)
+            replan_cell(ck, env, saved, saved_cfg, changed, log)
         elif not same:
             raise SystemExit(
                 f"{ck} was trained with another config than `--profile {args.profile}` resolves to now"
                 f" ({config_hash(saved_cfg)[:10]} vs {config_hash(cfg)[:10]}): move it away or use another --out"
             )
-    records = {suite: ck / record_name(env, args.protocol, suite) for suite in args.suites}
-    if all(r.exists() for r in records.values()):
-        return dict(json.loads(next(iter(records.values())).read_text()))
+    if cell is not None:
+        evaluations = cell.evaluations
+    else:
+        dataset = dataset_name(ck.parent.parent.name)
+        evaluations = tuple(
+            cell_evaluation(agent, dataset, seed, args.protocol, suite, args.episodes, args.max_steps)
+            for suite in args.suites
+        )
+    records = {ev.suite: (ev, ck / ev.record) for ev in evaluations}
+    if all(r.exists() for _, r in records.values()):
+        return dict(json.loads(next(iter(records.values()))[1].read_text()))
     if not (ck / "agent.pt").exists():
         if before_training is not None:
             before_training()
@@ -394,28 +344,27 @@ def run_cell(
         trained = train_checkpoint(cfg, [data], seed, ck, controller, resume=resume)
         resumed = ", ".join(f"{stage} from step {step}" for stage, step in resume.resumed.items())
         log(f"  trained in {trained.seconds:.0f} s" + (f" (resumed: {resumed})" if resumed else ""))
-    budget = args.max_steps or step_budget(agent, dataset_name(ck.parent.parent.name))
     first: dict[str, Any] | None = None
-    for suite, record in records.items():
+    for suite, (ev, record) in records.items():
         if record.exists():
             first = first or json.loads(record.read_text())
             continue
         summary, results = evaluate_checkpoint(
             ck,
             env,
-            args.episodes,
-            seed=args.protocol.eval_seed(seed),
-            max_steps=budget,
+            ev.episodes,
+            seed=ev.seed,
+            max_steps=ev.max_steps,
             workers=args.workers,
             suite=suite,
-            pairs=args.protocol.pairs,
-            suite_seed=args.protocol.suite_seed,
+            pairs=ev.pairs,
+            suite_seed=ev.suite_seed,
         )
-        title = f"{ck.parent.name}/{ck.name} on {env} ({args.protocol.name}, {suite})"
+        title = f"{ck.parent.name}/{ck.name} on {env} ({ev.protocol}, {suite})"
         write_eval(summary, results, record, record.with_suffix(".png"), title)
         log(
-            f"  {ck.name}: {args.protocol.name} {suite} success {summary['success']:.3f} "
-            f"({summary['seconds']:.0f} s eval, {budget} steps)"
+            f"  {ck.name}: {ev.protocol} {suite} success {summary['success']:.3f} "
+            f"({summary['seconds']:.0f} s eval, {ev.max_steps} steps)"
         )
         first = first or summary
     assert first is not None
@@ -897,7 +846,6 @@ def main(argv: list[str] | None = None) -> None:
         for key in args.datasets:
             kind = parse_dataset_name(dataset_name(key))
             ctrl_agent = hd_controller(kind)
-            order = [a for a in ("gciql", "gcbc", "hiql", "crl", "qrl", "hd") if a in args.agents]
 
             def files_of(seed: int, key: str = key) -> dict[str, Path]:
                 aug_seed = seed if args.augment_per_seed else 0
@@ -911,29 +859,35 @@ def main(argv: list[str] | None = None) -> None:
             files = files_of(args.seeds[0])
             if args.import_cells:
                 import_cells(args.import_cells, args.out, key, files, args)
-            for seed in args.seeds:
-                files = files_of(seed)  # with --augment-per-seed, this seed's augmentation (made here if missing)
-                for data in args.data:
-                    for agent in order:
-                        controller = args.out / key / "original" / f"{ctrl_agent}-s{seed}" if agent == "hd" else None
-                        ck = args.out / key / data / f"{agent}-s{seed}"
-                        # HD trains with its controller's weights: a controller imported without them is
-                        # trained first, and only when the HD cell itself is to be trained
-                        ready_controller = functools.partial(
-                            run_cell, controller, ctrl_agent, files["original"], kind.env_id, args, seed, None, True
-                        )
-                        run_cell(
-                            ck, agent, files[data], kind.env_id, args, seed, controller,
-                            before_training=ready_controller if controller is not None else None,
-                        )  # fmt: skip
-                        write_export()
-                        for cdata in args.hd_controllers if agent == "hd" else []:
-                            other = args.out / key / cdata / f"{ctrl_agent}-s{seed}"
-                            todo = not controller_record(ck, kind.env_id, cdata, ctrl_agent, seed).exists()
-                            if todo and (ck / "agent.pt").exists():  # an HD imported without weights cannot plan
-                                run_cell(other, ctrl_agent, files[cdata], kind.env_id, args, seed, None, True)
-                            run_controller_swap(ck, other, kind.env_id, args, seed, cdata)
-                            write_export()
+            cells = plan_cells(
+                [dataset_name(key)], args.agents, args.data, args.seeds, args.protocol, args.suites, args.episodes,
+                args.max_steps, args.max_steps, augment_per_seed=args.augment_per_seed,
+            )  # fmt: skip
+            seed_of_files = args.seeds[0]
+            for cell in cells:
+                if cell.seed != seed_of_files:  # with --augment-per-seed, this seed's augmentation (made if missing)
+                    files, seed_of_files = files_of(cell.seed), cell.seed
+                ck = args.out / key / cell.folder
+                ctrl = cell.controller
+                controller = args.out / key / ctrl.folder if ctrl is not None else None
+                # HD trains with its controller's weights: a controller imported without them is trained
+                # first, and only when the HD cell itself is to be trained
+                ready_controller = None if ctrl is None else functools.partial(
+                    run_cell, controller, ctrl.agent, files["original"], kind.env_id, args, cell.seed, None, True,
+                    cell=ctrl,
+                )  # fmt: skip
+                run_cell(
+                    ck, cell.agent, files[cell.data], kind.env_id, args, cell.seed, controller,
+                    before_training=ready_controller, cell=cell,
+                )  # fmt: skip
+                write_export()
+                for cdata in args.hd_controllers if cell.agent == "hd" else []:
+                    other = args.out / key / cdata / f"{ctrl_agent}-s{cell.seed}"
+                    todo = not controller_record(ck, kind.env_id, cdata, ctrl_agent, cell.seed).exists()
+                    if todo and (ck / "agent.pt").exists():  # an HD imported without weights cannot plan
+                        run_cell(other, ctrl_agent, files[cdata], kind.env_id, args, cell.seed, None, True)
+                    run_controller_swap(ck, other, kind.env_id, args, cell.seed, cdata)
+                    write_export()
     elif args.import_cells:  # --table-only: import what an earlier run exported, then print and export it all
         for key in args.datasets:
             files = existing_files(key, args.data_dir, args.out / key, args.data)

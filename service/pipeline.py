@@ -1,7 +1,10 @@
 """The `pipeline` job: the paper's experiment as a chain of child jobs.
 
     generate (unless a dataset_id is given) -> augment -> train (agents x {original, augmented} x seeds)
-    -> evaluate (one per train job, submitted as soon as its train job succeeds)
+    -> evaluate (one per train job and goal suite, submitted as soon as its train job succeeds)
+
+The cells, their controllers and their evaluations are `scots_core.experiment.plan_cells`'s, as
+`experiments/reproduce.py` runs them; the pipeline is their database executor.
 
 HD's controller is by default the dataset's SCoTS controller (CRL on antmaze stitch, GCIQL elsewhere) trained
 on the original data with the same seed (SCoTS's setup), so HD's train jobs are submitted once that train job
@@ -21,12 +24,14 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from scots_core.config import _merge
-from scots_core.experiment import eval_seed
-from scots_core.hyperparams import dataset_kind, hd_controller, hd_step_budget
+from scots_core.experiment import plan_cells
 from service import repo, results
 from service.models import Job, JobStatus
-from service.schemas import AgentName, AugmentJob, ChildSpec, EvaluateJob, GenerateJob, PipelineJob, TrainJob
+from service.schemas import AugmentJob, ChildSpec, EvaluateJob, GenerateJob, PipelineJob, TrainJob
 
+# the pipeline's HD controller choice as `plan_cells` names it, and its data variants as its child keys name them
+CONTROLLERS = {"original": "original", "gciql-original": "gciql", "crl-original": "crl", "own": "own"}
+DATA_KEYS = {"original": "original", "scots": "augmented"}
 Submit = Callable[[Session, ChildSpec, str, str], tuple[Job, bool]]
 
 
@@ -38,10 +43,12 @@ def _fail(session: Session, job: Job, children: list[Job], message: str) -> None
     repo.transition(session, job.id, [JobStatus.PENDING, JobStatus.RUNNING], JobStatus.FAILED, message)
 
 
-def success_table(session: Session, pipeline_id: str) -> list[dict[str, Any]]:
-    """A pipeline's result: evaluation success grouped by agent × augmented (mean, std, n over seeds)."""
+def success_table(session: Session, pipeline_id: str, by_suite: bool = False) -> list[dict[str, Any]]:
+    """A pipeline's result: evaluation success grouped by agent × augmented (× goal suite when it evaluates on
+    more than one) (mean, std, n over seeds)."""
     conditions = results.parse_filter(f"pipeline={pipeline_id}")
-    return results.table_rows(session, "evaluate", conditions, "eval/success", ["agent", "augmented"], "last")
+    group = ["agent", "augmented", *(["eval.suite"] if by_suite else [])]
+    return results.table_rows(session, "evaluate", conditions, "eval/success", group, "last")
 
 
 def advance(session: Session, job: Job, submit: Submit) -> str | None:
@@ -86,61 +93,75 @@ def advance(session: Session, job: Job, submit: Submit) -> str | None:
         return "submitted augment" if aug is None else None
     aug_id = str(aug.result["dataset_id"])  # type: ignore[index]
 
-    cells = [(a, d, s) for a in spec.agents for d in ("original", "augmented") for s in spec.seeds]
+    cells = plan_cells(
+        [spec.dataset],
+        spec.agents,
+        ("original", "scots"),
+        spec.seeds,
+        spec.protocol,
+        spec.suites,
+        spec.eval_episodes,
+        spec.max_steps,
+        spec.hd_max_steps,
+        CONTROLLERS[spec.hd_controller],
+    )
     submitted = []
     evaluations: list[Job | None] = []
 
-    def train_body(agent: AgentName, data: str, seed: int, controller_id: str | None = None) -> TrainJob:
+    def train_body(agent: str, data: str, seed: int) -> TrainJob:
         ids = [dataset_id] if data == "original" else ([aug_id] if spec.aug_only else [dataset_id, aug_id])
-        overrides = spec.train_overrides.get(agent, {})
         return TrainJob(
             agent=agent,
             dataset_ids=ids,
             profile=spec.train_profile,
             seed=seed,
-            overrides=overrides,
-            controller_id=controller_id,
+            overrides=spec.train_overrides.get(agent, {}),
         )
 
-    kind = dataset_kind(f"{spec.dataset}.npz")
-    ctrl_agent = hd_controller(kind) if spec.hd_controller == "original" else spec.hd_controller.split("-")[0]
-    for agent, data, seed in cells:
-        controller_id = None
-        body = train_body(agent, data, seed)
-        if agent == "hd" and spec.hd_controller != "own":
-            ctrl = child(f"train/{ctrl_agent}/original/s{seed}", train_body(ctrl_agent, "original", seed))  # type: ignore[arg-type]
+    for cell in cells:
+        data = DATA_KEYS[cell.data]
+        body = train_body(cell.agent, cell.data, cell.seed)
+        if cell.controller is not None:
+            ctrl_cell = cell.controller
+            ctrl_key = f"train/{ctrl_cell.agent}/{DATA_KEYS[ctrl_cell.data]}/s{ctrl_cell.seed}"
+            ctrl = child(ctrl_key, train_body(ctrl_cell.agent, ctrl_cell.data, ctrl_cell.seed))
             if ctrl is None or ctrl.status != JobStatus.SUCCEEDED:
-                evaluations.append(None)  # HD waits for its controller
+                evaluations += [None] * len(cell.evaluations)  # HD waits for its controller
                 continue
             controller_id = str(ctrl.result["checkpoint_id"])  # type: ignore[index]
             # the HD config records (and tracks subgoals as) the controller it is given
-            over = _merge(spec.train_overrides.get("hd", {}), {"controller": {"agent": ctrl_agent}})
+            over = _merge(spec.train_overrides.get("hd", {}), {"controller": {"agent": ctrl_cell.agent}})
             body = body.model_copy(update={"overrides": over, "controller_id": controller_id})
-        train = child(f"train/{agent}/{data}/s{seed}", body)
+        name = f"{cell.agent}/{data}/s{cell.seed}"
+        train = child(f"train/{name}", body)
         if train is None:
-            submitted.append(f"train {agent}/{data}/s{seed}")
-            evaluations.append(None)
+            submitted.append(f"train {name}")
+        if train is None or train.status != JobStatus.SUCCEEDED:
+            evaluations += [None] * len(cell.evaluations)
             continue
-        if train.status != JobStatus.SUCCEEDED:
-            evaluations.append(None)
-            continue
-        ev_body = EvaluateJob(
-            checkpoint_id=str(train.result["checkpoint_id"]),  # type: ignore[index]
-            episodes=spec.eval_episodes,
-            tasks=spec.eval_tasks,
-            seed=eval_seed(seed),  # the cell's evaluation seed, as `scots evaluate` and the reproduction use
-            max_steps=(spec.hd_max_steps or hd_step_budget(kind)) if agent == "hd" else spec.max_steps,
-            chunk_episodes=spec.chunk_episodes,
-        )
-        ev = child(f"evaluate/{agent}/{data}/s{seed}", ev_body)
-        if ev is None:
-            submitted.append(f"evaluate {agent}/{data}/s{seed}")
-        evaluations.append(ev)
+        for ev in cell.evaluations:
+            ev_body = EvaluateJob(
+                checkpoint_id=str(train.result["checkpoint_id"]),  # type: ignore[index]
+                episodes=ev.episodes,
+                tasks=spec.eval_tasks,
+                seed=ev.seed,  # the cell's evaluation seed, as `scots evaluate` and the reproduction use
+                max_steps=ev.max_steps,
+                chunk_episodes=spec.chunk_episodes,
+                suite=ev.suite,
+                pairs=ev.pairs,
+                suite_seed=ev.suite_seed,
+            )
+            suffix = "" if (ev.protocol, ev.suite) == ("validation", "ogbench") else f"/{ev.protocol}-{ev.suite}"
+            evaluation = child(f"evaluate/{name}{suffix}", ev_body)
+            if evaluation is None:
+                submitted.append(f"evaluate {name}{suffix}")
+            evaluations.append(evaluation)
+    total = sum(len(c.evaluations) for c in cells)
     done = sum(1 for e in evaluations if e is not None and e.status == JobStatus.SUCCEEDED)
-    job.message = f"phase train/evaluate: {done} of {len(cells)} evaluations done"
-    if done < len(cells):
+    job.message = f"phase train/evaluate: {done} of {total} evaluations done"
+    if done < total:
         return f"submitted {', '.join(submitted)}" if submitted else None
-    table = success_table(session, job.id)
+    table = success_table(session, job.id, len(cells[0].evaluations) > 1)
     job.result = {
         "table": table,
         "dataset_id": dataset_id,

@@ -14,7 +14,9 @@ from scots_core.agents import AGENTS, agent_config
 from scots_core.agents.registry import config_model
 from scots_core.config import AugmentSpec, augment_spec, canonical_hash, identity
 from scots_core.envs import parse_dataset_name, parse_env_id
+from scots_core.experiment import plan_cells
 from scots_core.generate import default_generate_config
+from scots_core.suites import PROTOCOLS
 
 
 class _Spec(BaseModel):
@@ -165,7 +167,18 @@ class PipelineJob(_Spec):
         "elsewhere), 'gciql-original' / 'crl-original' = that agent; 'own' = the dataset's controller trained on "
         "HD's own data",
     )
-    eval_episodes: int = Field(10, gt=0, description="Evaluation episodes per task")
+    protocol: Literal["validation", "test"] = Field(
+        "validation",
+        description="Evaluation protocol (scots_core.suites): validation (seed 1000 + s, 10 episodes per task, "
+        "what settings are chosen on) or test (seed 7000 + s, 50 episodes, the held-out suite too: what a "
+        "reported table holds)",
+    )
+    suites: list[Literal["ogbench", "heldout"]] | None = Field(
+        None, min_length=1, description="Goal suites (default: ogbench under validation, both under test)"
+    )
+    eval_episodes: int | None = Field(
+        None, gt=0, description="Evaluation episodes per task (default: the protocol's; test: 50 only)"
+    )
     eval_tasks: list[int] = Field(default_factory=lambda: [1, 2, 3, 4, 5], min_length=1, description="Task ids")
     max_steps: int = Field(1000, gt=0, description="Evaluation step budget (OGBench: 1000)")
     hd_max_steps: int | None = Field(
@@ -186,7 +199,12 @@ class PipelineJob(_Spec):
         augment_spec(self.augment_profile, self.seed, self.augment_overrides, dataset=self.dataset)
         for agent in self.agents:
             agent_config(agent, self.train_profile, f"{self.dataset}.npz", self.train_overrides.get(agent, {}))
-        EvaluateJob(checkpoint_id="-", tasks=self.eval_tasks, episodes=self.eval_episodes, max_steps=self.max_steps)
+        protocol = PROTOCOLS[self.protocol]
+        if self.protocol != "validation" and self.eval_episodes not in (None, protocol.episodes):
+            raise ValueError(f"eval_episodes: the {self.protocol} protocol evaluates {protocol.episodes} per task")
+        plan_cells([self.dataset], self.agents, seeds=self.seeds, protocol=protocol, suites=self.suites)
+        episodes = self.eval_episodes or protocol.episodes
+        EvaluateJob(checkpoint_id="-", tasks=self.eval_tasks, episodes=episodes, max_steps=self.max_steps)
         return self.model_dump(mode="json")
 
 

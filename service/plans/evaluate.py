@@ -100,5 +100,8 @@ def finish_evaluate(session: Session, job: Job, data_dir: Path, results: dict[st
             params |= {"eval.pairs": job.spec["pairs"], "eval.suite_seed": job.spec["suite_seed"]}
     if job.parent_id is not None:
         params["pipeline"] = job.parent_id
+        parent = session.get(Job, job.parent_id)
+        if parent is not None and parent.parent_id is not None:  # a pipeline of a sweep (the paper's table)
+            params["sweep"] = parent.parent_id
     repo.write_params(session, job.id, params)
     return {"success": summary["success"], "tasks": summary["tasks"], "eval_id": ids["eval"], "plot_id": ids["plot"]}

@@ -7,6 +7,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from scots_core.hyperparams import dataset_kind
 from service import repo
 from service.models import Artifact, Job
 from service.plans.common import PlanError, Stage, chunk, flatten, job_dir
@@ -58,6 +59,11 @@ def plan_train(session: Session, job: Job, data_dir: Path, stage: str | None) ->
     ]
 
 
+def _base_dataset(name: str) -> str:
+    kind = dataset_kind(name)
+    return kind.name if kind is not None else name.removesuffix(".npz")
+
+
 def finish_train(session: Session, job: Job, data_dir: Path, results: dict[str, list[dict]]) -> dict[str, Any]:
     """Register the checkpoint artefact and write the train params and losses."""
     out = results["train"][0]
@@ -80,7 +86,9 @@ def finish_train(session: Session, job: Job, data_dir: Path, results: dict[str, 
         "agent": job.spec["agent"],
         "profile": job.spec["profile"],
         "seed": job.spec["seed"],
-        "dataset": [a.name.removesuffix(".npz") for a in arts],
+        # the OGBench dataset the cell belongs to (an augmentation's source's name), the table's `dataset` key
+        "dataset": _base_dataset(arts[0].name),
+        "datasets": [a.name.removesuffix(".npz") for a in arts],
         "dataset_ids": job.spec["dataset_ids"],
         "augmented": augmented,
         "env": env,
