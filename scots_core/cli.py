@@ -294,7 +294,9 @@ def evaluate(
         typer.Argument(help="Checkpoint directory written by `scots train`, or `oracle` (BFS oracle; + expert on ant)"),
     ],
     env: Annotated[str, typer.Option("--env", help="Env id, e.g. pointmaze-medium-v0 or antmaze-large-v0")],
-    episodes: Annotated[int, typer.Option(help="Episodes per task")] = 50,
+    episodes: Annotated[
+        int | None, typer.Option(help="Episodes per task (default: 50, OGBench's; with --protocol, the protocol's)")
+    ] = None,
     tasks: Annotated[str, typer.Option(help="Task ids: 1-5, 2, 1,3")] = "1-5",
     seed: Annotated[
         int | None,
@@ -331,7 +333,17 @@ def evaluate(
         ),
     ] = "ogbench",
     pairs: Annotated[int, typer.Option(help="heldout: start/goal pairs")] = 50,
-    suite_seed: Annotated[int, typer.Option(help="heldout: the seed the pairs are drawn with")] = 0,
+    suite_seed: Annotated[
+        int | None, typer.Option(help="heldout: the seed the pairs are drawn with (default: 0; the protocol's)")
+    ] = None,
+    protocol: Annotated[
+        str | None,
+        typer.Option(
+            help="validation or test (scots_core.suites): evaluate as a table's cell is under that protocol, its "
+            "seed, episodes and suite seed (scots_core.experiment.cell_evaluation), written to the cell's record "
+            "(eval-ENV.json; test: eval-ENV-test.json, eval-ENV-test-heldout.json)"
+        ),
+    ] = None,
 ) -> None:
     """MuJoCo success rate on OGBench's evaluation tasks or a held-out goal suite; prints JSON (per task and
     overall, the suite, the protocol fingerprint) + a PNG."""
@@ -339,8 +351,8 @@ def evaluate(
     from scots_core.config import parse_overrides
     from scots_core.envs import maze_geometry
     from scots_core.evaluate import ORACLE, evaluate_checkpoint, parse_tasks
-    from scots_core.experiment import checkpoint_step_budget, eval_seed, write_eval
-    from scots_core.suites import SUITES, heldout_pairs
+    from scots_core.experiment import cell_evaluation, checkpoint_step_budget, eval_seed, write_eval
+    from scots_core.suites import PROTOCOLS, SUITES, heldout_pairs, record_name
 
     try:
         task_ids = parse_tasks(tasks)
@@ -371,6 +383,24 @@ def evaluate(
             plot = checkpoint / f"eval-{env}-controller-{controller.parent.name}-{controller.name}.png"
     if max_steps is None:
         max_steps = 1000 if oracle else checkpoint_step_budget(checkpoint)
+    record = None
+    if protocol is not None:
+        if protocol not in PROTOCOLS:
+            _fail(f"--protocol: '{protocol}' is not one of {', '.join(sorted(PROTOCOLS))}")
+        if oracle or seed is not None or suite_seed is not None:
+            _fail("--protocol sets the seeds: give neither --seed nor --suite-seed, and a checkpoint, not the oracle")
+        saved = json.loads((checkpoint / "config.json").read_text())
+        try:
+            ev = cell_evaluation(
+                str(saved.get("agent")), (saved.get("datasets") or [None])[0], int(saved.get("seed", 0)),
+                PROTOCOLS[protocol], suite, episodes, max_steps,  # type: ignore[arg-type]
+            )  # fmt: skip
+        except ValueError as exc:
+            _fail(f"--episodes: {exc}" if "episodes" in str(exc) else str(exc))
+        seed, episodes, suite_seed = ev.seed, ev.episodes, ev.suite_seed
+        record = record_name(env, PROTOCOLS[protocol], suite)  # type: ignore[arg-type]
+    episodes = 50 if episodes is None else episodes
+    suite_seed = 0 if suite_seed is None else suite_seed
     if episodes < 1 or max_steps < 1 or workers < 1 or pairs < 1:
         _fail("--episodes, --max-steps, --workers and --pairs must be >= 1")
     if suite not in SUITES:
@@ -403,6 +433,8 @@ def evaluate(
     summary["checkpoint"] = str(checkpoint)
     base = Path(".") if oracle else checkpoint
     stem = f"eval-{env}" if suite == "ogbench" else f"eval-{env}-heldout-s{suite_seed}"
+    if record is not None:  # the cell's record under --protocol
+        stem = Path(record).stem
     json_out = json_out or base / f"{stem}.json"
     plot = plot or base / f"{stem}.png"
     write_eval(summary, results, json_out, plot, f"{checkpoint.name} on {env}")

@@ -1,4 +1,5 @@
-"""Stage configs of the SCoTS augmentation, composed into one `AugmentSpec`, and the named profiles.
+"""Stage configs of the SCoTS augmentation, composed into one `AugmentSpec` (`augment_spec`: a profile's values
+from `scots_core.profiles`, then overrides).
 
 Every model is frozen, forbids unknown fields and documents each field (units in the description). A
 profile is only a set of defaults: `paper` is the authors' release's values exactly, `cpu` is reduced so the
@@ -18,6 +19,8 @@ from typing import Any, ClassVar, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from scots_core.profiles import PROFILES, merge, resolve
 
 Profile = Literal["smoke", "cpu", "paper"]
 
@@ -264,109 +267,6 @@ class AugmentSpec(_Frozen):
         return self.stitcher.model_copy(update={"horizon": j, "min_xy_displacement": 0.0})
 
 
-_PROFILES: dict[str, dict[str, dict[str, Any]]] = {
-    "paper": {},
-    "cpu": {
-        "embed": {"hidden": (256, 256, 256), "steps": 3000, "batch_size": 512, "log_every": 250},
-        "invdyn": {"steps": 3000, "delta_input": True, "log_every": 250},
-        "stitcher": {
-            "d_model": 128,
-            "depth": 4,
-            "steps": 4000,
-            "batch_size": 64,
-            "ema": 0.999,
-            "clip_denoised": True,
-            # experiments/stitcher_bridge.py on medium, windows moving >= 2 (what refinement bridges), replay error
-            # mean / first step: 4000 steps resolve the 1-step detail only in the start frame; the mask strategy
-            # (every batch "arrives at a random m, then stays") makes a short-trained model front-load long
-            # windows (first step 0.34 vs the data's 0.19; error 0.017 / 0.105), without it 0.023 / 0.013, and at
-            # temperature 0.2 0.009 / 0.008 (docs/results/refinement-error.md)
-            "frame": "start",
-            "mask_strategy": False,
-            "min_xy_displacement": 2.0,
-            "temperature": 0.2,
-            "log_every": 250,
-        },
-        "stitch": {"num_train": 1000, "num_val": 100, "max_pool": 400_000, "knn_backend": "kdtree"},
-        # a briefly trained stitcher cuts wall corners: 5.7 % of refined states lie in a wall, holding 64 % of
-        # the replay error (docs/results/refinement-error.md)
-        # bf16 where the device has it natively: 1.44x on an AMX CPU (speed/compute.json), 8x slower on an AVX2-only one
-        "refine": {"batch_windows": 200, "resample_invalid": 2, "bf16": "auto"},
-    },
-    "smoke": {
-        "embed": {"hidden": (64, 64), "latent_dim": 8, "steps": 60, "batch_size": 128, "log_every": 20},
-        "invdyn": {"hidden": 64, "steps": 60, "batch_windows": 16, "delta_input": True, "log_every": 20},
-        "stitcher": {
-            "d_model": 32,
-            "depth": 1,
-            "heads": 2,
-            "steps": 30,
-            "batch_size": 16,
-            "ema": 0.9,
-            "clip_denoised": True,
-            "frame": "start",  # the cpu profile's path
-            "mask_strategy": False,
-            "min_xy_displacement": 2.0,
-            "temperature": 0.2,
-            "sample_steps": 4,
-            "log_every": 10,
-        },
-        "stitch": {"num_train": 6, "num_val": 2, "segments": 4, "chunk_trajectories": 4, "max_pool": 20_000},
-        "refine": {"batch_windows": 16, "resample_invalid": 1},
-    },
-}
-
-
-# What the profiles change on antmaze (29-d ant states: qpos 15 = xy, torso height, torso quaternion, 8 joint
-# angles; qvel 14), on top of the profile. paper: the release's 1M stitcher steps on antmaze (§5), nothing else.
-ANT_TORSO_QUATERNION = (3, 4, 5, 6)
-ANT_POSTURE_DIMS = (2, *range(7, 15))  # torso height and the 8 joint angles
-_FAMILY_PROFILES: dict[tuple[str, str], dict[str, dict[str, Any]]] = {
-    ("antmaze", "paper"): {"stitcher": {"steps": 1_000_000}},
-    ("antmaze", "cpu"): {
-        # a denoised state is only an ant state when its torso quaternion has norm 1; the briefly trained
-        # stitcher's interiors are off by a few % (docs/results/antmaze-augment.md)
-        # clamp the torso height and joint angles into the data's range (the joint limits): generated joint angles
-        # overshoot it in 70 % of windows of the 12000-step stitcher; redrawing those left 71 % of the windows
-        # stitched (docs/results/antmaze-augment.md)
-        # junction refinement: the unrefined data's replay error sits at the junctions (xy 0.87 each, 0.034 per
-        # step overall), so only the 5 states around each are redrawn (7-state stitcher, real endpoints): xy replay
-        # 0.085 -> 0.024 per step, junction 0.37 -> 0.10, same reach (docs/results/antmaze-augment.md)
-        "refine": {"unit_quaternion": ANT_TORSO_QUATERNION, "clamp_to_support": True, "junction_horizon": 7},
-        # the support: the xy grid plus the torso height and joint angles' range in the data (min / max);
-        # clamp each position to the displacement range data windows show that many steps from either endpoint:
-        # bridging real windows, the first step shrinks 0.65 -> 0.33 (data 0.16), its xy replay error 0.59 -> 0.28
-        # (bench/results/ablations/stitcher_bridge_antmaze_medium.json)
-        # 29-d windows need more steps than 2-d ones: bridging real windows, xy replay error per step 0.136 after
-        # 4000 steps, 0.082 after 12000 (the paper trains 1M on antmaze)
-        "stitcher": {
-            "steps": 12_000,
-            "support_dims": ANT_POSTURE_DIMS,
-            "clip_offsets": True,
-        },
-    },
-    ("antmaze", "smoke"): {
-        "refine": {"unit_quaternion": ANT_TORSO_QUATERNION, "clamp_to_support": True},
-        "stitcher": {"support_dims": ANT_POSTURE_DIMS, "clip_offsets": True},
-    },
-}
-# What a profile changes on one dataset type of a family, on top of the family's changes.
-_DATASET_TYPE_PROFILES: dict[tuple[str, str, str], dict[str, dict[str, Any]]] = {
-    # explore data is a drifting random walk (a trajectory reaches 1 cell from its start), so a 3000-step φ
-    # retrieves windows 1.33 xy units from the current state (stitch data: 0.58) and the data replays at 0.069;
-    # 10000 steps: 0.74, replay 0.025, 0.3 % of windows left unbridged instead of 3.1 %
-    # (docs/results/antmaze-reproduction.md, antmaze-large-explore)
-    ("antmaze", "explore", "cpu"): {"embed": {"steps": 10_000}},
-}
-
-
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def parse_overrides(items: list[str]) -> dict[str, Any]:
     """`["stitch.beta=4", "embed.hidden=[64,64]"]` -> nested dict; values are parsed as YAML scalars."""
     out: dict[str, Any] = {}
@@ -388,20 +288,17 @@ def augment_spec(
     overrides: dict[str, Any] | None = None,
     dataset: str | None = None,
 ) -> AugmentSpec:
-    """Resolve the dataset's own defaults (γ, N; `scots_core.hyperparams`), then the profile, then what the profile
-    changes on that dataset's family (antmaze) and on its dataset type (antmaze explore), then overrides."""
-    if profile not in _PROFILES:
-        raise ValueError(f"unknown profile '{profile}' (expected one of {sorted(_PROFILES)})")
+    """Resolve the dataset's own defaults (γ, N; `scots_core.hyperparams`), then what the profile sets on that
+    dataset (`scots_core.profiles`, section `augment`), then overrides."""
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile '{profile}' (expected one of {sorted(PROFILES)})")
     from scots_core.hyperparams import augment_defaults, dataset_kind
 
     values: dict[str, Any] = {"profile": profile, "seed": seed}
     kind = dataset_kind(dataset) if dataset is not None else None
-    values = _merge(values, augment_defaults(kind))
-    values = _merge(values, _PROFILES[profile])
-    if kind is not None:
-        values = _merge(values, _FAMILY_PROFILES.get((kind.family, profile), {}))
-        values = _merge(values, _DATASET_TYPE_PROFILES.get((kind.family, kind.dataset_type, profile), {}))
-    values = _merge(values, overrides or {})
+    values = merge(values, augment_defaults(kind))
+    values = merge(values, resolve("augment", profile, kind))
+    values = merge(values, overrides or {})
     return AugmentSpec.model_validate(values)
 
 

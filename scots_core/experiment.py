@@ -186,10 +186,7 @@ def plan_cells(
     def evaluations(agent: str, dataset: str, seed: int) -> tuple[CellEvaluation, ...]:
         budget = hd_max_steps if agent == "hd" else max_steps
         name = f"{dataset}.npz"
-        return tuple(
-            cell_evaluation(agent, name, seed, protocol, s, episodes, budget)
-            for s in ordered_suites
-        )
+        return tuple(cell_evaluation(agent, name, seed, protocol, s, episodes, budget) for s in ordered_suites)
 
     cells: list[Cell] = []
     for dataset in datasets:

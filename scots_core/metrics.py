@@ -21,10 +21,10 @@ import itertools
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from scots_core.config import ANT_POSTURE_DIMS
 from scots_core.datasets import Dataset
 from scots_core.envs import MazeEnv
 from scots_core.mazes import MazeGeometry
+from scots_core.profiles import ANT_POSTURE_DIMS
 
 
 class MetricsConfig(BaseModel):

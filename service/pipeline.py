@@ -23,8 +23,8 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from scots_core.config import _merge
 from scots_core.experiment import plan_cells
+from scots_core.profiles import merge
 from service import repo, results
 from service.models import Job, JobStatus
 from service.schemas import AugmentJob, ChildSpec, EvaluateJob, GenerateJob, PipelineJob, TrainJob
@@ -130,7 +130,7 @@ def advance(session: Session, job: Job, submit: Submit) -> str | None:
                 continue
             controller_id = str(ctrl.result["checkpoint_id"])  # type: ignore[index]
             # the HD config records (and tracks subgoals as) the controller it is given
-            over = _merge(spec.train_overrides.get("hd", {}), {"controller": {"agent": ctrl_cell.agent}})
+            over = merge(spec.train_overrides.get("hd", {}), {"controller": {"agent": ctrl_cell.agent}})
             body = body.model_copy(update={"overrides": over, "controller_id": controller_id})
         name = f"{cell.agent}/{data}/s{cell.seed}"
         train = child(f"train/{name}", body)

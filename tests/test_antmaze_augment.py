@@ -14,12 +14,13 @@ from scots_core.agents import agent_config
 from scots_core.augment import load_models
 from scots_core.checkpoints import load_stitcher, save_stitcher
 from scots_core.cli import app
-from scots_core.config import ANT_POSTURE_DIMS, ANT_TORSO_QUATERNION, RefineConfig, augment_spec
+from scots_core.config import RefineConfig, augment_spec
 from scots_core.datasets import Dataset, XYSupport, save_npz
 from scots_core.envs import parse_dataset_name
 from scots_core.generate import default_generate_config, generate_episodes
 from scots_core.hyperparams import hd_controller, hd_step_budget
 from scots_core.metrics import ant_posture, replay_error
+from scots_core.profiles import ANT_POSTURE_DIMS, ANT_TORSO_QUATERNION
 from scots_core.refine import refine_trajectories, unit_quaternions
 
 runner = CliRunner()

@@ -123,6 +123,18 @@ def test_every_agent_trains_and_evaluates_through_the_cli(tmp_path, stitch_small
     assert out["episodes"] == 1 and set(out["tasks"]) == {"2"} and 0.0 <= out["success"] <= 1.0
     assert out["episodes_detail"][0]["length"] <= 30
     assert (ck / "eval-pointmaze-medium-v0.png").stat().st_size > 5_000
+    # --protocol: evaluated as the table's cell is (scots_core.experiment.cell_evaluation), into its record
+    short = ["evaluate", str(ck), "--env", "pointmaze-medium-v0", "--tasks", "2", "--max-steps", "20"]
+    res = runner.invoke(app, [*short, "--protocol", "test", "--episodes", "1"])
+    assert (
+        res.exit_code == 2 and "50 episodes" in _said(res) and not (ck / "eval-pointmaze-medium-v0-test.json").exists()
+    )
+    res = runner.invoke(app, [*short, "--protocol", "test", "--seed", "3"])
+    assert res.exit_code == 2 and "sets the seeds" in _said(res)
+    res = runner.invoke(app, [*short, "--protocol", "validation", "--episodes", "1"])
+    assert res.exit_code == 0, res.output
+    out = json.loads((ck / "eval-pointmaze-medium-v0.json").read_text())
+    assert out["seed"] == 1001 and out["fingerprint"]["fields"]["eval_seed_offset"] == 1000  # trained with seed 1
     # planning-time settings: an HD checkpoint takes them (recorded in the JSON), any other agent refuses them
     base = ["evaluate", str(ck), "--env", "pointmaze-medium-v0", "--episodes", "1", "--tasks", "2", "--max-steps", "20"]
     best = tmp_path / "best4.json"
