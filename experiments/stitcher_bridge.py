@@ -46,11 +46,11 @@ from rich.table import Table
 from scots_core.atomic import atomic_write_json
 from scots_core.checkpoints import load_invdyn, load_stitcher, save_stitcher
 from scots_core.config import augment_spec, parse_overrides
-from scots_core.profiles import ANT_TORSO_QUATERNION
 from scots_core.datasets import Dataset, Normalizer, load_npz
 from scots_core.diffusion import StartFrame, StitcherModel, offset_bounds, train_stitcher
 from scots_core.envs import make_env
 from scots_core.invdyn import label_actions
+from scots_core.profiles import ANT_TORSO_QUATERNION
 from scots_core.refine import unit_quaternions
 
 
