@@ -4,7 +4,8 @@ Starts `scots serve` (embedded SQLite + local Ray) in a temp data dir, submits t
 (examples/demo-pipeline.yaml: generate -> SCoTS augment -> train GCIQL and HD on original and on augmented
 data -> MuJoCo evaluation) with `scots-client submit --follow`, prints the results tables (dataset metrics of
 original vs augmented data, success per agent and data), and shuts the server down with SIGTERM, checking
-that it exits cleanly.
+that it exits cleanly. `--keep` (`make demo KEEP=1`) leaves the server and its dashboard up, with the demo's
+jobs in them, until Ctrl-C.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import argparse
 import signal
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 import httpx
@@ -44,6 +46,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--data-dir", type=Path, default=None, help="default: a fresh temp dir")
     parser.add_argument("--spec", type=Path, default=ROOT / "examples" / "demo-pipeline.yaml")
+    parser.add_argument(
+        "--keep", action="store_true", help="leave the server and dashboard up with the demo's jobs until Ctrl-C"
+    )
     args = parser.parse_args()
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="scots-demo-"))
     with local_server(data_dir, token="demo-token") as server:
@@ -78,6 +83,19 @@ def main() -> None:
             for a in arts:
                 print(f"{kind} artefact {a['id']}: {data_dir / 'jobs' / a['job_id'] / 'out' / a['name']}")
         print(f"dashboard (while the server runs): {url}/ ; the data and the plots stay in {data_dir}")
+        if args.keep:
+            print(
+                f"\nthe server and its dashboard stay up at {url}/ with the demo's jobs; Ctrl-C stops them", flush=True
+            )
+            try:
+                while server.proc.poll() is None:
+                    time.sleep(1.0)
+            except (KeyboardInterrupt, SystemExit):
+                print("\nstopping the server")
+            if server.proc.poll() is not None:
+                raise SystemExit(
+                    f"the server exited on its own (exit code {server.proc.returncode}); see {server.log_path}"
+                )
         rc, log = server.stop()
     if not server.stopped_cleanly(rc, log):
         raise SystemExit(f"server did not shut down cleanly (exit code {rc}); see {server.log_path}")
