@@ -166,6 +166,37 @@ def test_losses_and_gradients_equal_the_direct_formulation(name):
         assert torch.allclose(grads[k], g, rtol=1e-4, atol=1e-6), k
 
 
+# each agent's losses under OGBench's names, in the order its training loss sums them
+NAMED = {
+    "gcbc": ["actor_loss"],
+    "gciql": ["value_loss", "critic_loss", "actor_loss"],
+    "hiql": ["value_loss", "low_actor_loss", "high_actor_loss"],
+    "crl": ["critic_loss", "actor_loss"],
+    "qrl": ["value_loss", "dynamics_loss", "actor_loss"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(NAMED))
+def test_the_training_loss_is_the_sum_of_the_named_losses(name):
+    """Each named loss called alone (recomputing the forwards `losses` shares) gives its part of the total,
+    its own info keys, and together the same gradients."""
+    agent, batch = _agent(name), _batch()
+    parts = [getattr(agent, method)(batch) for method in NAMED[name]]
+    named_total = sum((loss for loss, _ in parts), torch.zeros(()))
+    named_grads = _grads(agent, named_total)
+    total, info = agent.losses(batch)
+    grads = _grads(agent, total)
+    assert float(total.detach()) == pytest.approx(float(named_total.detach()), rel=1e-6, abs=1e-7)
+    assert list(info) == [k for _, part in parts for k in part]
+    for (loss, part), method in zip(parts, NAMED[name], strict=True):
+        assert loss.requires_grad, method
+        assert all(v.dim() == 0 and not v.requires_grad for v in part.values()), method
+        assert float(info[next(iter(part))]) == pytest.approx(float(next(iter(part.values()))), rel=1e-6), method
+    for k, g in named_grads.items():
+        assert torch.allclose(grads[k], g, rtol=1e-5, atol=1e-7), k
+    assert any(g.abs().sum() > 0 for g in grads.values())
+
+
 def test_frozen_forwards_send_gradient_to_the_input_only():
     torch.manual_seed(0)
     for net in (MLP(3, (8, 8), 2), EnsembleMLP(2, 3, (8, 8), 2)):

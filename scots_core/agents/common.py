@@ -178,6 +178,15 @@ def awr_loss(adv: torch.Tensor, log_prob: torch.Tensor, alpha: float) -> tuple[t
     return loss, {"adv": adv.mean().detach(), "weight": w.mean().detach(), "loss": loss.detach()}
 
 
+def combine(*parts: tuple[torch.Tensor, Info]) -> tuple[torch.Tensor, Info]:
+    """The training loss of an agent: the sum of its named losses (left to right) and their infos, merged."""
+    total, info = parts[0][0], dict(parts[0][1])
+    for loss, part in parts[1:]:
+        total = total + loss
+        info.update(part)
+    return total, info
+
+
 def as_floats(info: Mapping[str, torch.Tensor | float]) -> dict[str, float]:
     return {k: float(v) for k, v in info.items()}
 
@@ -195,7 +204,10 @@ class GCAgent(nn.Module):
     cfg: Any
 
     def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
-        """(total loss, named detached scalars): what the training loop runs, with no host synchronisation."""
+        """(total loss, named detached scalars): what the training loop runs, with no host synchronisation.
+
+        Each agent names its losses as OGBench does (`value_loss`, `critic_loss`, `actor_loss`, ...), each
+        `(batch) -> (loss, info)`; `losses` is their sum (`combine`), sharing the forwards they have in common."""
         raise NotImplementedError
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from pydantic import Field
 
-from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, Info, ddpg_bc_loss
+from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, Info, combine, ddpg_bc_loss
 from scots_core.nets import EnsembleMLP
 
 
@@ -53,32 +53,36 @@ class CRL(GCAgent):
         psi = self.g_encoder(g, frozen=frozen)
         return (phi * psi).sum(-1) / math.sqrt(self.cfg.latent_dim)
 
-    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+    def critic_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        """Binary NCE over the batch's pairwise logits, positives on the diagonal, for both twins."""
         s, a, g = batch["observations"], batch["actions"], batch["value_goals"]
         b = len(s)
         logits = self.logits(s, a, g)
         eye = torch.eye(b, device=s.device, dtype=logits.dtype).expand_as(logits)
-        critic_loss = F.binary_cross_entropy_with_logits(logits, eye)
+        loss = F.binary_cross_entropy_with_logits(logits, eye)
         with torch.no_grad():
             detached = logits.detach()
             diag = torch.diagonal(detached, dim1=1, dim2=2)
             correct = (detached.argmax(-1) == torch.arange(b, device=s.device)).float().mean()
             logits_neg = (detached.sum((1, 2)) - diag.sum(-1)).mean() / (b**2 - b)
-
-        ga = batch["actor_goals"]
-        mean = self.actor(torch.cat([s, ga], -1))
-        q_pi = self.log_q(s, mean.clamp(-1, 1), ga, frozen=True).min(0).values
-        actor_loss, actor_info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
-
         info = {
-            "critic/loss": critic_loss.detach(),
+            "critic/loss": loss.detach(),
             "critic/logits_pos": diag.mean(),
             "critic/logits_neg": logits_neg,
             "critic/accuracy": correct,
-            "actor/loss": actor_loss.detach(),
-            **actor_info,
         }
-        return critic_loss + actor_loss, info
+        return loss, info
+
+    def actor_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        """DDPG+BC on log Q = min_i logit_i(s, μ, g) with the encoders frozen."""
+        s, a, ga = batch["observations"], batch["actions"], batch["actor_goals"]
+        mean = self.actor(torch.cat([s, ga], -1))
+        q_pi = self.log_q(s, mean.clamp(-1, 1), ga, frozen=True).min(0).values
+        loss, info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
+        return loss, {"actor/loss": loss.detach(), **info}
+
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        return combine(self.critic_loss(batch), self.actor_loss(batch))
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:

@@ -26,12 +26,16 @@ class GCBC(GCAgent):
         self.cfg = cfg
         self.actor = GaussianActor(2 * obs_dim, cfg.hidden, act_dim)
 
-    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+    def actor_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        """Negative log-likelihood of the dataset action at the actor goal."""
         mean = self.actor(torch.cat([batch["observations"], batch["actor_goals"]], -1))
         log_prob = GaussianActor.log_prob(mean, batch["actions"])
         loss = -log_prob.mean()
         mse = ((mean.detach() - batch["actions"]) ** 2).mean()
         return loss, {"actor/loss": loss.detach(), "actor/mse": mse}
+
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        return self.actor_loss(batch)
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:

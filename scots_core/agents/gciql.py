@@ -19,6 +19,7 @@ from scots_core.agents.common import (
     GaussianActor,
     GCAgent,
     Info,
+    combine,
     ddpg_bc_loss,
     expectile_loss,
     frozen_copy,
@@ -53,33 +54,35 @@ class GCIQL(GCAgent):
     def v(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         return self.value(torch.cat([s, g], -1))[..., 0]
 
-    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
-        s, a, s2 = batch["observations"], batch["actions"], batch["next_observations"]
-        g, r, m = batch["value_goals"], batch["rewards"], batch["masks"]
+    def value_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        """Expectile regression of V(s, g) on the target twins' min Q̄(s, a, g)."""
+        s, a, g = batch["observations"], batch["actions"], batch["value_goals"]
         with torch.no_grad():
             q_target = self.q(self.target_critic, s, g, a).min(0).values
         v = self.v(s, g)
-        value_loss = expectile_loss(q_target - v, q_target - v, self.cfg.expectile).mean()
+        loss = expectile_loss(q_target - v, q_target - v, self.cfg.expectile).mean()
+        return loss, {"value/loss": loss.detach(), "value/v_mean": v.detach().mean()}
 
+    def critic_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        """Both twins regressed on r + γ m V(s', g)."""
+        s, a, s2 = batch["observations"], batch["actions"], batch["next_observations"]
+        g, r, m = batch["value_goals"], batch["rewards"], batch["masks"]
         with torch.no_grad():
             y = r + self.cfg.discount * m * self.v(s2, g)
         q = self.q(self.critic, s, g, a)
-        critic_loss = ((q - y) ** 2).mean(-1).sum()
+        loss = ((q - y) ** 2).mean(-1).sum()
+        return loss, {"critic/loss": loss.detach(), "critic/q_mean": q.detach().mean()}
 
-        ga = batch["actor_goals"]
+    def actor_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        """DDPG+BC on the online twins' min Q (frozen) at the actor goals."""
+        s, a, ga = batch["observations"], batch["actions"], batch["actor_goals"]
         mean = self.actor(torch.cat([s, ga], -1))
         q_pi = self.q(self.critic, s, ga, mean.clamp(-1, 1), frozen=True).min(0).values
-        actor_loss, actor_info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
+        loss, info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
+        return loss, {"actor/loss": loss.detach(), **info}
 
-        info = {
-            "value/loss": value_loss.detach(),
-            "value/v_mean": v.detach().mean(),
-            "critic/loss": critic_loss.detach(),
-            "critic/q_mean": q.detach().mean(),
-            "actor/loss": actor_loss.detach(),
-            **actor_info,
-        }
-        return value_loss + critic_loss + actor_loss, info
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        return combine(self.value_loss(batch), self.critic_loss(batch), self.actor_loss(batch))
 
     def update_targets(self) -> None:
         polyak(self.critic, self.target_critic, self.cfg.tau)

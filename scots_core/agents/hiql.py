@@ -10,9 +10,10 @@ High actor π_h(z | s, g) predicts the representation of the subgoal target t (`
 past g), AWR weight exp(α_h (V(t, g) - V(s, g))). V in the actor weights = mean of the online twins.
 Acting: z = normalised high-actor mean, then the low actor's mean action clipped to [-1, 1].
 
-The gradient-free evaluations of a step run as two batched forwards: the target twins on (s, g) and (s', g)
-together, and the online value on the four actor-weight pairs together with the representations both actors
-need (φ([s; w]) is the one the value computes for V(s, w)).
+Losses as OGBench names them: `value_loss`, `low_actor_loss`, `high_actor_loss`. Their gradient-free
+evaluations run as two batched forwards: the target twins on (s, g) and (s', g) together (in `value_loss`), and
+the online value on the four actor-weight pairs together with the representations both actors need
+(`_actor_targets`, shared by the two actor losses; φ([s; w]) is the one the value computes for V(s, w)).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from scots_core.agents.common import (
     GCAgent,
     Info,
     awr_loss,
+    combine,
     expectile_loss,
     frozen_copy,
     polyak,
@@ -84,39 +86,61 @@ class HIQL(GCAgent):
         self.low_actor = GaussianActor(obs_dim + cfg.rep_dim, cfg.hidden, act_dim)
         self.high_actor = GaussianActor(2 * obs_dim, cfg.hidden, cfg.rep_dim)
 
-    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
-        s, a, s2 = batch["observations"], batch["actions"], batch["next_observations"]
+    def value_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        """IVL expectile loss of both twins against the Polyak targets at (s, g) and (s', g)."""
+        s, s2 = batch["observations"], batch["next_observations"]
         g, r, m = batch["value_goals"], batch["rewards"], batch["masks"]
-        gamma, cfg, b = self.cfg.discount, self.cfg, len(s)
+        gamma, b = self.cfg.discount, len(s)
         with torch.no_grad():
             tv_both = self.target_value(torch.cat([s, s2]), torch.cat([g, g]))  # [2, 2B]
             tv, tv_next = tv_both[:, :b], tv_both[:, b:]
             adv = r + gamma * m * tv_next.min(0).values - tv.mean(0)
             q = r + gamma * m * tv_next
         v = self.value(s, g)
-        value_loss = expectile_loss(adv, q - v, cfg.expectile).mean(-1).sum()
+        loss = expectile_loss(adv, q - v, self.cfg.expectile).mean(-1).sum()
+        return loss, {"value/loss": loss.detach(), "value/v_mean": v.detach().mean()}
 
+    def _actor_targets(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Both actors' advantages and target representations, from one batched gradient-free forward:
+        representations of (s', w), (s, w), (t, g), (s, g) for the four values, and of (s, t)."""
+        s, s2 = batch["observations"], batch["next_observations"]
         w, ga, t = batch["low_goals"], batch["actor_goals"], batch["high_targets"]
+        b = len(s)
         with torch.no_grad():
-            # representations of (s', w), (s, w), (t, ga), (s, ga) for the four values, and of (s, t)
             states = torch.cat([s2, s, t, s])
             reps = self.value.rep(torch.cat([states, s]), torch.cat([w, w, ga, ga, t]))  # [5B, rep]
             vals = self.value.of_rep(states, reps[: 4 * b]).mean(0)  # [4B]
-            low_adv = vals[:b] - vals[b : 2 * b]
-            high_adv = vals[2 * b : 3 * b] - vals[3 * b : 4 * b]
-            w_rep, t_rep = reps[b : 2 * b], reps[4 * b :]
-        low_mean = self.low_actor(torch.cat([s, w_rep], -1))
-        low_loss, low_info = awr_loss(low_adv, GaussianActor.log_prob(low_mean, a), cfg.alpha)
-        high_mean = self.high_actor(torch.cat([s, ga], -1))
-        high_loss, high_info = awr_loss(high_adv, GaussianActor.log_prob(high_mean, t_rep), cfg.alpha)
-
-        info = {
-            "value/loss": value_loss.detach(),
-            "value/v_mean": v.detach().mean(),
-            **{f"low_actor/{k}": x for k, x in low_info.items()},
-            **{f"high_actor/{k}": x for k, x in high_info.items()},
+        return {
+            "low_adv": vals[:b] - vals[b : 2 * b],
+            "high_adv": vals[2 * b : 3 * b] - vals[3 * b : 4 * b],
+            "w_rep": reps[b : 2 * b],
+            "t_rep": reps[4 * b :],
         }
-        return value_loss + low_loss + high_loss, info
+
+    def low_actor_loss(
+        self, batch: dict[str, torch.Tensor], targets: dict[str, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, Info]:
+        """AWR of the dataset action towards the subgoal w, weight exp(α (V(s', w) - V(s, w)))."""
+        tg = self._actor_targets(batch) if targets is None else targets
+        s, a = batch["observations"], batch["actions"]
+        mean = self.low_actor(torch.cat([s, tg["w_rep"]], -1))
+        loss, info = awr_loss(tg["low_adv"], GaussianActor.log_prob(mean, a), self.cfg.alpha)
+        return loss, {f"low_actor/{k}": x for k, x in info.items()}
+
+    def high_actor_loss(
+        self, batch: dict[str, torch.Tensor], targets: dict[str, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, Info]:
+        """AWR of the subgoal target's representation, weight exp(α (V(t, g) - V(s, g)))."""
+        tg = self._actor_targets(batch) if targets is None else targets
+        s, ga = batch["observations"], batch["actor_goals"]
+        mean = self.high_actor(torch.cat([s, ga], -1))
+        loss, info = awr_loss(tg["high_adv"], GaussianActor.log_prob(mean, tg["t_rep"]), self.cfg.alpha)
+        return loss, {f"high_actor/{k}": x for k, x in info.items()}
+
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        value = self.value_loss(batch)
+        targets = self._actor_targets(batch)
+        return combine(value, self.low_actor_loss(batch, targets), self.high_actor_loss(batch, targets))
 
     def update_targets(self) -> None:
         polyak(self.value, self.target_value, self.cfg.tau)

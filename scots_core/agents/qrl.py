@@ -22,8 +22,10 @@ import torch.nn.functional as F
 from pydantic import Field
 from torch import nn
 
-from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, Info, ddpg_bc_loss
+from scots_core.agents.common import AgentConfig, GaussianActor, GCAgent, Info, combine, ddpg_bc_loss
 from scots_core.nets import MLP
+
+Latents = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # φ(s), φ(s'), φ(g)
 
 
 class QRLConfig(AgentConfig):
@@ -85,40 +87,56 @@ class QRL(GCAgent):
     def next_latent(self, z: torch.Tensor, a: torch.Tensor, frozen: bool = False) -> torch.Tensor:
         return z + self.dynamics(torch.cat([z, a], -1), frozen=frozen)
 
-    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
-        s, a, s2, g = batch["observations"], batch["actions"], batch["next_observations"], batch["value_goals"]
+    def _latents(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """φ(s), φ(s'), φ(g) from one batched encoder forward."""
+        s, s2, g = batch["observations"], batch["next_observations"], batch["value_goals"]
         b = len(s)
         z_all = self.encoder(torch.cat([s, s2, g]))
-        z, z2, zg = z_all[:b], z_all[b : 2 * b], z_all[2 * b :]
+        return z_all[:b], z_all[b : 2 * b], z_all[2 * b :]
+
+    def value_loss(self, batch: dict[str, torch.Tensor], latents: Latents | None = None) -> tuple[torch.Tensor, Info]:
+        """L_d + L_λ: random pairs pushed apart, one-step distances held to <= 1 by the multiplier."""
+        z, z2, zg = self._latents(batch) if latents is None else latents
         d_neg, d_pos = self.metric(z, torch.stack([zg, z2]))  # one sort of z for both
         dist_loss = (100.0 * F.softplus(5.0 - d_neg / 100.0)).mean()
         c = (F.relu(d_pos - 1.0) ** 2).mean() - self.cfg.eps**2
         lam = F.softplus(self.raw_lam)
         lam_loss = lam.detach() * c - lam * c.detach()
-
-        # the dynamics and actor terms see φ and the metric's weight as constants
-        zd, z2d = z.detach(), z2.detach()
-        pred = self.next_latent(zd, a)
-        dyn_loss = (self.metric(pred, z2d, frozen=True) + self.metric(z2d, pred, frozen=True)).mean()
-
-        ga = batch["actor_goals"]
-        mean = self.actor(torch.cat([s, ga], -1))
-        with torch.no_grad():
-            zga = self.encoder(ga)
-        q_pi = -self.metric(self.next_latent(zd, mean.clamp(-1, 1), frozen=True), zga, frozen=True)
-        actor_loss, actor_info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
-
         info = {
             "value/dist_loss": dist_loss.detach(),
             "value/d_neg": d_neg.detach().mean(),
             "value/d_pos": d_pos.detach().mean(),
             "value/constraint": c.detach(),
             "value/lambda": lam.detach(),
-            "dynamics/loss": dyn_loss.detach(),
-            "actor/loss": actor_loss.detach(),
-            **actor_info,
         }
-        return dist_loss + lam_loss + dyn_loss + actor_loss, info
+        return dist_loss + lam_loss, info
+
+    def dynamics_loss(
+        self, batch: dict[str, torch.Tensor], latents: Latents | None = None
+    ) -> tuple[torch.Tensor, Info]:
+        """L_T: the latent model's next latent against φ(s') both ways, φ and the metric's weight constant."""
+        z, z2, _ = self._latents(batch) if latents is None else latents
+        zd, z2d = z.detach(), z2.detach()
+        pred = self.next_latent(zd, batch["actions"])
+        loss = (self.metric(pred, z2d, frozen=True) + self.metric(z2d, pred, frozen=True)).mean()
+        return loss, {"dynamics/loss": loss.detach()}
+
+    def actor_loss(self, batch: dict[str, torch.Tensor], latents: Latents | None = None) -> tuple[torch.Tensor, Info]:
+        """DDPG+BC on Q = -d(z + T([z; μ]), φ(g)), with φ, T and the metric frozen."""
+        z, _, _ = self._latents(batch) if latents is None else latents
+        s, a, ga = batch["observations"], batch["actions"], batch["actor_goals"]
+        mean = self.actor(torch.cat([s, ga], -1))
+        with torch.no_grad():
+            zga = self.encoder(ga)
+        q_pi = -self.metric(self.next_latent(z.detach(), mean.clamp(-1, 1), frozen=True), zga, frozen=True)
+        loss, info = ddpg_bc_loss(q_pi, GaussianActor.log_prob(mean, a), self.cfg.alpha)
+        return loss, {"actor/loss": loss.detach(), **info}
+
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, Info]:
+        latents = self._latents(batch)
+        return combine(
+            self.value_loss(batch, latents), self.dynamics_loss(batch, latents), self.actor_loss(batch, latents)
+        )
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
