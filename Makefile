@@ -30,7 +30,7 @@ test: $(STAMP) lint
 	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 demo: $(STAMP)
-	$(BIN)/python -m service.demo $(if $(KEEP),--keep)
+	$(BIN)/python -m service.local.demo $(if $(KEEP),--keep)
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_generate.py

@@ -35,7 +35,7 @@ from benchio import save
 from rich.console import Console
 from rich.table import Table
 
-from service.localserver import free_port, local_server
+from service.local.server import free_port, local_server
 
 TOKEN = "bench"
 ROOT = Path(__file__).resolve().parent.parent
@@ -46,10 +46,10 @@ METRIC_STEPS = 7  # metric rows per run: 10k runs -> 70k rows
 def seed_runs(db_url: str, runs: int) -> str:
     """`runs` finished augment jobs with params and metrics, inserted in bulk into a migrated database; returns
     the id of one of them (the job the status benchmarks poll)."""
-    from service import repo
-    from service.db import make_engine, session_factory
-    from service.migrate import upgrade_head
-    from service.models import Job, JobStatus, Param, utcnow
+    from service.db import repo
+    from service.db.engine import make_engine, session_factory
+    from service.db.migrate import upgrade_head
+    from service.db.models import Job, JobStatus, Param, utcnow
 
     upgrade_head(db_url)
     engine = make_engine(db_url)
@@ -237,7 +237,7 @@ def database(kind: str, data_dir: Path) -> Iterator[str]:
     if kind == "sqlite":
         yield f"sqlite:///{data_dir / 'scots.db'}"
         return
-    from service.localpg import start_local_postgres
+    from service.local.postgres import start_local_postgres
 
     pg = start_local_postgres(durable=True)
     try:

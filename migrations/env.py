@@ -1,11 +1,11 @@
-"""Alembic environment: the URL is passed in by `service.migrate` (or taken from the service settings)."""
+"""Alembic environment: the URL is passed in by `service.db.migrate` (or taken from the service settings)."""
 
 from __future__ import annotations
 
 from alembic import context
 
-from service.db import make_engine
-from service.models import Base
+from service.db.engine import make_engine
+from service.db.models import Base
 from service.settings import get_settings
 
 config = context.config

@@ -4,7 +4,7 @@ Two success rates belong in one table cell only when they were measured the same
 (and suite seed), evaluation seeds, episodes, step budget, HD planning settings and controller, on agents
 trained from the same data (dataset sha256, augmentation config hash), with the same OGBench. The fields come
 from the evaluation's settings and the checkpoint's config.json; the hash is the sha256 of their canonical
-JSON, and tables group by it (`service.results`, `experiments/reproduce.py`'s export).
+JSON, and tables group by it (`service.jobs.results`, `experiments/reproduce.py`'s export).
 
 A cell's seeds share one fingerprint, so every field is the same for all seeds of one protocol: the evaluation
 seeds as their offset from the training seed (`eval_seed_offset`: 1000 on the validation protocol, 7000 on the

@@ -118,6 +118,37 @@ def follow_job(client: httpx.Client, job_id: str, poll: float = 1.0) -> dict[str
     return job
 
 
+def _hours(value: float | None) -> str:
+    return "unknown" if value is None else f"{value:.3g}"
+
+
+def print_preview(p: dict[str, Any]) -> None:
+    """A dry run's cells as a table, then what would run and its estimated cost."""
+    table = Table(title=f"dry run: {p['kind']} {p['config_hash'][:12]} (nothing submitted)")
+    for col in ("#", "kind", "point", "config hash", "action", "job", "est. core-h", "from jobs"):
+        table.add_column(col)
+    for c in p["cells"]:
+        point = ", ".join(f"{k}={v}" for k, v in c["point"].items())
+        table.add_row(
+            str(c["position"]),
+            c["kind"],
+            point,
+            c["config_hash"][:12],
+            c["action"],
+            c["job_id"] or "",
+            _hours(c["estimate_core_hours"]) if c["action"] == "run" else "",
+            str(c["estimate_from_jobs"]) if c["action"] == "run" else "",
+        )
+    console.print(table)
+    console.print(
+        f"{len(p['cells'])} cells: {p['run']} to run, {p['reuse']} reused"
+        + (f", {p['in_flight']} in flight" if p["in_flight"] else "")
+        + f"; estimated {_hours(p['estimate_core_hours'])} core-hours"
+    )
+    if p["estimate_note"]:
+        console.print(f"note: {p['estimate_note']}")
+
+
 @app.command()
 def submit(
     file: Annotated[Path, typer.Argument(help="YAML job or sweep spec (`kind: ...`, optionally under `spec:`)")],
@@ -125,8 +156,12 @@ def submit(
     token: TokenOpt = None,
     follow: Annotated[bool, typer.Option("--follow", help="Show progress until the job ends")] = False,
     idempotency_key: Annotated[str | None, typer.Option(help="Default: kind + config hash")] = None,
+    dry_run: Annotated[
+        bool,
+        typer.Option("--dry-run", help="Submit nothing: print the cells, which are reused, and a core-hours estimate"),
+    ] = False,
 ) -> None:
-    """Submit a job or sweep."""
+    """Submit a job or sweep (or, with --dry-run, preview it)."""
     try:
         body = yaml.safe_load(file.read_text())
     except (OSError, yaml.YAMLError) as exc:
@@ -136,6 +171,9 @@ def submit(
     body = body if "spec" in body else {"spec": body}
     headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
     with _client(url, token) as client:
+        if dry_run:
+            print_preview(_check(client.post("/v1/jobs", params={"dry_run": "true"}, json=body, headers=headers)))
+            return
         job = _check(client.post("/v1/jobs", json=body, headers=headers))
         console.print(f"job {job['id']} ({job['kind']}): {job['status']}")
         if follow:

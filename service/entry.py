@@ -19,7 +19,7 @@ def serve(
     """Start the API server: migrations first, then the dispatcher (local Ray unless RAY_ADDRESS is set)."""
     import uvicorn
 
-    from service.app import create_app
+    from service.api.app import create_app
     from service.settings import Settings
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

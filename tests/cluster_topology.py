@@ -13,8 +13,8 @@ import ray
 from fastapi.testclient import TestClient
 from ray.cluster_utils import Cluster
 
-from service import repo
-from service.app import create_app
+from service.api.app import create_app
+from service.db import repo
 from service.settings import Settings
 
 

@@ -51,7 +51,7 @@ def ray_session():
 def postgres_cluster():
     """A throwaway PostgreSQL cluster (Debian's `postgresql` binaries) for the whole session; skipped when the
     binaries are not installed."""
-    from service.localpg import pg_bin_dir, start_local_postgres
+    from service.local.postgres import pg_bin_dir, start_local_postgres
 
     if pg_bin_dir() is None:
         pytest.skip("PostgreSQL not installed (initdb/pg_ctl not on PATH nor in /usr/lib/postgresql/*/bin)")

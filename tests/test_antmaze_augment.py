@@ -222,7 +222,7 @@ def test_antmaze_pipeline_trains_hd_on_the_original_crl(tmp_path):
     from fastapi.testclient import TestClient
     from service_helpers import AUTH, settings_for, wait_for
 
-    from service.app import create_app
+    from service.api.app import create_app
 
     spec = {
         "kind": "pipeline",

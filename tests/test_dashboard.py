@@ -21,11 +21,11 @@ import uvicorn
 from fastapi.testclient import TestClient
 from service_helpers import AUTH, settings_for
 
-from service import repo
-from service.app import create_app
-from service.db import make_engine, session_factory
-from service.localserver import ROOT, free_port
-from service.models import JobStatus
+from service.api.app import create_app
+from service.db import repo
+from service.db.engine import make_engine, session_factory
+from service.db.models import JobStatus
+from service.local.server import ROOT, free_port
 from service.settings import Settings
 
 CHROMIUM = os.environ.get("SCOTS_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
@@ -192,8 +192,20 @@ def test_job_list_updates_live_then_job_page_shows_stages_chunks_logs_and_the_pl
     if SHOTS:
         page.screenshot(path=str(ROOT / "docs" / "dashboard-job.png"), full_page=True)
 
-    # datasets: the generated and the augmented dataset's metrics side by side
+    # the lineage: the augmented dataset <- the source dataset and the φ, stitcher and invdyn trained on it
     done = httpx.get(f"{server.url}/v1/jobs/{aug['id']}").json()
+    src = job["result"]["dataset_id"]
+    expect(page.locator("#lineage svg.lineage")).to_be_visible()
+    for role in ("source", "phi", "stitcher", "invdyn", "data"):
+        expect(page.locator(f'#lineage path.lineage-edge[data-role="{role}"]').first).to_be_attached()
+    expect(page.locator("#lineage-mismatch")).to_have_count(0)
+    page.goto(f"{server.url}/#/artifacts/{done['result']['dataset_id']}")
+    expect(page.locator("#lineage .lineage-node")).to_have_count(5)  # itself, the source, φ, stitcher, invdyn
+    page.locator(f'#lineage .lineage-node[data-artifact="{src}"] a.lineage-job').click()
+    expect(page).to_have_url(re.compile(f"#/jobs/{job_id}$"))  # each box links to the job that made it
+    expect(page.locator(".status").first).to_have_text("SUCCEEDED")
+
+    # datasets: the generated and the augmented dataset's metrics side by side
     page.goto(f"{server.url}/#/datasets?a={job['result']['dataset_id']}&b={done['result']['dataset_id']}")
     metrics = page.locator("#metrics")
     expect(metrics.locator("thead th")).to_have_count(3)
@@ -337,3 +349,115 @@ def test_a_refusal_answering_a_read_sent_before_the_token_is_not_shown(browser, 
             expect(pg.locator("#banner")).to_be_hidden()
         finally:
             ctx.close()
+
+
+def seed_compare(server) -> dict[str, str]:
+    """Four evaluations of one agent (seeds 0, 1 under 10 and 50 episodes per task), each behind a train job with
+    a loss curve; returns name -> job id."""
+    from scots_core.evaluate import evaluation_plan
+
+    fps = {n: evaluation_plan(None, "pointmaze-medium-v0", 1000, 1000, episodes=n).fingerprint for n in (10, 50)}
+    engine = make_engine(Settings(data_dir=server.data_dir, token=TOKEN).db_url)
+    ids = {}
+    try:
+        with session_factory(engine)() as s, s.begin():
+            for episodes, fp in fps.items():
+                for seed in (0, 1):
+                    name = f"cmp:{episodes}:{seed}"
+                    train, _ = repo.create_job(
+                        s, "train", {"agent": "dash-cmp", "seed": seed}, name + ":t", name + ":t"
+                    )
+                    repo.transition(s, train.id, [JobStatus.PENDING], JobStatus.SUCCEEDED, "seeded")
+                    repo.append_metrics(
+                        s, train.id, [("train/loss", step, 1.0 / (step + 1 + seed)) for step in range(5)]
+                    )
+                    ck = repo.add_artifact(s, train.id, "checkpoint", "agent.pt", f"{name}/agent.pt", "0" * 64, 1, {})
+                    spec = {"checkpoint_id": ck.id, "episodes": episodes, "seed": 1000 + seed}
+                    ev, _ = repo.create_job(s, "evaluate", spec, name, name)
+                    repo.transition(s, ev.id, [JobStatus.PENDING], JobStatus.SUCCEEDED, "seeded")
+                    params = {"agent": "dash-cmp", "seed": seed, "checkpoint_id": ck.id, "eval.episodes": episodes}
+                    repo.write_params(
+                        s, ev.id, params | {"eval.fingerprint": fp["hash"], "eval.fingerprint_fields": fp["fields"]}
+                    )
+                    tasks = [(f"eval/task{t}/success", 0, (t + seed) / 10) for t in range(1, 6)]
+                    repo.append_metrics(s, ev.id, [("eval/success", 0, 0.3 + seed / 10), *tasks])
+                    ids[name] = ev.id
+    finally:
+        engine.dispose()
+    return ids
+
+
+@needs_browser
+def test_compare_view_from_the_jobs_list_and_from_a_table_cell(page, server):
+    ids = seed_compare(server)
+    page.goto(server.url + "/#/jobs?kind=evaluate")
+    for name in ("cmp:10:0", "cmp:50:0"):
+        page.locator(f'#jobs tr[data-job="{ids[name]}"] input.pick').check()
+    expect(page.locator("#compare-selected")).to_have_text("Compare selected (2)")
+    page.click("#compare-selected")
+    expect(page).to_have_url(re.compile("#/compare\\?ids="))
+    # the configs, differences only: the episodes and the checkpoint, not the seed they share
+    config = page.locator("#compare-config")
+    expect(config.locator('tr[data-key="episodes"] td').nth(1)).to_have_text("10")
+    expect(config.locator('tr[data-key="episodes"] td').nth(2)).to_have_text("50")
+    expect(config.locator('tr[data-key="seed"]')).to_have_count(0)
+    # every task's success, per run
+    tasks = page.locator("#compare-tasks")
+    expect(tasks.locator("tbody tr")).to_have_count(6)  # 5 tasks and the overall row
+    expect(tasks.locator('tr[data-task="3"] td').nth(1)).to_have_text("0.3000")
+    # the training curves of the train job behind each evaluation, overlaid
+    expect(page.locator('#compare-curves svg.curve[data-metric="train/loss"] polyline.curve-line')).to_have_count(2)
+    # the fingerprints: the differing field is named
+    expect(page.locator("#fingerprint-summary")).to_contain_text("differ in episodes")
+    expect(page.locator('#compare-fingerprints tr.differs[data-field="episodes"]')).to_have_count(1)
+
+    # a table cell's runs: the seeds of one protocol
+    page.goto(server.url + "/#/results?metric=eval/success&group_by=agent&filter=agent=dash-cmp&kind=evaluate")
+    expect(page.locator("#results tbody tr")).to_have_count(2)
+    page.locator("#results tbody tr", has_text="episodes=50").locator("a.compare-cell").click()
+    expect(page).to_have_url(re.compile("#/compare\\?ids="))
+    expect(page.locator("h2")).to_have_text("Compare 2 runs")
+    expect(page.locator('#compare-config tr[data-key="seed"]')).to_have_count(1)
+    expect(page.locator("#fingerprint-summary")).to_have_text("One protocol fingerprint for all of them")
+    assert set(page.url.split("ids=")[1].split(",")) == {ids["cmp:50:0"], ids["cmp:50:1"]}
+
+
+@needs_browser
+def test_a_sweep_page_shows_which_cells_were_reused_and_the_jobs_list_pages_on_the_server(page, server):
+    engine = make_engine(Settings(data_dir=server.data_dir, token=TOKEN).db_url)
+    try:
+        with session_factory(engine)() as s, s.begin():
+            old, _ = repo.create_job(s, "sweep", {"kind": "sweep"}, "sw", "dash:sweep")
+            new, _ = repo.create_job(s, "sweep", {"kind": "sweep"}, "sw", "dash:sweep#2")
+            kept, _ = repo.create_job(s, "generate", {"seeded": True}, "g0", "dash:sweep/0", old.id)
+            failed, _ = repo.create_job(s, "generate", {"seeded": True}, "g1", "dash:sweep/1", old.id)
+            rerun, _ = repo.create_job(s, "generate", {"seeded": True}, "g1", "dash:sweep#2/1", new.id)
+            for j, to in ((kept, JobStatus.SUCCEEDED), (failed, JobStatus.FAILED), (rerun, JobStatus.SUCCEEDED)):
+                repo.transition(s, j.id, [JobStatus.PENDING], to, "seeded")
+            repo.add_sweep_member(s, old.id, 0, kept.id, False)
+            repo.add_sweep_member(s, old.id, 1, failed.id, False)
+            repo.add_sweep_member(s, new.id, 0, kept.id, True)
+            repo.add_sweep_member(s, new.id, 1, rerun.id, False)
+            for i in range(120):  # enough jobs for three pages
+                repo.create_job(s, "generate", {"seeded": True}, f"p{i}", f"dash:page:{i}")
+            new_id, kept_id, rerun_id, old_id = new.id, kept.id, rerun.id, old.id
+    finally:
+        engine.dispose()
+    page.goto(f"{server.url}/#/jobs/{new_id}")
+    expect(page.locator("#reuse-summary")).to_have_text(
+        "1 of 2 cells reused from earlier succeeded jobs; 1 run by this sweep"
+    )
+    expect(page.locator(f'#children tr[data-child="{kept_id}"]')).to_have_attribute("data-reused", "true")
+    expect(page.locator(f'#children tr[data-child="{kept_id}"] td.source')).to_contain_text(old_id)
+    expect(page.locator(f'#children tr[data-child="{rerun_id}"] td.source')).to_have_text("run by this sweep")
+
+    page.goto(server.url + "/#/jobs?kind=generate")
+    expect(page.locator("#jobs tbody tr")).to_have_count(50)
+    expect(page.locator("#page-info")).to_have_text("page 1, 50 jobs")
+    first = page.locator("#jobs tbody tr").first.get_attribute("data-job")
+    page.click("#next-page")
+    expect(page.locator("#page-info")).to_have_text("page 2, 50 jobs")
+    expect(page.locator(f'#jobs tr[data-job="{first}"]')).to_have_count(0)
+    page.click("#prev-page")
+    expect(page.locator("#page-info")).to_have_text("page 1, 50 jobs")
+    expect(page.locator("#jobs tbody tr").first).to_have_attribute("data-job", first)

@@ -12,7 +12,7 @@ import httpx
 import pytest
 
 from scots_core.datasets import save_npz
-from service.localserver import BIN, ROOT, local_server
+from service.local.server import BIN, ROOT, local_server
 
 
 def run_client(*args: str, env: dict[str, str], check: bool = True) -> subprocess.CompletedProcess:
@@ -109,7 +109,7 @@ def test_a_server_that_loses_its_port_during_start_up_is_started_on_another(tmp_
     helper sees "address already in use" and starts the server again on a fresh port."""
     import socket
 
-    from service import localserver
+    from service.local import server as localserver
 
     taken = socket.socket()
     taken.bind(("127.0.0.1", 0))

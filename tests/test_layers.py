@@ -60,3 +60,31 @@ def test_the_client_imports_no_server_code():
     assert own == set(), own
     for heavy in ("fastapi", "sqlalchemy", "ray", "torch"):
         assert heavy not in {m.split(".")[0] for m in _imports(ROOT / "service" / "client.py")}
+
+
+def _room(module: str) -> str:
+    """service.jobs.plans.train -> jobs; service.settings -> settings; the package itself -> ''."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def test_the_service_rooms_import_downward_only():
+    """service.db imports no other room, service.jobs only the database, the local harness no server code:
+    the API sits on the job domain, which sits on the database."""
+    graph = _graph("service")
+    assert {"service.db.repo", "service.jobs.pipeline", "service.api.app", "service.local.demo"} <= set(graph)
+    allowed = {
+        "db": set(),
+        "jobs": {"db", "settings"},
+        "local": set(),
+        "api": {"db", "jobs", "dashboard", "settings", ""},
+    }
+    seen = set()
+    for module, deps in graph.items():
+        room = _room(module)
+        if room in allowed:
+            foreign = {_room(d) for d in deps} - {room} - allowed[room]
+            assert not foreign, f"{module} imports the rooms {sorted(foreign)}"
+            seen.add(room)
+    assert seen == set(allowed)
+    assert _cycles(graph) == []

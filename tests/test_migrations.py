@@ -6,9 +6,9 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import inspect
 
-from service.db import make_engine
-from service.migrate import alembic_config
-from service.models import Base
+from service.db.engine import make_engine
+from service.db.migrate import alembic_config
+from service.db.models import Base
 
 
 def test_single_head():

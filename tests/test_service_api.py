@@ -14,10 +14,11 @@ from fastapi.testclient import TestClient
 from service_helpers import AUTH, settings_for
 
 from scots_core.datasets import save_npz
-from service import repo, results
-from service.app import create_app
-from service.models import JobStatus
-from service.schemas import AugmentJob, TrainJob, spec_hash
+from service.api.app import create_app
+from service.db import repo
+from service.db.models import JobStatus
+from service.jobs import results
+from service.jobs.schemas import AugmentJob, TrainJob, spec_hash
 
 # every test runs on SQLite and on PostgreSQL (skipped where PostgreSQL is not installed)
 pytestmark = pytest.mark.usefixtures("db_backend")
@@ -217,7 +218,7 @@ def test_logs_offset(client):
     "path", sorted((Path(__file__).parent.parent / "examples").glob("*.yaml")), ids=lambda p: p.name
 )
 def test_every_example_spec_validates(path):
-    from service.schemas import JobRequest, PipelineJob, SweepJob
+    from service.jobs.schemas import JobRequest, PipelineJob, SweepJob
 
     body = yaml.safe_load(path.read_text())
     req = JobRequest.model_validate({"spec": body})
@@ -279,7 +280,7 @@ def test_a_failed_or_cancelled_spec_is_resubmitted_as_a_new_attempt(client):
 
 
 def test_a_resubmitted_sweep_gets_children_of_its_own(client):
-    from service.dispatcher import Dispatcher
+    from service.jobs.dispatcher import Dispatcher
 
     factory = client.app.state.session_factory
     disp = Dispatcher(client.app.state.settings, factory)

@@ -16,10 +16,10 @@ from scots_core.augment import augment
 from scots_core.config import augment_spec
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.metrics import MetricsConfig
-from service import repo
-from service.app import create_app
-from service.dispatcher import Dispatcher
-from service.models import ChunkStatus
+from service.api.app import create_app
+from service.db import repo
+from service.db.models import ChunkStatus
+from service.jobs.dispatcher import Dispatcher
 
 pytestmark = pytest.mark.usefixtures("ray_session")
 
@@ -39,7 +39,7 @@ def served(tmp_path):
 def artifact_path(client, art_id):
     data_dir = client.app.state.settings.data_dir.resolve()
     with client.app.state.session_factory() as s:
-        from service.models import Artifact
+        from service.db.models import Artifact
 
         return data_dir / s.get(Artifact, art_id).path
 

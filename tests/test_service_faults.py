@@ -7,11 +7,11 @@ import pytest
 from fastapi.testclient import TestClient
 from service_helpers import AUTH, settings_for
 
-from service import repo
-from service.app import create_app
-from service.dispatcher import Dispatcher
-from service.models import JobStatus
-from service.schemas import SweepJob
+from service.api.app import create_app
+from service.db import repo
+from service.db.models import JobStatus
+from service.jobs.dispatcher import Dispatcher
+from service.jobs.schemas import SweepJob
 
 # every test runs on SQLite and on PostgreSQL (skipped where PostgreSQL is not installed)
 pytestmark = pytest.mark.usefixtures("db_backend")

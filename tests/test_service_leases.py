@@ -14,10 +14,10 @@ import pytest
 from fastapi.testclient import TestClient
 from service_helpers import AUTH, settings_for
 
-from service import repo
-from service.app import create_app
-from service.dispatcher import Dispatcher
-from service.models import Chunk, ChunkStatus, JobStatus
+from service.api.app import create_app
+from service.db import repo
+from service.db.models import Chunk, ChunkStatus, JobStatus
+from service.jobs.dispatcher import Dispatcher
 
 # every test runs on SQLite and on PostgreSQL (skipped where PostgreSQL is not installed)
 pytestmark = pytest.mark.usefixtures("db_backend")
@@ -67,7 +67,7 @@ def test_a_lease_is_committed_before_its_task_is_submitted(client, monkeypatch):
             seen.append([(c.status, c.attempts) for c in repo.chunks_of(s, job)])
         return object()
 
-    monkeypatch.setattr("service.dispatcher.submit", submit)
+    monkeypatch.setattr("service.jobs.dispatcher.submit", submit)
     monkeypatch.setattr(disp, "cluster_resources", lambda: (1.0, 1.0, 0.0))
     disp._submit_pending_chunks()
     assert len(seen) == 2  # 1 CPU, 0.5 per chunk
@@ -95,7 +95,7 @@ def test_a_gpu_task_waits_pending_for_its_gpu_share(tmp_path, monkeypatch, devic
             asked.append((task, num_gpus))
             return object()
 
-        monkeypatch.setattr("service.dispatcher.submit", submit)
+        monkeypatch.setattr("service.jobs.dispatcher.submit", submit)
         monkeypatch.setattr(disp, "cluster_resources", lambda: (4.0, 4.0, 1.0))
         disp._submit_pending_chunks()
         status = lambda: [c["status"] for c in client.get(f"/v1/jobs/{job}/chunks").json()]  # noqa: E731
@@ -191,7 +191,7 @@ def test_verify_recomputes_an_artifacts_sha256(client, stitch_small, tmp_path, m
 
 def test_a_job_succeeds_before_its_parts_are_removed(client, monkeypatch):
     """The dispatcher removes a job's parts after its SUCCEEDED commit, never inside the chunk."""
-    from service import plans
+    from service.jobs import plans
 
     job, _ = _started_job(client)
     disp = _dispatcher(client)

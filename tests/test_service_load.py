@@ -17,10 +17,11 @@ import pytest
 from fastapi.testclient import TestClient
 from service_helpers import AUTH, TOKEN, settings_for
 
-from service import repo, results
-from service.app import create_app
-from service.localserver import local_server
-from service.models import JobStatus
+from service.api.app import create_app
+from service.db import repo
+from service.db.models import JobStatus
+from service.jobs import results
+from service.local.server import local_server
 
 GEN = {"kind": "generate", "dataset": "pointmaze-medium-stitch-v0", "episodes": 4, "seed": 0, "chunk_episodes": 2}
 

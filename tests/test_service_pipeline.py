@@ -11,8 +11,8 @@ import yaml
 from fastapi.testclient import TestClient
 from service_helpers import AUTH, settings_for, wait_for
 
-from service.app import create_app
-from service.schemas import SweepJob
+from service.api.app import create_app
+from service.jobs.schemas import SweepJob
 
 pytestmark = pytest.mark.usefixtures("ray_session")
 
@@ -199,3 +199,79 @@ def test_train_and_evaluate_jobs_reject_bad_references(served):
     )
     assert r.status_code == 422 and "train_overrides" in r.json()["detail"]
     assert served.get("/v1/jobs").json()["jobs"] == []  # nothing was stored
+
+
+def _evaluation(client, pipeline_id: str, agent: str, augmented: bool) -> dict:
+    for job in _children(client, pipeline_id):
+        if job["kind"] != "evaluate":
+            continue
+        ck = client.get(f"/v1/artifacts/{job['spec']['checkpoint_id']}").json()
+        train = client.get(f"/v1/jobs/{ck['job_id']}").json()
+        data = [client.get(f"/v1/artifacts/{i}").json() for i in train["spec"]["dataset_ids"]]
+        if ck["meta"]["agent"] == agent and any("source_dataset_id" in d["meta"] for d in data) == augmented:
+            return job
+    raise AssertionError(f"no evaluation of {agent} augmented={augmented}")
+
+
+def test_a_results_lineage_reaches_the_generated_dataset_with_every_hash(paper_table):
+    """HD on SCoTS data: evaluation <- HD checkpoint <- (augmented dataset <- source, φ, stitcher, invdyn <-
+    source) + source + the controller checkpoint <- source; every node names the job that made it."""
+    client, done, _, _ = paper_table
+    pipeline = client.get(f"/v1/jobs/{done['children'][0]}").json()
+    ev = _evaluation(client, pipeline["id"], "hd", True)
+    report = next(a for a in client.get("/v1/artifacts", params={"job_id": ev["id"]}).json() if a["kind"] == "eval")
+    graph = client.get(f"/v1/artifacts/{report['id']}/lineage").json()
+    nodes = {n["id"]: n for n in graph["nodes"]}
+    assert graph["roots"] == [report["id"]] and not graph["truncated"]
+    assert all(not n["missing"] for n in nodes.values())
+    roles = {(nodes[e["source"]]["kind"], e["role"], nodes[e["target"]]["kind"]) for e in graph["edges"]}
+    assert roles == {
+        ("checkpoint", "agent", "eval"),
+        ("dataset", "data", "checkpoint"),  # HD's training data, and each model's
+        ("checkpoint", "controller", "checkpoint"),
+        ("dataset", "source", "dataset"),
+        ("checkpoint", "phi", "dataset"),
+        ("checkpoint", "stitcher", "dataset"),
+        ("checkpoint", "invdyn", "dataset"),
+    }
+    by_job = {n["job_kind"] for n in nodes.values()}
+    assert by_job == {"evaluate", "train", "augment", "generate"}
+    for n in nodes.values():  # every node links to the job that made it, and the hash is that artefact's
+        art = client.get(f"/v1/artifacts/{n['id']}").json()
+        assert n["sha256"] == art["sha256"] and n["job_id"] == art["job_id"]
+    assert all(e["sha256_matches"] is True and e["recorded_sha256"] == nodes[e["source"]]["sha256"]
+               for e in graph["edges"])  # fmt: skip
+    generated = [n for n in nodes.values() if n["job_kind"] == "generate"]
+    assert [n["kind"] for n in generated] == ["dataset"]
+    # a job's lineage is its artefacts' (the report and its plot)
+    by_job_graph = client.get(f"/v1/jobs/{ev['id']}/lineage").json()
+    assert set(by_job_graph["roots"]) == {
+        a["id"] for a in client.get("/v1/artifacts", params={"job_id": ev["id"]}).json()
+    }
+    assert {n["id"] for n in by_job_graph["nodes"]} == set(nodes) | set(by_job_graph["roots"])
+    assert client.get("/v1/artifacts/nope/lineage").status_code == 404
+    assert client.get("/v1/jobs/nope/lineage").status_code == 404
+
+    # an input replaced since it was used shows as a mismatch; records without inputs get them derived
+    from service.db.models import Artifact
+
+    source = generated[0]["id"]
+    factory = client.app.state.session_factory
+    with factory.begin() as s:
+        s.get(Artifact, source).sha256 = "0" * 64
+        art = s.get(Artifact, report["id"])
+        art.meta = {k: v for k, v in art.meta.items() if k != "inputs"}
+    try:
+        graph2 = client.get(f"/v1/artifacts/{report['id']}/lineage").json()
+        assert {n["id"] for n in graph2["nodes"]} == set(nodes)
+        into_eval = [e for e in graph2["edges"] if e["target"] == report["id"]]
+        assert [(e["role"], e["recorded_sha256"], e["sha256_matches"]) for e in into_eval] == [("agent", None, None)]
+        from_source = [e for e in graph2["edges"] if e["source"] == source]
+        assert from_source and all(e["sha256_matches"] is False for e in from_source)
+    finally:
+        with factory.begin() as s:
+            s.get(Artifact, source).sha256 = generated[0]["sha256"]
+            s.get(Artifact, report["id"]).meta = {
+                **s.get(Artifact, report["id"]).meta,
+                "inputs": report["meta"]["inputs"],
+            }

@@ -11,8 +11,8 @@ import ray
 from fastapi.testclient import TestClient
 from service_helpers import AUTH, settings_for, wait_for
 
-from service import repo
-from service.app import create_app
+from service.api.app import create_app
+from service.db import repo
 from workers.tasks import TASKS
 
 pytestmark = pytest.mark.usefixtures("ray_session")
@@ -88,7 +88,7 @@ def test_every_chunk_kind_run_back_to_back_and_overlapping(tmp_path, clean, monk
         overlapping = [ray_tasks.submit(task, kwargs, cpus, *args, **kw) for _ in range(2)]  # at the same time
         return both.remote(*overlapping)
 
-    monkeypatch.setattr("service.dispatcher.submit", three_runs)
+    monkeypatch.setattr("service.jobs.dispatcher.submit", three_runs)
     with TestClient(create_app(settings_for(tmp_path, start_dispatcher=True))) as c:
         assert _chain(c) == clean
         assert all(a == 1 for runs in _attempts(c).values() for a in runs)  # no run of any chunk failed

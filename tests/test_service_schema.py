@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis.errors import Unsatisfiable
 from service_helpers import AUTH, TOKEN
 
-from service.localserver import local_server
+from service.local.server import local_server
 
 schemathesis = pytest.importorskip("schemathesis", reason="schemathesis not installed (the dev extra)")
 from schemathesis import GenerationMode, checks  # noqa: E402

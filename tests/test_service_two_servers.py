@@ -11,11 +11,11 @@ import httpx
 import pytest
 from service_helpers import AUTH, TOKEN
 
-from service import repo
-from service.db import make_engine, session_factory
-from service.dispatcher import LOCK_NAME
-from service.localserver import local_server
-from service.models import Chunk
+from service.db import repo
+from service.db.engine import make_engine, session_factory
+from service.db.models import Chunk
+from service.jobs.dispatcher import LOCK_NAME
+from service.local.server import local_server
 
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("db_backend")]
 

@@ -12,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 from service_helpers import AUTH, TOKEN, settings_for
 
-from service.app import create_app
+from service.api.app import create_app
 
 NAME = "pointmaze-medium-stitch-v0.npz"
 BOUNDARY = b"scotsboundary"
@@ -115,7 +115,7 @@ def test_zip_bombs_and_forged_headers_are_refused_before_loading(tmp_path):
 
 def test_out_of_memory_while_loading_is_a_413(tmp_path, monkeypatch, stitch_small):
     from scots_core.datasets import save_npz
-    from service import uploads
+    from service.api import uploads
 
     def no_memory(path):
         raise MemoryError

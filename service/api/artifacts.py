@@ -12,11 +12,12 @@ from fastapi.responses import FileResponse
 from sqlalchemy import select
 
 from scots_core.augment import sha256_file
-from service import uploads
+from service.api import uploads
 from service.api.deps import AuthDep, SessionDep, SettingsDep, require_read_token
-from service.models import Artifact
-from service.public import public_json
-from service.schemas import ArtifactOut
+from service.api.public import public_json
+from service.db.models import Artifact
+from service.jobs import lineage
+from service.jobs.schemas import ArtifactOut, LineageOut
 
 router = APIRouter(prefix="/v1", tags=["artifacts"], dependencies=[Depends(require_read_token)])
 
@@ -115,6 +116,13 @@ def get_artifact(artifact_id: str, session: SessionDep, settings: SettingsDep, v
         path = (root / art.path).resolve()
         out.verified = path.is_file() and root in path.parents and sha256_file(path) == art.sha256
     return out
+
+
+@router.get("/artifacts/{artifact_id}/lineage", response_model=LineageOut)
+def artifact_lineage(artifact_id: str, session: SessionDep) -> LineageOut:
+    """What the artefact was computed from: every upstream artefact (dataset, φ, stitcher, inverse dynamics,
+    augmented dataset, agent, controller) with the job that made it, and each input's content hash when used."""
+    return LineageOut.model_validate(lineage.lineage(session, [_artifact(session, artifact_id)]))
 
 
 @router.get(

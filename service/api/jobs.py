@@ -12,13 +12,15 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, R
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel
+from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service import repo, submission
 from service.api.deps import AuthDep, SessionDep, SettingsDep, require_read_token
-from service.models import Job, JobStatus
-from service.public import public_json, public_text
-from service.schemas import ChunkOut, JobList, JobOut, JobRequest, LogsOut, StageProgress
+from service.api.public import public_json, public_text
+from service.db import repo
+from service.db.models import Artifact, Job, JobStatus
+from service.jobs import lineage, preview, submission
+from service.jobs.schemas import ChunkOut, DryRunOut, JobList, JobOut, JobRequest, LineageOut, LogsOut, StageProgress
 from service.settings import Settings
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(require_read_token)])
@@ -31,14 +33,18 @@ def to_out(
     data_dir: Path,
     progress: dict[str, dict[str, int]] | None = None,
     children: list[str] | None = None,
+    reused: list[str] | None = None,
 ) -> JobOut:
-    """`job`: a Job or a row with its columns; `progress` and `children` are read with `session` unless given."""
+    """`job`: a Job or a row with its columns; `progress`, `children` and `reused` are read with `session`
+    unless given."""
     if progress is None:
         assert session is not None
         progress = repo.stage_progress(session, job.id)
     if children is None:
         assert session is not None
         children = repo.children_ids_of(session, [job.id]).get(job.id, []) if job.kind in PARENT_KINDS else []
+    if reused is None:
+        reused = repo.reused_ids_of(session, [job.id]).get(job.id, []) if session and job.kind == "sweep" else []
     return JobOut(
         id=job.id,
         kind=job.kind,
@@ -53,6 +59,7 @@ def to_out(
         started_at=job.started_at,
         finished_at=job.finished_at,
         children=children if job.kind in PARENT_KINDS else [],
+        reused=reused,
     )
 
 
@@ -61,13 +68,17 @@ def json_response(model: BaseModel, status_code: int = 200) -> Response:
     return Response(model.model_dump_json(), status_code=status_code, media_type="application/json")
 
 
-@router.post("", response_model=JobOut, status_code=201)
+@router.post("", response_model=JobOut | DryRunOut, status_code=201)
 def create_job(
     body: JobRequest,
     session: SessionDep,
     settings: SettingsDep,
     _: AuthDep,
     response: Response,
+    dry_run: Annotated[
+        bool,
+        Query(description="Store nothing; answer (200) the cells the spec expands to, the reused ones, an estimate"),
+    ] = False,
     idempotency_key: Annotated[
         str | None,
         Header(
@@ -76,7 +87,7 @@ def create_job(
             description="Returns the job submitted under this key, whatever its state (default: kind + config hash)",
         ),
     ] = None,
-) -> JobOut:
+) -> JobOut | DryRunOut:
     """Submit a job (201), or get the one already submitted (200).
 
     - An explicit Idempotency-Key returns the job submitted under it, whatever its state; the same key with a
@@ -86,9 +97,20 @@ def create_job(
       new attempt; the earlier one stays as it ended, and the new job's log names it).
     - A sweep is validated whole (every child spec, and at most SCOTS_MAX_SWEEP_CHILDREN children) before
       anything is stored; a bad child is a 422 naming the grid point and the field.
+    - A sweep's cell whose spec (kind + config hash) already SUCCEEDED reuses that job: resubmitting a sweep
+      whose children partly failed runs only the failed and cancelled cells again.
+    - `?dry_run=true` stores nothing and answers 200 with the cells, the reused ones and a core-hours estimate.
     """
     # API docs: resubmitting a FAILED/CANCELLED spec without an Idempotency-Key starts a new attempt; with one,
     # the existing job comes back (see submission.submit_request).
+    if dry_run:
+        try:
+            out = preview.preview(session, body.spec, settings.max_sweep_children, settings.task_cpus)
+        except submission.InvalidSpec as exc:
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
+        session.rollback()
+        response.status_code = 200
+        return DryRunOut.model_validate(out)
     try:
         job, created = submission.submit_request(session, body.spec, idempotency_key, settings.max_sweep_children)
     except submission.InvalidSpec as exc:
@@ -123,7 +145,11 @@ def list_jobs(
     ids = [j.id for j in jobs]
     progress = repo.stage_progress_of(session, ids)
     children = repo.children_ids_of(session, [j.id for j in jobs if j.kind in PARENT_KINDS])
-    out = [to_out(session, j, settings.data_dir, progress.get(j.id, {}), children.get(j.id, [])) for j in jobs]
+    reused = repo.reused_ids_of(session, [j.id for j in jobs if j.kind == "sweep"])
+    out = [
+        to_out(session, j, settings.data_dir, progress.get(j.id, {}), children.get(j.id, []), reused.get(j.id, []))
+        for j in jobs
+    ]
     return JobList(jobs=out, next_page_token=token)
 
 
@@ -142,10 +168,13 @@ def read_job(factory: sessionmaker[Session], job_id: str, data_dir: Path) -> Job
         return None
     row, progress = found
     children: list[str] = []
+    reused: list[str] = []
     if row.kind in PARENT_KINDS:
         with factory() as session:
             children = repo.children_ids_of(session, [row.id]).get(row.id, [])
-    return to_out(None, row, data_dir, progress, children)
+            if row.kind == "sweep":
+                reused = repo.reused_ids_of(session, [row.id]).get(row.id, [])
+    return to_out(None, row, data_dir, progress, children, reused)
 
 
 @router.get("/{job_id}", response_model=JobOut)
@@ -157,6 +186,15 @@ async def get_job(job_id: str, request: Request) -> Response:
     if out is None:
         raise HTTPException(404, f"no job '{job_id}'")
     return json_response(out)
+
+
+@router.get("/{job_id}/lineage", response_model=LineageOut)
+def job_lineage(job_id: str, session: SessionDep) -> LineageOut:
+    """What a job's artefacts (an evaluation's report: a result) were computed from, as
+    `/v1/artifacts/{id}/lineage` gives it for each of them."""
+    _job_or_404(session, job_id)
+    roots = list(session.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.created_at)))
+    return LineageOut.model_validate(lineage.lineage(session, roots))
 
 
 @router.get("/{job_id}/chunks", response_model=list[ChunkOut])

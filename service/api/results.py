@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
-from service import results
 from service.api.deps import SessionDep, require_read_token
-from service.schemas import RunList
+from service.jobs import results
+from service.jobs.schemas import RunList
 
 router = APIRouter(prefix="/v1/results", tags=["results"], dependencies=[Depends(require_read_token)])
 
@@ -33,6 +33,24 @@ def list_results(
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from exc
     return RunList(runs=runs, next_page_token=token)
+
+
+@router.get("/compare")
+def compare(
+    session: SessionDep,
+    ids: Annotated[str, Query(description="Comma-separated job ids (at most 50)")],
+) -> dict[str, Any]:
+    """Runs side by side: the config fields that differ, per-task success with every run's value, the training
+    curves and the evaluation fingerprints' differing fields."""
+    wanted = list(dict.fromkeys(i.strip() for i in ids.split(",") if i.strip()))
+    if not wanted:
+        raise HTTPException(422, "ids: give at least one job id")
+    if len(wanted) > results.MAX_COMPARE:
+        raise HTTPException(422, f"ids: {len(wanted)} runs is more than the {results.MAX_COMPARE} one comparison takes")
+    try:
+        return results.compare_runs(session, wanted)
+    except KeyError as exc:
+        raise HTTPException(404, f"ids: no job '{exc.args[0]}'") from exc
 
 
 @router.get(

@@ -15,7 +15,7 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from service.api.deps import require_read_token
-from service.schemas import ERROR_RESPONSES
+from service.jobs.schemas import ERROR_RESPONSES
 
 STATIC = Path(__file__).resolve().parent / "static"
 MAX_SPEC_BYTES = 1 << 20

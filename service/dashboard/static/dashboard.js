@@ -89,10 +89,13 @@ function flatten(obj, prefix = "", out = {}) {
 }
 
 // --- jobs ---------------------------------------------------------------------------------------------
+const PAGE = 50; // jobs per page, paginated on the server (keyset tokens)
 function jobsView(params) {
   const f = { kind: params.get("kind") || "", status: params.get("status") || "", sweep: params.get("sweep") || "" };
   const table = h("tbody");
   const err = h("div");
+  const selected = new Set();
+  const tokens = [params.get("page") || ""]; // the page tokens walked so far; the last is the page shown
   const input = (name, options) => options
     ? h("select", { name }, options.map((o) => h("option", { value: o, selected: o === f[name] }, o || "(any)")))
     : h("input", { name, value: f[name], placeholder: "job id", size: 24 });
@@ -105,18 +108,41 @@ function jobsView(params) {
   h("label", {}, "status", input("status", ["", "PENDING", "RUNNING", "SUCCEEDED", "FAILED", "CANCELLED"])),
   h("label", {}, "sweep", input("sweep")),
   h("button", { type: "submit" }, "Filter"));
-  view.append(h("h2", {}, "Jobs"), form, err, h("table", { id: "jobs" },
-    h("thead", {}, h("tr", {}, ["id", "kind", "status", "progress", "message", "created", "finished"].map((c) => h("th", {}, c)))),
-    table));
+  const compareBtn = h("button", { id: "compare-selected", disabled: true, onclick: () => {
+    location.hash = "#/compare?ids=" + [...selected].join(",");
+  } }, "Compare selected");
+  const prev = h("button", { id: "prev-page", disabled: true, onclick: () => { tokens.pop(); load(); } }, "Previous page");
+  const next = h("button", { id: "next-page", disabled: true }, "Next page");
+  let nextToken = null;
+  next.addEventListener("click", () => { if (nextToken) { tokens.push(nextToken); load(); } });
+  const pageInfo = h("span", { class: "muted", id: "page-info" });
+  view.append(h("h2", {}, "Jobs"), form, err,
+    h("div", { class: "filters" }, compareBtn, prev, next, pageInfo),
+    h("table", { id: "jobs" },
+      h("thead", {}, h("tr", {}, ["", "id", "kind", "status", "progress", "message", "created", "finished"].map((c) => h("th", {}, c)))),
+      table));
   let running = true;
   let last = 0;
+  function pick(id, on) {
+    if (on) selected.add(id); else selected.delete(id);
+    compareBtn.disabled = selected.size < 1;
+    compareBtn.textContent = `Compare selected (${selected.size})`;
+  }
   async function load() {
-    const q = new URLSearchParams({ limit: "100" });
+    const q = new URLSearchParams({ limit: String(PAGE) });
     for (const [k, v] of Object.entries(f)) if (v) q.set(k, v);
+    const tok = tokens[tokens.length - 1];
+    if (tok) q.set("page_token", tok);
     try {
-      const { jobs } = await api("/v1/jobs?" + q);
+      const { jobs, next_page_token } = await api("/v1/jobs?" + q);
       err.replaceChildren();
+      nextToken = next_page_token;
+      next.disabled = !next_page_token;
+      prev.disabled = tokens.length < 2;
+      pageInfo.textContent = `page ${tokens.length}, ${jobs.length} jobs`;
       table.replaceChildren(...jobs.map((j) => h("tr", { "data-job": j.id },
+        h("td", {}, h("input", { type: "checkbox", class: "pick", "aria-label": "select " + j.id, checked: selected.has(j.id),
+          onchange: (ev) => pick(j.id, ev.target.checked) })),
         h("td", {}, jobLink(j.id)), h("td", {}, j.kind), h("td", {}, statusEl(j.status)),
         h("td", {}, progressEl(j.progress)), h("td", {}, j.message), h("td", {}, fmtTime(j.created_at)),
         h("td", {}, fmtTime(j.finished_at)))));
@@ -129,12 +155,158 @@ function jobsView(params) {
   every(1000, () => { if (running || Date.now() - last > 5000) load(); });
 }
 
+// --- lineage ------------------------------------------------------------------------------------------
+// inputs on the left, the artefact asked about on the right; each box links to its artefact and its job
+function lineageEl(graph) {
+  if (!graph.nodes.length) return h("span", { class: "muted" }, "no artefacts");
+  const depth = {};
+  graph.roots.forEach((r) => { depth[r] = 0; });
+  for (let changed = true, guard = 0; changed && guard < 100; guard++) {
+    changed = false;
+    for (const e of graph.edges) {
+      const d = (depth[e.target] ?? 0) + 1;
+      if ((depth[e.source] ?? -1) < d) { depth[e.source] = d; changed = true; }
+    }
+  }
+  const maxD = Math.max(0, ...Object.values(depth));
+  const cols = {};
+  for (const n of graph.nodes) (cols[depth[n.id] ?? 0] ||= []).push(n);
+  const BW = 200, BH = 54, GX = 70, GY = 16, P = 8;
+  const pos = {};
+  let rows = 0;
+  for (const [d, list] of Object.entries(cols)) {
+    list.forEach((n, i) => { pos[n.id] = { x: P + (maxD - d) * (BW + GX), y: P + i * (BH + GY) }; });
+    rows = Math.max(rows, list.length);
+  }
+  const W = 2 * P + (maxD + 1) * BW + maxD * GX, H = 2 * P + rows * (BH + GY) - GY;
+  const ns = "http://www.w3.org/2000/svg";
+  const s = (tag, attrs, text) => {
+    const el = document.createElementNS(ns, tag);
+    for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, v);
+    if (text !== undefined) el.textContent = text;
+    return el;
+  };
+  const svg = s("svg", { class: "lineage", width: W, height: H, viewBox: `0 0 ${W} ${H}`, role: "img" });
+  for (const e of graph.edges) {
+    const a = pos[e.source], b = pos[e.target];
+    if (!a || !b) continue;
+    const x1 = a.x + BW, y1 = a.y + BH / 2, x2 = b.x, y2 = b.y + BH / 2;
+    const bad = e.sha256_matches === false;
+    const line = s("path", { class: "lineage-edge" + (bad ? " mismatch" : ""), "data-role": e.role, d: `M${x1},${y1} C${x1 + GX / 2},${y1} ${x2 - GX / 2},${y2} ${x2},${y2}`,
+      fill: "none", stroke: bad ? "#c62828" : "#8a96a3", "stroke-dasharray": bad ? "4 3" : "" });
+    line.append(s("title", {}, `${e.role}` + (e.recorded_sha256 ? `: sha256 ${e.recorded_sha256.slice(0, 12)}… when used` : ": no hash recorded")
+      + (bad ? " (the input changed since)" : "")));
+    svg.append(line, s("text", { x: x2 - 6, y: y2 - 4, "text-anchor": "end", class: "muted" }, e.role));
+  }
+  for (const n of graph.nodes) {
+    const p = pos[n.id];
+    const g = s("g", { class: "lineage-node", "data-artifact": n.id, "data-kind": n.kind || "missing" });
+    g.append(s("rect", { x: p.x, y: p.y, width: BW, height: BH, rx: 4, fill: n.missing ? "#fdecea" : "#fff", stroke: "#8a96a3" }));
+    const art = s("a", { href: "#/artifacts/" + n.id });
+    art.append(s("text", { x: p.x + 6, y: p.y + 15 }, n.missing ? `missing ${n.id}` : `${n.kind}: ${n.name}`.slice(0, 32)));
+    g.append(art);
+    if (!n.missing) g.append(s("text", { x: p.x + 6, y: p.y + 30, class: "mono" }, "sha256 " + n.sha256.slice(0, 16) + "…"));
+    if (n.job_id) {
+      const job = s("a", { href: "#/jobs/" + n.job_id, class: "lineage-job" });
+      job.append(s("text", { x: p.x + 6, y: p.y + 45 }, `${n.job_kind} job ${n.job_id.slice(0, 8)} (${n.job_status})`));
+      g.append(job);
+    } else if (!n.missing) g.append(s("text", { x: p.x + 6, y: p.y + 45, class: "muted" }, "uploaded"));
+    svg.append(g);
+  }
+  const bad = graph.edges.filter((e) => e.sha256_matches === false).length;
+  return h("div", { class: "lineage-box" }, bad ? h("div", { class: "msg error", id: "lineage-mismatch" },
+    `${bad} input(s) changed since they were used (sha256 differs from the one recorded)`) : null,
+  graph.truncated ? h("p", { class: "muted" }, "the graph is cut at 500 artefacts") : null, svg);
+}
+
+async function artifactView(id) {
+  const head = h("div"), graph = h("div", { id: "lineage" });
+  view.append(h("h2", {}, "Artefact ", h("span", { class: "mono" }, id)), head, h("h3", {}, "Lineage: what it was computed from"), graph);
+  try {
+    const [a, g] = await Promise.all([api("/v1/artifacts/" + encodeURIComponent(id)), api(`/v1/artifacts/${encodeURIComponent(id)}/lineage`)]);
+    head.replaceChildren(artifactTable([a], true), h("pre", {}, JSON.stringify(a.meta, null, 2)));
+    graph.replaceChildren(lineageEl(g));
+  } catch (e) { head.replaceChildren(errorEl(e)); }
+}
+
+// --- compare ------------------------------------------------------------------------------------------
+const PALETTE = ["#1565c0", "#c62828", "#2e7d32", "#6a1b9a", "#ef6c00", "#00838f", "#5d4037", "#ad1457"];
+function curveChart(key, runs) {
+  const W = 460, H = 220, L = 52, B = 28, T = 18, R = 10;
+  const pts = runs.map((r) => r.curves[key] || []);
+  const xs = pts.flat().map((p) => p[0]), ys = pts.flat().map((p) => p[1]).filter(Number.isFinite);
+  if (!ys.length) return null;
+  const x0 = Math.min(...xs), x1 = Math.max(...xs) || 1, y0 = Math.min(...ys), y1 = Math.max(...ys);
+  const sx = (v) => L + (W - L - R) * (v - x0) / ((x1 - x0) || 1), sy = (v) => T + (H - T - B) * (y1 - v) / ((y1 - y0) || 1);
+  const ns = "http://www.w3.org/2000/svg";
+  const s = (tag, attrs, text) => {
+    const el = document.createElementNS(ns, tag);
+    for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, v);
+    if (text !== undefined) el.textContent = text;
+    return el;
+  };
+  const svg = s("svg", { class: "curve", "data-metric": key, width: W, height: H, viewBox: `0 0 ${W} ${H}`, role: "img" });
+  svg.append(s("text", { x: L, y: 12 }, key), s("line", { x1: L, x2: W - R, y1: H - B, y2: H - B, stroke: "#999" }),
+    s("line", { x1: L, x2: L, y1: T, y2: H - B, stroke: "#999" }),
+    s("text", { x: L - 4, y: sy(y1) + 4, "text-anchor": "end" }, String(+y1.toPrecision(3))),
+    s("text", { x: L - 4, y: sy(y0) + 4, "text-anchor": "end" }, String(+y0.toPrecision(3))),
+    s("text", { x: W - R, y: H - 8, "text-anchor": "end" }, `step ${x1}`));
+  pts.forEach((p, i) => {
+    if (!p.length) return;
+    svg.append(s("polyline", { class: "curve-line", "data-run": runs[i].id, fill: "none", stroke: PALETTE[i % PALETTE.length], "stroke-width": 1.5,
+      points: p.filter((q) => Number.isFinite(q[1])).map((q) => `${sx(q[0])},${sy(q[1])}`).join(" ") }));
+  });
+  return svg;
+}
+
+async function compareView(params) {
+  const ids = (params.get("ids") || "").split(",").filter(Boolean);
+  const out = h("div");
+  view.append(h("h2", {}, `Compare ${ids.length} runs`), out);
+  if (!ids.length) { out.append(h("p", { class: "muted" }, "select runs in the jobs list, or click a cell of a results table")); return; }
+  let c;
+  try { c = await api("/v1/results/compare?ids=" + encodeURIComponent(ids.join(","))); } catch (e) { out.append(errorEl(e)); return; }
+  const runHead = c.runs.map((r, i) => h("th", {}, h("span", { style: `color:${PALETTE[i % PALETTE.length]}` }, "■ "), jobLink(r.id),
+    h("br"), h("span", { class: "muted" }, `${r.kind}` + (r.seed != null ? ` · seed ${r.seed}` : ""))));
+  const diffKeys = Object.keys(c.config_diff);
+  const configs = diffKeys.length
+    ? h("table", { id: "compare-config" }, h("thead", {}, h("tr", {}, h("th", {}, "config field"), runHead)),
+      h("tbody", {}, diffKeys.map((k) => h("tr", { "data-key": k }, h("td", { class: "mono" }, k),
+        c.config_diff[k].map((v) => h("td", { class: "mono" }, v === undefined || v === null ? "—" : JSON.stringify(v)))))))
+    : h("p", { class: "muted", id: "compare-config" }, "the configs are identical");
+  const tasks = Object.keys(c.tasks);
+  const mean = (vs) => { const f = vs.filter((v) => v != null); return f.length ? f.reduce((a, b) => a + b, 0) / f.length : null; };
+  const success = tasks.length
+    ? h("table", { id: "compare-tasks" }, h("thead", {}, h("tr", {}, h("th", {}, "task"), runHead, h("th", {}, "mean"))),
+      h("tbody", {},
+        tasks.map((t) => h("tr", { "data-task": t }, h("td", {}, "task " + t), c.tasks[t].map((v) => h("td", { class: "num" }, v == null ? "" : fmtNum(v))),
+          h("td", { class: "num" }, fmtNum(mean(c.tasks[t]) ?? "")))),
+        h("tr", { class: "overall" }, h("td", {}, h("b", {}, "overall")), c.runs.map((r) => h("td", { class: "num" }, r.success == null ? "" : fmtNum(r.success))),
+          h("td", { class: "num" }, fmtNum(mean(c.runs.map((r) => r.success)) ?? "")))))
+    : h("p", { class: "muted", id: "compare-tasks" }, "no per-task success (not evaluation runs)");
+  const keys = [...new Set(c.runs.flatMap((r) => Object.keys(r.curves)))].sort();
+  const charts = keys.map((k) => curveChart(k, c.runs)).filter(Boolean);
+  const fpRuns = c.runs.filter((r) => r.fingerprint);
+  const fields = fpRuns.length ? Object.keys(fpRuns[0].fingerprint) : [];
+  const fingerprints = fpRuns.length
+    ? h("div", {}, h("p", { id: "fingerprint-summary", class: c.fingerprint_differs.length ? "msg error" : "muted" },
+      c.fingerprint_differs.length ? `Measured under different protocols: they differ in ${c.fingerprint_differs.join(", ")}` : "One protocol fingerprint for all of them"),
+    h("table", { id: "compare-fingerprints" }, h("thead", {}, h("tr", {}, h("th", {}, "fingerprint field"), runHead)),
+      h("tbody", {}, fields.map((k) => h("tr", { class: c.fingerprint_differs.includes(k) ? "differs" : "", "data-field": k }, h("td", { class: "mono" }, k),
+        c.runs.map((r) => h("td", { class: "mono" }, r.fingerprint ? JSON.stringify(r.fingerprint[k]) : "")))))))
+    : h("p", { class: "muted", id: "compare-fingerprints" }, "no evaluation fingerprints");
+  out.append(h("h3", {}, "Config: the fields that differ"), configs, h("h3", {}, "Success per task"), success,
+    h("h3", {}, "Training curves"), charts.length ? h("div", { class: "curves", id: "compare-curves" }, charts) : h("p", { class: "muted", id: "compare-curves" }, "no training curves"),
+    h("h3", {}, "Evaluation fingerprints"), fingerprints);
+}
+
 async function jobView(id) {
   const head = h("div"), prog = h("div"), chunks = h("div"), logs = h("pre", { id: "log" }), kids = h("div");
   const arts = h("div", { id: "artifacts" }), result = h("div"), spec = h("pre", { id: "spec" });
+  const lineage = h("div", { id: "lineage" }, h("span", { class: "muted" }, "no artefacts yet"));
   const cancelMsg = h("div");
   view.append(h("h2", {}, "Job ", h("span", { class: "mono" }, id)), head, cancelMsg,
-    h("h3", {}, "Progress"), prog, h("h3", {}, "Result"), result, h("h3", {}, "Artefacts"), arts,
+    h("h3", {}, "Progress"), prog, h("h3", {}, "Result"), result, h("h3", {}, "Artefacts"), arts, h("h3", {}, "Lineage: what its artefacts were computed from"), lineage,
     h("h3", {}, "Children"), kids, h("h3", {}, "Chunks"), chunks, h("h3", {}, "Log"), logs,
     h("h3", {}, "Spec"), spec);
   let offset = 0, done = false, artsShown = -1;
@@ -175,17 +347,28 @@ async function jobView(id) {
     } catch (e) { /* the next tick retries */ }
     if (job.kind === "sweep" || job.kind === "pipeline") {
       try {
-        const list = job.kind === "sweep"
+        const byId = Object.fromEntries((job.kind === "sweep"
           ? (await api(`/v1/jobs?sweep=${id}&limit=500`)).jobs
-          : await Promise.all(job.children.slice(0, 200).map((c) => api("/v1/jobs/" + c)));
-        kids.replaceChildren(h("table", {}, h("thead", {}, h("tr", {}, ["id", "kind", "status", "progress"].map((c) => h("th", {}, c)))),
-          h("tbody", {}, list.map((j) => h("tr", {}, h("td", {}, jobLink(j.id)), h("td", {}, j.kind),
-            h("td", {}, statusEl(j.status)), h("td", {}, progressEl(j.progress)))))));
+          : await Promise.all(job.children.slice(0, 200).map((c) => api("/v1/jobs/" + c)))).map((j) => [j.id, j]));
+        const list = job.children.map((c) => byId[c]).filter(Boolean); // a sweep's cells in grid order
+        const reused = new Set(job.reused || []);
+        const sweep = job.kind === "sweep";
+        kids.replaceChildren(sweep && reused.size ? h("p", { id: "reuse-summary" },
+          `${reused.size} of ${job.children.length} cells reused from earlier succeeded jobs; ${job.children.length - reused.size} run by this sweep`) : "",
+        h("table", { id: "children" }, h("thead", {}, h("tr", {}, [...(sweep ? ["cell"] : []), "id", "kind", "status", ...(sweep ? ["source"] : []), "progress"].map((c) => h("th", {}, c)))),
+          h("tbody", {}, list.map((j, i) => h("tr", { "data-child": j.id, "data-reused": sweep ? String(reused.has(j.id)) : null },
+            sweep ? h("td", { class: "num" }, i) : null, h("td", {}, jobLink(j.id)), h("td", {}, j.kind), h("td", {}, statusEl(j.status)),
+            sweep ? h("td", { class: "source" }, reused.has(j.id) ? ["reused: job of ", jobLink(j.parent_id) || "a single submission"] : "run by this sweep") : null,
+            h("td", {}, progressEl(j.progress)))))));
       } catch (e) { kids.replaceChildren(errorEl(e)); }
     } else kids.replaceChildren(h("span", { class: "muted" }, "none"));
     try {
       const list = await api("/v1/artifacts?job_id=" + encodeURIComponent(id));
-      if (list.length !== artsShown) { artsShown = list.length; arts.replaceChildren(artifactTable(list, true)); }
+      if (list.length !== artsShown) {
+        artsShown = list.length;
+        arts.replaceChildren(artifactTable(list, true));
+        if (list.length) lineage.replaceChildren(lineageEl(await api(`/v1/jobs/${encodeURIComponent(id)}/lineage`)));
+      }
     } catch (e) { arts.replaceChildren(errorEl(e)); }
   }
   await refresh();
@@ -198,7 +381,7 @@ function artifactTable(list, inline) {
     const url = `/v1/artifacts/${a.id}/download`;
     const shapes = a.meta && a.meta.shapes
       ? Object.entries(a.meta.shapes).map(([k, s]) => `${k} ${JSON.stringify(s)}`).join(", ") : "";
-    return h("tr", { "data-artifact": a.id }, h("td", { class: "mono" }, a.id), h("td", {}, a.kind),
+    return h("tr", { "data-artifact": a.id }, h("td", {}, h("a", { href: "#/artifacts/" + a.id, class: "mono" }, a.id)), h("td", {}, a.kind),
       h("td", {}, h("a", { href: url, download: a.name }, a.name)), h("td", { class: "num" }, a.size_bytes),
       h("td", { class: "mono", title: a.sha256 }, a.sha256.slice(0, 16) + "…"), h("td", { class: "mono" }, shapes),
       h("td", {}, jobLink(a.job_id)), h("td", {}, fmtTime(a.created_at)));
@@ -316,7 +499,7 @@ async function buildTable(params, out) {
       const e = new URLSearchParams(q); e.set("format", f);
       return h("a", { href: "/v1/results/table?" + e, target: "_blank", class: "export", "data-format": f, style: "margin-right:1em" }, f.toUpperCase());
     });
-    // rows measured under different protocol fingerprints are never averaged together (service/results.py):
+    // rows measured under different protocol fingerprints are never averaged together (service/jobs/results.py):
     // where a group holds several, a column tells them apart and a note names the fields that differ
     const fps = new Set(rows.map((r) => r["eval.fingerprint"]).filter((f) => f != null));
     const showFp = rows.some((r) => r.fingerprint_differs) && !keys.includes("eval.fingerprint");
@@ -331,10 +514,25 @@ async function buildTable(params, out) {
       h("table", { id: "results" }, h("thead", {}, h("tr", {}, cols.map((c) => h("th", {}, c)))),
         h("tbody", {}, rows.map((r) => h("tr", {}, keys.map((k) => h("td", {}, JSON.stringify(r[k]))),
           showFp ? fpCell(r) : null,
-          h("td", { class: "num" }, fmtNum(r.mean)), h("td", { class: "num" }, fmtNum(r.std)), h("td", { class: "num" }, r.n),
+          h("td", { class: "num" }, h("a", { href: "#", class: "compare-cell", title: "compare this cell's runs",
+            onclick: (ev) => { ev.preventDefault(); compareCell(params, keys, r); } }, fmtNum(r.mean))),
+          h("td", { class: "num" }, fmtNum(r.std)), h("td", { class: "num" }, r.n),
           h("td", {}, (r.seeds || []).join(" ")))))),
       h("h3", {}, `${rows[0].metric}: mean ± std`), barChart(showFp ? rows.map((r) => ({ ...r, fingerprint: String(r["eval.fingerprint"]).slice(0, 8) })) : rows, showFp ? [...keys, "fingerprint"] : keys));
   } catch (e) { out.replaceChildren(errorEl(e)); }
+}
+
+// a table cell's runs: the table's filter plus the cell's group values (and its fingerprint), then compare them
+async function compareCell(params, keys, row) {
+  const terms = (params.get("filter") || "").split(",").map((t) => t.trim()).filter(Boolean);
+  for (const k of keys) terms.push(`${k}=${JSON.stringify(row[k])}`);
+  if (row["eval.fingerprint"] != null && !keys.includes("eval.fingerprint")) terms.push(`eval.fingerprint=${JSON.stringify(row["eval.fingerprint"])}`);
+  const q = new URLSearchParams({ filter: terms.join(","), metric: row.metric, limit: "50" });
+  if (params.get("kind")) q.set("kind", params.get("kind"));
+  try {
+    const { runs } = await api("/v1/results?" + q);
+    location.hash = "#/compare?ids=" + runs.map((r) => r.id).join(",");
+  } catch (e) { setBanner("compare: " + e.message); }
 }
 
 // --- submit -------------------------------------------------------------------------------------------
@@ -373,6 +571,8 @@ function route() {
   const parts = path.split("/").filter(Boolean);
   document.querySelectorAll("nav a").forEach((a) => a.classList.toggle("active", a.dataset.nav === parts[0]));
   if (parts[0] === "jobs" && parts[1]) jobView(decodeURIComponent(parts[1]));
+  else if (parts[0] === "artifacts" && parts[1]) artifactView(decodeURIComponent(parts[1]));
+  else if (parts[0] === "compare") compareView(params);
   else if (parts[0] === "datasets") datasetsView(params);
   else if (parts[0] === "results") resultsView(params);
   else if (parts[0] === "submit") submitView();

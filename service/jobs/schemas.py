@@ -295,6 +295,66 @@ class JobOut(BaseModel):
     started_at: datetime | None
     finished_at: datetime | None
     children: list[str] = Field(default_factory=list)
+    reused: list[str] = Field(
+        default_factory=list, description="A sweep's cells answered by earlier succeeded jobs (not run again)"
+    )
+
+
+class PreviewCell(BaseModel):
+    position: int = Field(description="The cell's place in the sweep's grid x seeds (0 for a single job)")
+    kind: str
+    point: dict[str, Any] = Field(description="The grid assignment and seed of a sweep's cell")
+    config_hash: str
+    action: Literal["reuse", "in_flight", "run"] = Field(
+        description="reuse: a SUCCEEDED job of equal kind and config hash answers it; in_flight: such a job is "
+        "PENDING or RUNNING (a single submission returns it); run: it would run"
+    )
+    job_id: str | None = Field(description="The job reused or in flight")
+    estimate_core_hours: float | None = Field(
+        description="Median measured core-hours of earlier jobs of the same kind and size; null: none exist"
+    )
+    estimate_from_jobs: int = Field(description="How many earlier jobs the estimate comes from")
+
+
+class DryRunOut(BaseModel):
+    """What a submission would do; nothing is stored."""
+
+    dry_run: Literal[True] = True
+    kind: str
+    config_hash: str
+    cells: list[PreviewCell]
+    reuse: int
+    in_flight: int
+    run: int
+    estimate_core_hours: float | None = Field(description="Total over the cells to run (null: no estimate at all)")
+    estimate_note: str = Field(description="Which cells to run have no estimate")
+
+
+class LineageNode(BaseModel):
+    id: str
+    missing: bool = Field(description="The artefact is referenced but no longer in the record")
+    kind: str | None = None
+    name: str | None = None
+    sha256: str | None = None
+    job_id: str | None = Field(None, description="The job that made it (null: uploaded)")
+    job_kind: str | None = None
+    job_status: str | None = None
+    config_hash: str | None = None
+
+
+class LineageEdge(BaseModel):
+    source: str = Field(description="The input artefact")
+    target: str = Field(description="The artefact computed from it")
+    role: str = Field(description="source, phi, stitcher, invdyn, data, controller, agent")
+    recorded_sha256: str | None = Field(description="The input's sha256 when it was used (null: not recorded)")
+    sha256_matches: bool | None = Field(description="The input's current sha256 equals the recorded one")
+
+
+class LineageOut(BaseModel):
+    roots: list[str]
+    nodes: list[LineageNode]
+    edges: list[LineageEdge]
+    truncated: bool
 
 
 class ChunkOut(BaseModel):

@@ -139,6 +139,19 @@ class Param(Base):
     value: Mapped[str] = mapped_column(Text)  # canonical JSON of the value
 
 
+class SweepMember(Base):
+    """A sweep's cell (its grid position) and the job that answers it: a child the sweep created, or an earlier
+    succeeded job of the same kind and config hash (`reused`), so a resubmitted sweep re-runs only what failed."""
+
+    __tablename__ = "sweep_members"
+    __table_args__ = (Index("ix_sweep_members_job", "job_id"),)
+
+    sweep_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    position: Mapped[int] = mapped_column(Integer, primary_key=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
+    reused: Mapped[bool] = mapped_column(Boolean, default=False)
+
+
 class LogLine(Base):
     __tablename__ = "logs"
     __table_args__ = (Index("ix_logs_job", "job_id", "id"),)

@@ -25,9 +25,10 @@ from sqlalchemy.orm import Session
 
 from scots_core.experiment import plan_cells
 from scots_core.profiles import merge
-from service import repo, results
-from service.models import Job, JobStatus
-from service.schemas import AugmentJob, ChildSpec, EvaluateJob, GenerateJob, PipelineJob, TrainJob
+from service.db import repo
+from service.db.models import Job, JobStatus
+from service.jobs import results
+from service.jobs.schemas import AugmentJob, ChildSpec, EvaluateJob, GenerateJob, PipelineJob, TrainJob
 
 # the pipeline's HD controller choice as `plan_cells` names it, and its data variants as its child keys name them
 CONTROLLERS = {"original": "original", "gciql-original": "gciql", "crl-original": "crl", "own": "own"}

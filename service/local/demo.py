@@ -19,7 +19,7 @@ from pathlib import Path
 
 import httpx
 
-from service.localserver import BIN, ROOT, local_server
+from service.local.server import BIN, ROOT, local_server
 
 METRICS = [
     "data/coverage_per_traj_mean",

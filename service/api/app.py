@@ -16,10 +16,10 @@ from service import dashboard
 from service.api import artifacts, health, jobs
 from service.api import results as results_api
 from service.api.deps import require_read_token
-from service.db import make_engine, refresh_statistics, session_factory
-from service.migrate import upgrade_head
-from service.public import public_text
-from service.schemas import ERROR_RESPONSES
+from service.api.public import public_text
+from service.db.engine import make_engine, refresh_statistics, session_factory
+from service.db.migrate import upgrade_head
+from service.jobs.schemas import ERROR_RESPONSES
 from service.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -49,7 +49,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.token = settings.resolved_token()
         app.state.dispatcher = None
         if settings.start_dispatcher:
-            from service.dispatcher import Dispatcher
+            from service.jobs.dispatcher import Dispatcher
 
             app.state.dispatcher = Dispatcher(settings, app.state.session_factory)
             app.state.dispatcher.start()

@@ -9,9 +9,10 @@ from sqlalchemy.orm import Session
 
 from scots_core.config import AugmentSpec
 from scots_core.envs import parse_env_id
-from service import repo
-from service.models import Artifact, Job
-from service.plans.common import PlanError, Stage, chunk, flatten, job_dir
+from service.db import repo
+from service.db.models import Artifact, Job
+from service.jobs import lineage
+from service.jobs.plans.common import PlanError, Stage, chunk, flatten, job_dir
 
 
 def _input_dataset(session: Session, job: Job, data_dir: Path) -> tuple[Path, str, str]:
@@ -103,25 +104,27 @@ def finish_augment(session: Session, job: Job, data_dir: Path, results: dict[str
     root = data_dir.resolve()
     kinds = ("dataset", "dataset-val", "plot", "manifest")
     ids: dict[str, str] = {}
+    source = session.get(Artifact, job.spec["dataset_id"])
+    source_input = [lineage.input_entry(source, "source")] if source is not None else []
+    models = []  # the stitching's models, each trained on the source dataset
+    for entry in (e for r in results["train"] for e in r["files"]):
+        p = Path(entry["path"])
+        meta = {"config_hash": job.config_hash, "inputs": [{**e, "role": "data"} for e in source_input]}
+        ck = repo.add_artifact(
+            session, job.id, "checkpoint", p.name, str(p.relative_to(root)), entry["sha256"], entry["bytes"], meta
+        )
+        models.append(lineage.input_entry(ck, lineage.augment_checkpoint_role(p.name)))
     for entry, kind in zip(out["files"], kinds, strict=True):
         p = Path(entry["path"])
-        meta = {"config_hash": job.config_hash, "source_dataset_id": job.spec["dataset_id"]}
+        meta = {
+            "config_hash": job.config_hash,
+            "source_dataset_id": job.spec["dataset_id"],
+            "inputs": source_input + models,
+        }
         art = repo.add_artifact(
             session, job.id, kind, p.name, str(p.relative_to(root)), entry["sha256"], entry["bytes"], meta
         )
         ids[kind] = art.id
-    for entry in (e for r in results["train"] for e in r["files"]):
-        p = Path(entry["path"])
-        repo.add_artifact(
-            session,
-            job.id,
-            "checkpoint",
-            p.name,
-            str(p.relative_to(root)),
-            entry["sha256"],
-            entry["bytes"],
-            {"config_hash": job.config_hash},
-        )
     rows = [
         (key, step, value)
         for r in results["train"]

@@ -8,7 +8,7 @@ One loop (a thread in the API process) does, every `poll_seconds`:
   4. collect finished tasks: a result completes the chunk, an error (a raised exception or a dead worker)
      retries it until `max_attempts`, then fails the job; an expired lease counts as an error;
   5. advance jobs whose current stage is complete (plan the next stage, or finish the job); pipelines submit
-     the child jobs of their next phase (service/pipeline.py).
+     the child jobs of their next phase (service/jobs/pipeline.py).
 Steps 1, 2 and 5 handle each job in its own transaction: an error while handling one job rolls back what was
 done for it and fails that job with the error as its message; the other jobs and steps go on. A job moves out
 of PENDING by a compare-and-set before anything is created for it, so a cancel that lands first wins and
@@ -45,9 +45,10 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from scots_core.device import device_name
-from service import pipeline, plans, repo, submission
-from service.models import TERMINAL, Chunk, ChunkStatus, Job, JobStatus
-from service.schemas import SweepJob
+from service.db import repo
+from service.db.models import TERMINAL, Chunk, ChunkStatus, Job, JobStatus
+from service.jobs import pipeline, plans, submission
+from service.jobs.schemas import SweepJob
 from service.settings import Settings
 from workers.ray_tasks import ensure_ray, submit
 from workers.tasks import GPU_TASKS
@@ -265,9 +266,12 @@ class Dispatcher:
         children = submission.sweep_children(sweep, self.settings.max_sweep_children)
         if not repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.RUNNING, "children submitted"):
             return  # cancelled meanwhile: no children for it
+        reused = 0
         for i, child in enumerate(children):
-            submission.submit_spec(s, child, f"{job.idempotency_key}/{i}", parent_id=job.id)
-        self._log(s, job.id, f"expanded into {len(children)} child jobs")
+            _, was_reused = submission.submit_sweep_cell(s, child, f"{job.idempotency_key}/{i}", job.id, i)
+            reused += was_reused
+        runs = f"{len(children) - reused} to run, {reused} reused from earlier succeeded jobs" if reused else ""
+        self._log(s, job.id, f"expanded into {len(children)} cells" + (f" ({runs})" if runs else ""))
 
     # --- 3. submit -------------------------------------------------------------------------------
     def cluster_resources(self) -> tuple[float, float, float]:
@@ -496,11 +500,14 @@ class Dispatcher:
             self._log(s, job.id, msg)
 
     def _advance_sweep(self, s: Session, job: Job) -> None:
-        children = repo.children_of(s, job.id)
+        # its cells; a sweep whose children were entered by parent alone (no member rows) owns those children
+        members = repo.sweep_members(s, job.id) or [(c, False) for c in repo.children_of(s, job.id)]
+        children = [c for c, _ in members]
         if not children or any(JobStatus(c.status) not in TERMINAL for c in children):
             return
         failed = [c.id for c in children if c.status != JobStatus.SUCCEEDED]
-        job.result = {"children": [c.id for c in children], "failed": failed}
+        reused = [c.id for c, was_reused in members if was_reused]
+        job.result = {"children": [c.id for c in children], "failed": failed, "reused": reused}
         to = JobStatus.SUCCEEDED if not failed else JobStatus.FAILED
         msg = "all children succeeded" if not failed else f"{len(failed)} of {len(children)} children did not succeed"
         if repo.transition(s, job.id, [JobStatus.RUNNING], to, msg):

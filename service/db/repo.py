@@ -18,7 +18,7 @@ from sqlalchemy import Engine, bindparam, delete, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.models import (
+from service.db.models import (
     TERMINAL,
     Artifact,
     Chunk,
@@ -30,6 +30,7 @@ from service.models import (
     Metric,
     MetricSummary,
     Param,
+    SweepMember,
     utcnow,
 )
 
@@ -178,8 +179,9 @@ def list_jobs(
         q = q.where(Job.kind == kind)
     if status:
         q = q.where(Job.status == status)
-    if parent_id:
-        q = q.where(Job.parent_id == parent_id)
+    if parent_id:  # a pipeline's children, or a sweep's members (its own children and the jobs it reused)
+        members = select(SweepMember.job_id).where(SweepMember.sweep_id == parent_id)
+        q = q.where(or_(Job.parent_id == parent_id, Job.id.in_(members)))
     for key, value in (params or {}).items():
         sub = select(Param.job_id).where(Param.key == key, Param.value == value)
         q = q.where(Job.id.in_(sub))
@@ -197,6 +199,44 @@ def list_jobs(
 
 def children_of(session: Session, job_id: str) -> list[Job]:
     return list(session.scalars(select(Job).where(Job.parent_id == job_id).order_by(Job.created_at, Job.id)))
+
+
+# --- sweep members -------------------------------------------------------------------------------------
+def newest_succeeded(session: Session, kind: str, config_hash: str) -> Job | None:
+    """The newest SUCCEEDED job of this kind and config hash: what a sweep's cell of that spec reuses."""
+    q = select(Job).where(Job.kind == kind, Job.config_hash == config_hash, Job.status == JobStatus.SUCCEEDED)
+    return session.scalar(q.order_by(Job.created_at.desc(), Job.id.desc()).limit(1))
+
+
+def add_sweep_member(session: Session, sweep_id: str, position: int, job_id: str, reused: bool) -> None:
+    session.add(SweepMember(sweep_id=sweep_id, position=position, job_id=job_id, reused=reused))
+    session.flush()
+
+
+def sweep_members(session: Session, sweep_id: str) -> list[tuple[Job, bool]]:
+    """(job, reused) of each of the sweep's cells, in grid order."""
+    q = (
+        select(Job, SweepMember.reused)
+        .join(SweepMember, SweepMember.job_id == Job.id)
+        .where(SweepMember.sweep_id == sweep_id)
+        .order_by(SweepMember.position)
+    )
+    return [(job, bool(reused)) for job, reused in session.execute(q)]
+
+
+def sweep_member_ids(session: Session, sweep_ids: Sequence[str]) -> dict[str, list[tuple[str, bool]]]:
+    """(job id, reused) of each sweep's cells, in grid order, in one query."""
+    out: dict[str, list[tuple[str, bool]]] = {}
+    if not sweep_ids:
+        return out
+    q = (
+        select(SweepMember.sweep_id, SweepMember.job_id, SweepMember.reused)
+        .where(SweepMember.sweep_id.in_(list(sweep_ids)))
+        .order_by(SweepMember.sweep_id, SweepMember.position)
+    )
+    for sweep_id, job_id, reused in session.execute(q):
+        out.setdefault(str(sweep_id), []).append((str(job_id), bool(reused)))
+    return out
 
 
 # --- chunks --------------------------------------------------------------------------------------------
@@ -348,12 +388,24 @@ def stage_progress_of(session: Session, job_ids: Sequence[str]) -> dict[str, dic
     return out
 
 
+def reused_ids_of(session: Session, sweep_ids: Sequence[str]) -> dict[str, list[str]]:
+    """The ids of the jobs each sweep reused (earlier succeeded jobs answering its cells), in grid order."""
+    return {s: [j for j, reused in rows if reused] for s, rows in sweep_member_ids(session, sweep_ids).items()}
+
+
 def children_ids_of(session: Session, parent_ids: Sequence[str]) -> dict[str, list[str]]:
-    """The child job ids of each parent (creation order), in one query."""
+    """The child job ids of each parent: a sweep's members in grid order (reused jobs included), a pipeline's
+    children in creation order; two queries at most."""
     out: dict[str, list[str]] = {}
     if not parent_ids:
         return out
-    q = select(Job.parent_id, Job.id).where(Job.parent_id.in_(list(parent_ids))).order_by(Job.created_at, Job.id)
+    members = sweep_member_ids(session, parent_ids)
+    for sweep_id, rows in members.items():
+        out[sweep_id] = [job_id for job_id, _ in rows]
+    rest = [p for p in parent_ids if p not in members]
+    if not rest:
+        return out
+    q = select(Job.parent_id, Job.id).where(Job.parent_id.in_(rest)).order_by(Job.created_at, Job.id)
     for parent, child in session.execute(q):
         out.setdefault(str(parent), []).append(child)
     return out

@@ -8,9 +8,10 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from scots_core.hyperparams import dataset_kind
-from service import repo
-from service.models import Artifact, Job
-from service.plans.common import PlanError, Stage, chunk, flatten, job_dir
+from service.db import repo
+from service.db.models import Artifact, Job
+from service.jobs import lineage
+from service.jobs.plans.common import PlanError, Stage, chunk, flatten, job_dir
 
 
 def _dataset_paths(session: Session, ids: list[str], data_dir: Path) -> list[Artifact]:
@@ -71,7 +72,17 @@ def finish_train(session: Session, job: Job, data_dir: Path, results: dict[str, 
     arts = _dataset_paths(session, job.spec["dataset_ids"], data_dir)
     augmented = any("source_dataset_id" in (a.meta or {}) for a in arts)
     env = _env_of(arts[0])
-    meta = {"agent": job.spec["agent"], "env": env, "config_hash": job.config_hash, "train_job_id": job.id}
+    inputs = [lineage.input_entry(a, "data") for a in arts]
+    ctrl = session.get(Artifact, job.spec["controller_id"]) if job.spec.get("controller_id") else None
+    if ctrl is not None:
+        inputs.append(lineage.input_entry(ctrl, "controller"))
+    meta = {
+        "agent": job.spec["agent"],
+        "env": env,
+        "config_hash": job.config_hash,
+        "train_job_id": job.id,
+        "inputs": inputs,
+    }
     ids = []
     for entry in out["files"]:
         p = Path(entry["path"])

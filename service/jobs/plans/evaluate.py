@@ -8,9 +8,10 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from scots_core.evaluate import evaluation_plan
-from service import repo
-from service.models import Artifact, Job
-from service.plans.common import PlanError, Stage, chunk, job_dir
+from service.db import repo
+from service.db.models import Artifact, Job
+from service.jobs import lineage
+from service.jobs.plans.common import PlanError, Stage, chunk, job_dir
 
 
 def plan_evaluate(
@@ -72,9 +73,11 @@ def finish_evaluate(session: Session, job: Job, data_dir: Path, results: dict[st
     summary = out["summary"]
     root = data_dir.resolve()
     ids = {}
+    agent = session.get(Artifact, job.spec["checkpoint_id"])
+    inputs = [lineage.input_entry(agent, "agent")] if agent is not None else []
     for entry, kind in zip(out["files"], ("eval", "plot"), strict=True):
         p = Path(entry["path"])
-        meta = {"checkpoint_id": job.spec["checkpoint_id"], "config_hash": job.config_hash}
+        meta = {"checkpoint_id": job.spec["checkpoint_id"], "config_hash": job.config_hash, "inputs": inputs}
         ids[kind] = repo.add_artifact(
             session, job.id, kind, p.name, str(p.relative_to(root)), entry["sha256"], entry["bytes"], meta
         ).id
@@ -94,7 +97,7 @@ def finish_evaluate(session: Session, job: Job, data_dir: Path, results: dict[st
         "eval.suite": job.spec.get("suite", "ogbench"),
     }
     fingerprint = summary.get("fingerprint")
-    if fingerprint is not None:  # tables put only runs of one fingerprint in a cell (service.results)
+    if fingerprint is not None:  # tables put only runs of one fingerprint in a cell (service.jobs.results)
         params |= {"eval.fingerprint": fingerprint["hash"], "eval.fingerprint_fields": fingerprint["fields"]}
         if job.spec.get("suite") == "heldout":
             params |= {"eval.pairs": job.spec["pairs"], "eval.suite_seed": job.spec["suite_seed"]}

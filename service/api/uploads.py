@@ -25,8 +25,8 @@ from scots_core.atomic import fsync_path
 from scots_core.datasets import load_npz
 from scots_core.envs import parse_env_id
 from scots_core.errors import DatasetError, UnknownNameError
-from service import repo
-from service.models import Artifact
+from service.db import repo
+from service.db.models import Artifact
 
 MAX_FIELD_BYTES = 4096  # a form field (env) is a short name
 MAX_PARTS = 8

@@ -9,9 +9,9 @@ from sqlalchemy.orm import Session
 
 from scots_core.envs import parse_env_id
 from scots_core.generate import GenerateConfig
-from service import repo
-from service.models import Job
-from service.plans.common import Stage, chunk, flatten, job_dir
+from service.db import repo
+from service.db.models import Job
+from service.jobs.plans.common import Stage, chunk, flatten, job_dir
 
 
 def plan_generate(job: Job, data_dir: Path, stage: str | None, results: dict[str, list[dict]]) -> Stage | None:

@@ -6,6 +6,7 @@ import csv
 import io
 import json
 import math
+import re
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -14,8 +15,8 @@ from sqlalchemy import and_, func, null, or_, select
 from sqlalchemy.orm import Session, aliased
 
 from scots_core.fingerprint import differing_fields
-from service import repo
-from service.models import Job, JobStatus, Metric, MetricSummary, Param
+from service.db import repo
+from service.db.models import Artifact, Job, JobStatus, Metric, MetricSummary, Param, SweepMember
 
 Reduce = Literal["last", "best", "mean"]
 
@@ -58,6 +59,20 @@ def _matches(params: dict[str, Any], conditions: list[Condition]) -> bool:
     return all((params.get(c.key) == c.value) if c.op == "=" else (params.get(c.key) != c.value) for c in conditions)
 
 
+def _sweep_scope(conditions: list[Condition]) -> tuple[list[Condition], list[Any]]:
+    """`sweep=ID` terms become a job-id restriction: the sweep's members (the jobs it ran and the ones it
+    reused) and their children (a pipeline member's train and evaluate jobs), so a resubmitted sweep's table
+    holds its reused cells too. The other terms stay param filters."""
+    rest, scopes = [], []
+    for c in conditions:
+        if c.key == "sweep" and c.op == "=":
+            members = select(SweepMember.job_id).where(SweepMember.sweep_id == str(c.value))
+            scopes.append(or_(Job.id.in_(members), Job.parent_id.in_(members)))
+        else:
+            rest.append(c)
+    return rest, scopes
+
+
 def _params_of(session: Session, job_ids: list[str] | None) -> dict[str, dict[str, Any]]:
     q = select(Param.job_id, Param.key, Param.value)
     if job_ids is not None:
@@ -93,7 +108,8 @@ def page_runs(
 
     Jobs are read in keyset order (created_at, id) in batches and filtered on their params, so a page costs
     O(jobs scanned until `limit` matches), not O(all runs); metrics are read for the page's runs only."""
-    base = select(Job.id, Job.kind, Job.status, Job.created_at).where(Job.status == JobStatus.SUCCEEDED)
+    conditions, scopes = _sweep_scope(conditions)
+    base = select(Job.id, Job.kind, Job.status, Job.created_at).where(Job.status == JobStatus.SUCCEEDED, *scopes)
     if kind:
         base = base.where(Job.kind == kind)
     cursor = repo.decode_page_token(page_token) if page_token else None
@@ -247,6 +263,7 @@ def _grouped_rows(
 
     One query, aggregated in SQL: the per-run values are one `metric_summaries` row per run, the group-by,
     filter and seed params come from the index on params(key, job_id); Python receives one row per group."""
+    conditions, scopes = _sweep_scope(conditions)
     values = _run_values(metric, how).subquery()
     # a run's seed: `seed`, else its first `<stage>.seed` by key; the few such keys are looked up first, so each
     # is one indexed join and the seed the first of them the run has
@@ -256,7 +273,7 @@ def _grouped_rows(
         key=lambda k: (k != "seed", k),
     )
     q = select(values.c.value.label("v")).select_from(values.join(Job, Job.id == values.c.job_id))
-    q = q.where(Job.status == JobStatus.SUCCEEDED)
+    q = q.where(Job.status == JobStatus.SUCCEEDED, *scopes)
     if kind:
         q = q.where(Job.kind == kind)
     joined: dict[str, Any] = {}
@@ -329,3 +346,82 @@ def render(rows: list[dict[str, Any]], group_by: list[str], fmt: str, digits: in
         lines += [r"\bottomrule", r"\end{tabular}"]
         return "\n".join(lines) + "\n"
     raise ValueError(f"format '{fmt}' is not one of json, csv, markdown, latex")
+
+
+MAX_COMPARE = 50  # runs one comparison takes
+_TASK_SUCCESS = re.compile(r"^eval/task(\w+)/success$")
+
+
+def _flat(prefix: str, node: Any, out: dict[str, Any]) -> dict[str, Any]:
+    if isinstance(node, dict) and node:
+        for k, v in node.items():
+            _flat(f"{prefix}.{k}" if prefix else str(k), v, out)
+    else:
+        out[prefix] = node
+    return out
+
+
+def _differing(values: list[dict[str, Any]]) -> dict[str, list[Any]]:
+    keys = sorted(set().union(*values)) if values else []
+    out = {}
+    for k in keys:
+        column = [v.get(k) for v in values]
+        if len({json.dumps(c, sort_keys=True, default=str) for c in column}) > 1:
+            out[k] = column
+    return out
+
+
+def compare_runs(session: Session, ids: list[str]) -> dict[str, Any]:
+    """Runs side by side: their configs (the fields that differ only), per-task success with each run's value,
+    the training curves (an evaluation's come from the train job of its checkpoint) and the evaluation
+    fingerprints (the fields that differ). A `KeyError` names an id that is no job."""
+    jobs = {j.id: j for j in session.scalars(select(Job).where(Job.id.in_(ids)))}
+    missing = [i for i in ids if i not in jobs]
+    if missing:
+        raise KeyError(missing[0])
+    params = _params_of(session, ids)
+    # the train job behind each evaluation (its checkpoint's job), whose losses are the run's training curves
+    ck_ids = {i: params[i].get("checkpoint_id") for i in ids if jobs[i].kind == "evaluate"}
+    ck_jobs = dict(
+        session.execute(select(Artifact.id, Artifact.job_id).where(Artifact.id.in_([c for c in ck_ids.values() if c])))
+    )
+    curve_job: dict[str, str | None] = {i: ck_jobs.get(ck_ids[i] or "") if i in ck_ids else i for i in ids}
+    wanted = set(ids) | {j for j in curve_job.values() if j}
+    series: dict[str, dict[str, list[tuple[int, float]]]] = defaultdict(lambda: defaultdict(list))
+    q = select(Metric.job_id, Metric.key, Metric.step, Metric.value).where(Metric.job_id.in_(list(wanted)))
+    for jid, key, step, value in session.execute(q.order_by(Metric.id)):
+        series[jid][key].append((step, value))
+    runs: list[dict[str, Any]] = []
+    for i in ids:
+        job, p = jobs[i], params.get(i, {})
+        own = series.get(i, {})
+        tasks = {}
+        for key, points in own.items():
+            m = _TASK_SUCCESS.match(key)
+            if m:
+                tasks[m.group(1)] = points[-1][1]
+        curves_of = series.get(curve_job[i] or "", {})
+        curves = {k: v for k, v in curves_of.items() if len(v) > 1}
+        runs.append(
+            {
+                "id": i,
+                "kind": job.kind,
+                "status": job.status,
+                "config_hash": job.config_hash,
+                "seed": p.get("seed"),
+                "params": p,
+                "success": own["eval/success"][-1][1] if "eval/success" in own else None,
+                "tasks": tasks,
+                "curves_job_id": curve_job[i],
+                "curves": {k: [[s, v] for s, v in pts] for k, pts in sorted(curves.items())},
+                "fingerprint": p.get(FINGERPRINT_FIELDS),
+            }
+        )
+    fps = [r["fingerprint"] for r in runs if r["fingerprint"] is not None]
+    task_keys = sorted({t for r in runs for t in r["tasks"]}, key=lambda t: (len(t), t))
+    return {
+        "runs": runs,
+        "config_diff": _differing([_flat("", jobs[i].spec, {}) for i in ids]),
+        "tasks": {t: [r["tasks"].get(t) for r in runs] for t in task_keys},
+        "fingerprint_differs": differing_fields(fps) if len(fps) > 1 else [],
+    }

@@ -13,12 +13,12 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from service.models import Job
-from service.plans.augment import finish_augment, plan_augment
-from service.plans.common import Payload, PlanError, Stage, chunk, flatten, job_dir
-from service.plans.evaluate import finish_evaluate, plan_evaluate
-from service.plans.generate import finish_generate, plan_generate
-from service.plans.train import finish_train, plan_train
+from service.db.models import Job
+from service.jobs.plans.augment import finish_augment, plan_augment
+from service.jobs.plans.common import Payload, PlanError, Stage, chunk, flatten, job_dir
+from service.jobs.plans.evaluate import finish_evaluate, plan_evaluate
+from service.jobs.plans.generate import finish_generate, plan_generate
+from service.jobs.plans.train import finish_train, plan_train
 
 __all__ = [
     "Payload",

@@ -13,9 +13,9 @@ from pydantic import ValidationError
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service import repo
-from service.models import Artifact, Job
-from service.schemas import (
+from service.db import repo
+from service.db.models import Artifact, Job
+from service.jobs.schemas import (
     AugmentJob,
     ChildSpec,
     EvaluateJob,
@@ -109,6 +109,24 @@ def submit_spec(session: Session, spec: AnySpec, key: str | None, parent_id: str
     resolved = resolve_spec(session, spec)
     chash = spec_hash(resolved)
     return repo.create_job(session, spec.kind, resolved, chash, key or f"{spec.kind}:{chash}", parent_id)
+
+
+def submit_sweep_cell(session: Session, spec: ChildSpec, key: str, sweep_id: str, position: int) -> tuple[Job, bool]:
+    """Answer one cell of a sweep: the job already under `key` (a repeated expansion), else the newest
+    SUCCEEDED job of equal kind and config hash (reused: `True`), else a new child. The cell is recorded as
+    a sweep member, so a resubmitted sweep re-runs only the cells whose earlier jobs failed or were cancelled."""
+    resolved = resolve_spec(session, spec)
+    chash = spec_hash(resolved)
+    job = repo.job_by_key(session, key)
+    reused = False
+    if job is None:
+        found = repo.newest_succeeded(session, spec.kind, chash)
+        if found is not None:
+            job, reused = found, True
+        else:
+            job, _ = repo.create_job(session, spec.kind, resolved, chash, key, sweep_id)
+    repo.add_sweep_member(session, sweep_id, position, job.id, reused)
+    return job, reused
 
 
 def submit_request(session: Session, spec: AnySpec, key: str | None, max_sweep_children: int) -> tuple[Job, bool]:

@@ -1,0 +1,1 @@
+"""The local development harness: a throwaway PostgreSQL, a local `scots serve`, and `make demo`."""
