@@ -281,6 +281,67 @@ def fingerprint_notes(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+@results_app.command("compare")
+def results_compare(
+    ids: Annotated[list[str], typer.Argument(help="Job ids (2 to 50): evaluations, trainings, any runs")],
+    json_: Annotated[bool, typer.Option("--json", help="Print the API's JSON instead of tables")] = False,
+    url: UrlOpt = "http://127.0.0.1:8000",
+    token: TokenOpt = None,
+) -> None:
+    """Runs side by side: the config fields that differ, per-task success with each run's value, and the
+    evaluation fingerprint fields that differ (the dashboard's #/compare view also overlays training curves)."""
+    with _client(url, token) as client:
+        out = _check(client.get("/v1/results/compare", params={"ids": ",".join(ids)}))
+    if json_:
+        print(json.dumps(out, indent=2))
+        return
+    runs = out["runs"]
+    heads = [f"{r['id'][:8]} ({r['kind']})" for r in runs]
+    config = Table("config field", *heads, title="configs: the fields that differ")
+    for key, values in out["config_diff"].items():
+        config.add_row(key, *(json.dumps(v) for v in values))
+    console.print(config if out["config_diff"] else "configs: equal")
+    success = Table("task", *heads, title="success")
+    for task, values in out["tasks"].items():
+        success.add_row(task, *("-" if v is None else f"{v:.3f}" for v in values))
+    success.add_row("overall", *("-" if r["success"] is None else f"{r['success']:.3f}" for r in runs))
+    console.print(success)
+    differs = out["fingerprint_differs"]
+    console.print(f"fingerprints differ in: {', '.join(differs)}" if differs else "fingerprints: equal or absent")
+
+
+@app.command()
+def lineage(
+    artifact_id: Annotated[str, typer.Argument(help="An artefact id (with --job: a job id)")],
+    job: Annotated[bool, typer.Option("--job", help="The id is a job's: the lineage of all its artefacts")] = False,
+    json_: Annotated[bool, typer.Option("--json", help="Print the API's JSON instead of a table")] = False,
+    url: UrlOpt = "http://127.0.0.1:8000",
+    token: TokenOpt = None,
+) -> None:
+    """What an artefact was computed from: every upstream artefact, the job that made it, and whether the
+    content hash recorded when it was used still matches."""
+    path = f"/v1/jobs/{artifact_id}/lineage" if job else f"/v1/artifacts/{artifact_id}/lineage"
+    with _client(url, token) as client:
+        out = _check(client.get(path))
+    if json_:
+        print(json.dumps(out, indent=2))
+        return
+    made_from: dict[str, list[str]] = {}
+    for e in out["edges"]:
+        ok = {True: "sha256 ok", False: "sha256 CHANGED", None: "no hash recorded"}[e["sha256_matches"]]
+        made_from.setdefault(e["target"], []).append(f"{e['source'][:8]} as {e['role']} ({ok})")
+    table = Table("artefact", "kind", "name", "made by job", "sha256", "made from", title="lineage")
+    for n in out["nodes"]:
+        if n["missing"]:
+            table.add_row(n["id"], "-", "(missing)", "-", "-", "")
+            continue
+        by = f"{n['job_id']} {n['job_kind']} {n['job_status']}" if n["job_id"] else "(uploaded)"
+        table.add_row(n["id"], n["kind"], n["name"], by, n["sha256"][:12], "\n".join(made_from.get(n["id"], [])))
+    console.print(table)
+    if out["truncated"]:
+        err_console.print("the graph was truncated at the server's node limit")
+
+
 @artifacts_app.command("get")
 def artifact_get(
     artifact_id: str,

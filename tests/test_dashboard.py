@@ -19,7 +19,7 @@ import httpx
 import pytest
 import uvicorn
 from fastapi.testclient import TestClient
-from service_helpers import AUTH, settings_for
+from service_helpers import AUTH, seed_comparison, settings_for
 
 from service.api.app import create_app
 from service.db import repo
@@ -352,39 +352,13 @@ def test_a_refusal_answering_a_read_sent_before_the_token_is_not_shown(browser, 
 
 
 def seed_compare(server) -> dict[str, str]:
-    """Four evaluations of one agent (seeds 0, 1 under 10 and 50 episodes per task), each behind a train job with
-    a loss curve; returns name -> job id."""
-    from scots_core.evaluate import evaluation_plan
-
-    fps = {n: evaluation_plan(None, "pointmaze-medium-v0", 1000, 1000, episodes=n).fingerprint for n in (10, 50)}
+    """`service_helpers.seed_comparison` in the served database; returns name -> evaluation job id."""
     engine = make_engine(Settings(data_dir=server.data_dir, token=TOKEN).db_url)
-    ids = {}
     try:
         with session_factory(engine)() as s, s.begin():
-            for episodes, fp in fps.items():
-                for seed in (0, 1):
-                    name = f"cmp:{episodes}:{seed}"
-                    train, _ = repo.create_job(
-                        s, "train", {"agent": "dash-cmp", "seed": seed}, name + ":t", name + ":t"
-                    )
-                    repo.transition(s, train.id, [JobStatus.PENDING], JobStatus.SUCCEEDED, "seeded")
-                    repo.append_metrics(
-                        s, train.id, [("train/loss", step, 1.0 / (step + 1 + seed)) for step in range(5)]
-                    )
-                    ck = repo.add_artifact(s, train.id, "checkpoint", "agent.pt", f"{name}/agent.pt", "0" * 64, 1, {})
-                    spec = {"checkpoint_id": ck.id, "episodes": episodes, "seed": 1000 + seed}
-                    ev, _ = repo.create_job(s, "evaluate", spec, name, name)
-                    repo.transition(s, ev.id, [JobStatus.PENDING], JobStatus.SUCCEEDED, "seeded")
-                    params = {"agent": "dash-cmp", "seed": seed, "checkpoint_id": ck.id, "eval.episodes": episodes}
-                    repo.write_params(
-                        s, ev.id, params | {"eval.fingerprint": fp["hash"], "eval.fingerprint_fields": fp["fields"]}
-                    )
-                    tasks = [(f"eval/task{t}/success", 0, (t + seed) / 10) for t in range(1, 6)]
-                    repo.append_metrics(s, ev.id, [("eval/success", 0, 0.3 + seed / 10), *tasks])
-                    ids[name] = ev.id
+            return seed_comparison(s)
     finally:
         engine.dispose()
-    return ids
 
 
 @needs_browser

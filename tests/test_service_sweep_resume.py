@@ -42,7 +42,9 @@ def test_a_resubmitted_sweep_reruns_only_the_cell_that_failed(tmp_path):
         disp._start_pending_jobs()  # the children plan their first stage
         with factory.begin() as s:  # one cell's chunks name a dataset no env answers: its worker raises
             for ch in repo.chunks_of(s, kids[FAILING]):
-                ch.payload = {**ch.payload, "cfg": {**ch.payload["cfg"], "dataset": "pointmaze-nowhere-stitch-v0"}}
+                kw = ch.payload["kwargs"]
+                kw = {**kw, "cfg": {**kw["cfg"], "dataset": "pointmaze-nowhere-stitch-v0"}}
+                ch.payload = {**ch.payload, "kwargs": kw}
         disp.start()
         try:
             done = wait_for(c, first["id"])
@@ -63,10 +65,12 @@ def test_a_resubmitted_sweep_reruns_only_the_cell_that_failed(tmp_path):
             # the estimate: the measured chunk time of the succeeded sibling of the same size, at its CPUs
             assert dry["cells"][FAILING]["estimate_from_jobs"] == 1
             with factory() as s:
+                chunks = repo.chunks_of(s, kids[3])
+                took = [c.result.get("seconds") or (c.finished_at - c.started_at).total_seconds() for c in chunks]
                 sibling = [
-                    ch.result["seconds"] * (ch.payload.get("cpus") or settings.task_cpus) / 3600
-                    for ch in repo.chunks_of(s, kids[3])
+                    t * (c.payload.get("cpus") or settings.task_cpus) / 3600 for t, c in zip(took, chunks, strict=True)
                 ]
+            assert len(sibling) >= 2 and all(h > 0 for h in sibling)  # its episodes chunk and its merge
             assert dry["estimate_core_hours"] == pytest.approx(sum(sibling))
             assert dry["estimate_note"] == ""
 

@@ -7,7 +7,8 @@ expands to, which of them an earlier job already answers, and what the rest woul
   plain submission returns it; a sweep runs its own), else `run`.
 - A cell to run is estimated from the measured chunk times of earlier SUCCEEDED jobs of the same kind and
   size: equal resolved specs once every `seed` field is set aside (the job's own chunks and, for sweeps and
-  pipelines, their children's). Core-hours are the chunks' seconds x the CPUs each asked for, over 3600; the
+  pipelines, their children's). Core-hours are the chunks' seconds (the time the task measured, else its
+  start-to-finish time) x the CPUs each asked for, over 3600; the
   estimate is the median over up to `SAMPLE` such jobs, and null, with the reason, where there are none.
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import statistics
 from collections import defaultdict
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import select
@@ -42,6 +44,16 @@ def size_key(resolved: dict[str, Any]) -> str:
     return canonical_hash(strip(resolved))
 
 
+def chunk_seconds(result: dict[str, Any] | None, started: datetime | None, finished: datetime | None) -> float | None:
+    """A succeeded chunk's running time: the seconds its task measured, else from its start to its finish."""
+    secs = (result or {}).get("seconds")
+    if isinstance(secs, int | float):
+        return float(secs)
+    if started is not None and finished is not None:
+        return max(0.0, (finished - started).total_seconds())
+    return None
+
+
 def measured_core_hours(session: Session, job_ids: list[str], default_cpus: float) -> dict[str, float]:
     """Core-hours each job's chunks took, its descendants' (sweep and pipeline children, theirs) included."""
     root_of = {j: j for j in job_ids}
@@ -52,12 +64,12 @@ def measured_core_hours(session: Session, job_ids: list[str], default_cpus: floa
             root_of[child] = root_of[str(parent)]
         frontier = [c for c, _ in rows]
     hours: dict[str, float] = defaultdict(float)
-    q = select(Chunk.job_id, Chunk.payload, Chunk.result).where(
+    q = select(Chunk.job_id, Chunk.payload, Chunk.result, Chunk.started_at, Chunk.finished_at).where(
         Chunk.job_id.in_(list(root_of)), Chunk.status == "SUCCEEDED"
     )
-    for job_id, payload, result in session.execute(q):
-        secs = (result or {}).get("seconds")
-        if isinstance(secs, int | float):
+    for job_id, payload, result, started, finished in session.execute(q):
+        secs = chunk_seconds(result, started, finished)
+        if secs is not None:
             cpus = (payload or {}).get("cpus") or default_cpus
             hours[root_of[job_id]] += float(secs) * float(cpus) / 3600.0
     return {j: hours.get(j, 0.0) for j in job_ids}

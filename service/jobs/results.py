@@ -382,9 +382,8 @@ def compare_runs(session: Session, ids: list[str]) -> dict[str, Any]:
     params = _params_of(session, ids)
     # the train job behind each evaluation (its checkpoint's job), whose losses are the run's training curves
     ck_ids = {i: params[i].get("checkpoint_id") for i in ids if jobs[i].kind == "evaluate"}
-    ck_jobs = dict(
-        session.execute(select(Artifact.id, Artifact.job_id).where(Artifact.id.in_([c for c in ck_ids.values() if c])))
-    )
+    q_ck = select(Artifact.id, Artifact.job_id).where(Artifact.id.in_([c for c in ck_ids.values() if c]))
+    ck_jobs = {str(a): j for a, j in session.execute(q_ck)}
     curve_job: dict[str, str | None] = {i: ck_jobs.get(ck_ids[i] or "") if i in ck_ids else i for i in ids}
     wanted = set(ids) | {j for j in curve_job.values() if j}
     series: dict[str, dict[str, list[tuple[int, float]]]] = defaultdict(lambda: defaultdict(list))
