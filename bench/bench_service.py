@@ -4,12 +4,16 @@
   by the same uvicorn from the same venv, on the same database.
 - Saturation: `wrk -t1 -c100 -d10s` of `GET /v1/jobs/{id}` (req/s), service and floor.
 - Paced: `hey -z 20s -c 100 -q 2` (100 clients polling at 2 req/s each): p99 and errors, service and floor.
-- The ablation table (`GET /v1/results/table`, grouped by one param over `--runs` runs of 7 metric rows each).
+- The ablation table (`GET /v1/results/table`, grouped by one param over `--runs` runs of 7 metric rows each),
+  cold (recomputed: the results generation bumped before each request) and warm (the cached table).
+- The jobs list's first page (`GET /v1/jobs?limit=50`, unfiltered and filtered by kind and status) over those runs.
+- The dashboard's jobs page (`/#/jobs`) in headless Chromium (Playwright, Debian's `chromium`): from navigation
+  in a fresh browser context until its first page's 50 rows are in the DOM.
 - Ray: the same 4 stitching chunks on a local Ray of 1 and then 2 CPUs (bit-identical outputs checked).
 
 Load generators: Debian's `wrk` and `hey` (apt-get install wrk hey), on loopback. Prints a table and writes
 bench/results/speed/service.json (service_postgresql.json with --database postgresql). Usage:
-    .venv/bin/python bench/bench_service.py [--database sqlite|postgresql] [--runs 10000] [--skip-ray]
+    .venv/bin/python bench/bench_service.py [--database sqlite|postgresql] [--runs 100000] [--skip-ray]
 """
 
 from __future__ import annotations
@@ -39,13 +43,23 @@ from service.local.server import free_port, local_server
 
 TOKEN = "bench"
 ROOT = Path(__file__).resolve().parent.parent
-TARGETS = {"saturation_ratio_min": 0.5, "paced_p99_ratio_max": 2.0, "table_ms_max": 50.0, "ray_speedup_min": 1.8}
-METRIC_STEPS = 7  # metric rows per run: 10k runs -> 70k rows
+TARGETS = {
+    "saturation_ratio_min": 0.5,
+    "paced_p99_ratio_max": 2.0,
+    "table_ms_max": 100.0,  # at 100k runs
+    "jobs_page_ms_max": 50.0,
+    "dashboard_first_page_ms_max": 1000.0,
+    "ray_speedup_min": 1.8,
+}
+METRIC_STEPS = 7  # metric rows per run: 100k runs -> 700k rows
+PAGE = 50  # the dashboard's jobs per page
 
 
 def seed_runs(db_url: str, runs: int) -> str:
     """`runs` finished augment jobs with params and metrics, inserted in bulk into a migrated database; returns
     the id of one of them (the job the status benchmarks poll)."""
+    from sqlalchemy import text
+
     from service.db import repo
     from service.db.engine import make_engine, session_factory
     from service.db.migrate import upgrade_head
@@ -71,12 +85,18 @@ def seed_runs(db_url: str, runs: int) -> str:
             params.append(dict(job_id=jid, key=key, value=json.dumps(value)))
         coverage = [("data/coverage", s, float(rng.random())) for s in range(5)]
         metrics[jid] = [*coverage, ("data/size", 0, 1000.0), ("s", 0, 1.0)]
-    with session_factory(engine).begin() as s:
+    factory = session_factory(engine)
+    with factory.begin() as s:
         for model, rows in ((Job, jobs), (Param, params)):
             for start in range(0, len(rows), 5000):
                 s.execute(model.__table__.insert(), rows[start : start + 5000])
-        for jid, rows in metrics.items():  # the service's own write path: metric rows and their summaries
-            repo.append_metrics(s, jid, rows)
+    ids = list(metrics)
+    for start in range(0, len(ids), 5000):  # the service's own write path: metric rows and their summaries
+        with factory.begin() as s:  # in batches: one session's identity map would hold every row
+            if engine.dialect.name == "sqlite":  # the seeding's own connection: a page cache the indexes fit in
+                s.execute(text("PRAGMA cache_size=-262144"))
+            for jid in ids[start : start + 5000]:
+                repo.append_metrics(s, jid, metrics[jid])
     engine.dispose()
     return str(jobs[len(jobs) // 2]["id"])
 
@@ -141,16 +161,76 @@ def paced(url: str, seconds: int, clients: int, rate: float) -> dict[str, float]
     }
 
 
-def table_query(url: str, runs: int, repeats: int = 7) -> dict[str, float]:
+def table_query(url: str, db_url: str, runs: int, repeats: int = 7) -> dict[str, dict[str, float]]:
+    """`GET /v1/results/table` cold (the results generation bumped before each request, as a newly written
+    metric does: the table is recomputed) and warm (repeated: the cached table)."""
+    from service.db import repo
+    from service.db.engine import make_engine, session_factory
+
     params = {"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"}
+    engine = make_engine(db_url)
+    out = {}
+    try:
+        with httpx.Client(base_url=url, timeout=120) as client:
+            for name in ("cold", "warm"):
+                times = []
+                for _ in range(repeats):
+                    if name == "cold":
+                        with session_factory(engine).begin() as s:
+                            repo.bump_results_generation(s)
+                    t0 = time.perf_counter()
+                    r = client.get("/v1/results/table", params=params)
+                    times.append((time.perf_counter() - t0) * 1e3)
+                    assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
+                out[name] = {"median_ms": statistics.median(times), "min_ms": min(times), "repeats": repeats}
+    finally:
+        engine.dispose()
+    return out
+
+
+def jobs_first_page(url: str, repeats: int = 15) -> dict[str, dict[str, float]]:
+    """Median / max ms of the jobs list's first page, unfiltered and filtered (kind + status)."""
+    out = {}
+    with httpx.Client(base_url=url, timeout=60) as client:
+        for name, extra in (("all", {}), ("kind_status", {"kind": "augment", "status": "SUCCEEDED"})):
+            params = {"limit": PAGE, **extra}
+            client.get("/v1/jobs", params=params)  # warm-up
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                r = client.get("/v1/jobs", params=params)
+                times.append((time.perf_counter() - t0) * 1e3)
+                assert r.status_code == 200 and len(r.json()["jobs"]) == PAGE and r.json()["next_page_token"], r.text
+            out[name] = {"median_ms": statistics.median(times), "max_ms": max(times), "repeats": repeats}
+    return out
+
+
+def dashboard_first_page(url: str, repeats: int = 5) -> dict[str, float | str] | None:
+    """ms from navigating a fresh browser context to `/#/jobs` until its first page's rows are in the DOM
+    (the first context's time is the cold one: the static files come from the server, not the cache)."""
+    chromium = os.environ.get("SCOTS_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        return None
+    if chromium is None:
+        return None
     times = []
-    with httpx.Client(base_url=url, timeout=120) as client:
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            r = client.get("/v1/results/table", params=params)
-            times.append((time.perf_counter() - t0) * 1e3)
-            assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
-    return {"median_ms": statistics.median(times), "min_ms": min(times), "repeats": repeats}
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium, headless=True, args=["--no-sandbox"])
+        try:
+            for _ in range(repeats):
+                ctx = browser.new_context(viewport={"width": 1280, "height": 900})
+                page = ctx.new_page()
+                t0 = time.perf_counter()
+                page.goto(url + "/#/jobs")
+                page.wait_for_function(f"document.querySelectorAll('#jobs tbody tr').length === {PAGE}", timeout=30_000)
+                times.append((time.perf_counter() - t0) * 1e3)
+                assert page.locator("#page-info").inner_text() == f"page 1, {PAGE} jobs"
+                ctx.close()
+        finally:
+            browser.close()
+    return {"median_ms": statistics.median(times), "cold_ms": times[0], "max_ms": max(times), "repeats": repeats}
 
 
 def measure_http(url: str, job_id: str, args: argparse.Namespace) -> dict[str, dict[str, float]]:
@@ -233,6 +313,20 @@ def stitch_scaling(data: Path) -> dict[str, float | bool | str]:
 
 
 @contextmanager
+def paused(groups: list[int]) -> Iterator[None]:
+    """SIGSTOP the given process groups (a long training sharing the machine) for the timed part, SIGCONT after."""
+    import signal
+
+    for g in groups:
+        os.killpg(g, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        for g in groups:
+            os.killpg(g, signal.SIGCONT)
+
+
+@contextmanager
 def database(kind: str, data_dir: Path) -> Iterator[str]:
     if kind == "sqlite":
         yield f"sqlite:///{data_dir / 'scots.db'}"
@@ -249,7 +343,7 @@ def database(kind: str, data_dir: Path) -> Iterator[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--database", choices=["sqlite", "postgresql"], default="sqlite")
-    parser.add_argument("--runs", type=int, default=10_000)
+    parser.add_argument("--runs", type=int, default=100_000)
     parser.add_argument("--duration", type=int, default=10, help="wrk seconds")
     parser.add_argument("--connections", type=int, default=100, help="wrk connections")
     parser.add_argument("--paced-duration", type=int, default=20, help="hey seconds")
@@ -258,6 +352,13 @@ def main() -> None:
     parser.add_argument("--skip-ray", action="store_true", help="leave out the Ray stitching scaling")
     parser.add_argument("--data", type=Path, default=ROOT / "runs" / "data")
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument(
+        "--pause-group",
+        type=int,
+        action="append",
+        default=[],
+        help="process group to SIGSTOP while timing (seeding runs beside it); repeatable",
+    )
     args = parser.parse_args()
     for tool in ("wrk", "hey"):
         if shutil.which(tool) is None:
@@ -270,15 +371,20 @@ def main() -> None:
         t0 = time.perf_counter()
         job_id = seed_runs(db_url, args.runs)
         t_seed = time.perf_counter() - t0
-        with bare_app(db_url.replace("+psycopg", "")) as url:
-            bare = measure_http(url, job_id, args)
-        with local_server(data_dir, TOKEN, extra_env={"SCOTS_DATABASE_URL": db_url}) as server:
-            assert httpx.get(f"{server.url}/v1/health").json()["dispatcher"] is True
-            service = measure_http(server.url, job_id, args)
-            table = table_query(server.url, args.runs)
+        with paused(args.pause_group):
+            with bare_app(db_url.replace("+psycopg", "")) as url:
+                bare = measure_http(url, job_id, args)
+            with local_server(data_dir, TOKEN, extra_env={"SCOTS_DATABASE_URL": db_url}) as server:
+                assert httpx.get(f"{server.url}/v1/health").json()["dispatcher"] is True
+                service = measure_http(server.url, job_id, args)
+                table = table_query(server.url, db_url, args.runs)
+                jobs_page = jobs_first_page(server.url)
+                dashboard = dashboard_first_page(server.url)
     shutil.rmtree(data_dir, ignore_errors=True)
-    print(json.dumps({"bare_app": bare, "service": service, "results_table_ms": table}))  # before the Ray part
-    scaling = None if args.skip_ray else stitch_scaling(args.data)
+    first = {"bare_app": bare, "service": service, "results_table_ms": table, "jobs_page": jobs_page}
+    print(json.dumps(first | {"dashboard": dashboard}))  # before the Ray part
+    with paused(args.pause_group):
+        scaling = None if args.skip_ray else stitch_scaling(args.data)
     sat_ratio = service["saturation"]["requests_per_s"] / bare["saturation"]["requests_per_s"]
     p99_ratio = service["paced"]["p99_ms"] / bare["paced"]["p99_ms"]
     result = {
@@ -293,12 +399,19 @@ def main() -> None:
         "saturation_ratio": sat_ratio,
         "paced_p99_ratio": p99_ratio,
         "results_table_ms": table,
+        "jobs_first_page_ms": jobs_page,
+        "dashboard_first_page_ms": dashboard,
         "stitch_scaling": scaling,
         "targets": TARGETS,
         "met": {
             "saturation": sat_ratio >= TARGETS["saturation_ratio_min"],
             "paced_p99": p99_ratio <= TARGETS["paced_p99_ratio_max"] and service["paced"]["errors"] == 0,
-            "table": table["median_ms"] <= TARGETS["table_ms_max"],
+            "table_cold": table["cold"]["median_ms"] <= TARGETS["table_ms_max"],
+            "table_warm": table["warm"]["median_ms"] <= TARGETS["table_ms_max"],
+            "jobs_page": max(v["median_ms"] for v in jobs_page.values()) <= TARGETS["jobs_page_ms_max"],
+            "dashboard": None
+            if dashboard is None
+            else float(dashboard["median_ms"]) <= TARGETS["dashboard_first_page_ms_max"],
             "ray": None if scaling is None else float(scaling["speedup_2_over_1"]) >= TARGETS["ray_speedup_min"],
         },
     }
@@ -321,13 +434,25 @@ def main() -> None:
         f"{p99_ratio:.2f}x",
         "<= 2x, 0 errors",
     )
-    t.add_row(
-        f"results table, {args.runs} runs / {args.runs * METRIC_STEPS} metric rows (median ms)",
-        f"{table['median_ms']:.1f}",
-        "",
-        "",
-        "<= 50 ms",
-    )
+    for name in ("cold", "warm"):
+        t.add_row(
+            f"results table {name}, {args.runs} runs / {args.runs * METRIC_STEPS} metric rows (median ms)",
+            f"{table[name]['median_ms']:.1f}",
+            "",
+            "",
+            f"<= {TARGETS['table_ms_max']:.0f} ms",
+        )
+    for name, v in jobs_page.items():
+        label = "GET /v1/jobs?limit=50" + ("" if name == "all" else "&kind=augment&status=SUCCEEDED")
+        t.add_row(f"{label} (median / max ms)", f"{v['median_ms']:.1f} / {v['max_ms']:.1f}", "", "", "<= 50 ms")
+    if dashboard is not None:
+        t.add_row(
+            "dashboard #/jobs first page in Chromium (median / cold ms)",
+            f"{dashboard['median_ms']:.0f} / {dashboard['cold_ms']:.0f}",
+            "",
+            "",
+            "<= 1000 ms",
+        )
     if scaling is not None:
         t.add_row(
             "stitching 4 chunks, 1 -> 2 Ray workers (s)",

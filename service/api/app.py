@@ -19,6 +19,7 @@ from service.api.deps import require_read_token
 from service.api.public import public_text
 from service.db.engine import make_engine, refresh_statistics, session_factory
 from service.db.migrate import upgrade_head
+from service.jobs import results
 from service.jobs.schemas import ERROR_RESPONSES
 from service.settings import Settings, get_settings
 
@@ -46,6 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         refresh_statistics(engine)
         app.state.settings = settings
         app.state.session_factory = session_factory(engine)
+        app.state.table_cache = results.TableCache()
         app.state.token = settings.resolved_token()
         app.state.dispatcher = None
         if settings.start_dispatcher:

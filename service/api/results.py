@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, HTTPException, Query
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from service.api.deps import SessionDep, require_read_token
@@ -66,6 +66,7 @@ def compare(
     },
 )
 def results_table(
+    request: Request,
     session: SessionDep,
     metric: Annotated[str, Query(description="Metric key, e.g. data/coverage")],
     group_by: Annotated[str, Query(description="Comma-separated param keys")] = "",
@@ -79,7 +80,7 @@ def results_table(
         conditions = results.parse_filter(filter_)
     except ValueError as exc:
         raise HTTPException(422, f"filter: {exc}") from exc
-    rows = results.table_rows(session, kind, conditions, metric, keys, reduce)
+    rows = request.app.state.table_cache.rows(session, kind, conditions, metric, keys, reduce)
     if format_ == "json":
         return JSONResponse(rows)
     media = {"csv": "text/csv", "markdown": "text/markdown", "latex": "text/x-latex"}[format_]

@@ -42,7 +42,13 @@ class ChunkStatus(enum.StrEnum):
 class Job(Base):
     __tablename__ = "jobs"
     # the results table's per-run status and kind check, answered from the index alone
-    __table_args__ = (Index("ix_jobs_id_status_kind", "id", "status", "kind"),)
+    __table_args__ = (
+        Index("ix_jobs_id_status_kind", "id", "status", "kind"),
+        # the jobs list's pages, filtered by kind and/or status, newest first, read in index order
+        Index("ix_jobs_kind_created", "kind", "created_at", "id"),
+        Index("ix_jobs_status_created", "status", "created_at", "id"),
+        Index("ix_jobs_kind_status_created", "kind", "status", "created_at", "id"),
+    )
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True)
     kind: Mapped[str] = mapped_column(String(32), index=True)
@@ -116,7 +122,11 @@ class MetricSummary(Base):
     equal steps; `best`: the largest; `mean`: total / count), so the table reads one row per run."""
 
     __tablename__ = "metric_summaries"
-    __table_args__ = (Index("ix_metric_summaries_job", "job_id"),)
+    __table_args__ = (
+        Index("ix_metric_summaries_job", "job_id"),
+        # the results table's per-run values, read from the index alone
+        Index("ix_metric_summaries_cover", "key", "job_id", "last_value", "best", "total", "count"),
+    )
 
     key: Mapped[str] = mapped_column(String(200), primary_key=True)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
@@ -132,11 +142,25 @@ class Param(Base):
 
     __tablename__ = "params"
     # the results table's group-by, filter and seed joins, answered from the index alone
-    __table_args__ = (Index("ix_params_key_job", "key", "job_id", "value"),)
+    __table_args__ = (
+        Index("ix_params_key_job", "key", "job_id", "value"),
+        # a run's param of one key, looked up by job from the index alone
+        Index("ix_params_job_key_value", "job_id", "key", "value"),
+    )
 
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
     key: Mapped[str] = mapped_column(String(200), primary_key=True)
     value: Mapped[str] = mapped_column(Text)  # canonical JSON of the value
+
+
+class ResultsGeneration(Base):
+    """One row counting the writes that can change a results table (metrics, params, a job's success, a sweep's
+    members); `repo` bumps it in the same transaction, and a cached table is valid while the count is equal."""
+
+    __tablename__ = "results_generation"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    value: Mapped[int] = mapped_column(Integer, default=0)
 
 
 class SweepMember(Base):

@@ -30,6 +30,7 @@ from service.db.models import (
     Metric,
     MetricSummary,
     Param,
+    ResultsGeneration,
     SweepMember,
     utcnow,
 )
@@ -109,6 +110,20 @@ def create_job(
     return job, True
 
 
+def bump_results_generation(session: Session) -> None:
+    """Count a write that can change a results table (see `ResultsGeneration`), in the caller's transaction."""
+    counter = ResultsGeneration.__table__
+    # on the session's connection: a Core statement, without the ORM's autoflush and session synchronisation
+    session.connection().execute(update(counter).where(counter.c.id == 1).values(value=counter.c.value + 1))
+
+
+def results_generation(session: Session) -> int | None:
+    """The count of writes that can change a results table: a cached table is valid while it is equal. None
+    where the counter row is missing (a schema not made by the migrations): nothing may then be cached."""
+    value = session.scalar(select(ResultsGeneration.value).where(ResultsGeneration.id == 1))
+    return None if value is None else int(value)
+
+
 def transition(
     session: Session, job_id: str, from_states: Iterable[JobStatus], to: JobStatus, message: str | None = None
 ) -> bool:
@@ -122,7 +137,10 @@ def transition(
     if to in TERMINAL:
         values["finished_at"] = utcnow()
     res = session.execute(update(Job).where(Job.id == job_id, Job.status.in_(sources)).values(**values))
-    return res.rowcount == 1  # type: ignore[attr-defined]
+    moved = res.rowcount == 1  # type: ignore[attr-defined]
+    if moved and to == JobStatus.SUCCEEDED:  # results tables read succeeded jobs only
+        bump_results_generation(session)
+    return moved
 
 
 def request_cancel(session: Session, job_id: str, message: str) -> list[str]:
@@ -211,6 +229,7 @@ def newest_succeeded(session: Session, kind: str, config_hash: str) -> Job | Non
 def add_sweep_member(session: Session, sweep_id: str, position: int, job_id: str, reused: bool) -> None:
     session.add(SweepMember(sweep_id=sweep_id, position=position, job_id=job_id, reused=reused))
     session.flush()
+    bump_results_generation(session)  # a results filter `sweep=ID` covers the members
 
 
 def sweep_members(session: Session, sweep_id: str) -> list[tuple[Job, bool]]:
@@ -511,6 +530,7 @@ def append_metrics(session: Session, job_id: str, rows: Iterable[tuple[str, int,
     if not rows:
         return
     session.add_all(Metric(job_id=job_id, key=k, step=s, value=v) for k, s, v in rows)
+    bump_results_generation(session)
     keys = sorted({k for k, _, _ in rows})
     found = session.scalars(select(MetricSummary).where(MetricSummary.job_id == job_id, MetricSummary.key.in_(keys)))
     summaries = {m.key: m for m in found}
@@ -529,6 +549,7 @@ def append_metrics(session: Session, job_id: str, rows: Iterable[tuple[str, int,
 
 def write_params(session: Session, job_id: str, params: dict[str, Any]) -> None:
     existing = {p.key: p.value for p in session.scalars(select(Param).where(Param.job_id == job_id))}
+    added = False
     for key, value in params.items():
         text = json.dumps(value, sort_keys=True)
         if key in existing:
@@ -536,6 +557,9 @@ def write_params(session: Session, job_id: str, params: dict[str, Any]) -> None:
                 raise WriteOnceError(f"param '{key}' of job {job_id} is already {existing[key]}")
             continue
         session.add(Param(job_id=job_id, key=key, value=text))
+        added = True
+    if added:
+        bump_results_generation(session)
 
 
 def params_of(session: Session, job_id: str) -> dict[str, Any]:

@@ -7,7 +7,8 @@ import io
 import json
 import math
 import re
-from collections import defaultdict
+import threading
+from collections import OrderedDict, defaultdict
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -194,6 +195,7 @@ def _equal_texts(value: Any) -> list[str]:
 
 FINGERPRINT = "eval.fingerprint"  # the param holding an evaluation's protocol fingerprint hash
 FINGERPRINT_FIELDS = "eval.fingerprint_fields"  # and its fields (`scots_core.fingerprint`)
+FINGERPRINT_KINDS = {"evaluate"}  # the job kinds whose runs carry one (plans/evaluate.py writes it)
 
 
 def table_rows(
@@ -209,7 +211,7 @@ def table_rows(
     where a group's runs were measured under several, each of its rows also names the fields that differ
     (`fingerprint_differs`) and its values of them (`fingerprint_values`). Tables of runs without a
     fingerprint (data metrics, evaluations recorded before fingerprints) are unchanged."""
-    if FINGERPRINT in group_by:
+    if FINGERPRINT in group_by or (kind is not None and kind not in FINGERPRINT_KINDS):
         return _grouped_rows(session, kind, conditions, metric, group_by, how)
     rows = _grouped_rows(session, kind, conditions, metric, [*group_by, FINGERPRINT], how)
     if all(r[FINGERPRINT] is None for r in rows):
@@ -229,6 +231,47 @@ def table_rows(
             r["fingerprint_differs"] = differs
             r["fingerprint_values"] = {k: own.get(k) for k in differs}
     return rows
+
+
+class TableCache:
+    """Results tables kept per query while the database's results generation (`repo.results_generation`,
+    bumped in the transaction of every write that can change a table) is unchanged: a repeated table costs one
+    counter read, and any new metric, param, succeeded job or sweep member recomputes it. Rows are shared
+    between callers: treat them as read-only."""
+
+    def __init__(self, size: int = 64) -> None:
+        self.size = size
+        self.entries: OrderedDict[tuple[Any, ...], tuple[int, list[dict[str, Any]]]] = OrderedDict()
+        self.lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def rows(
+        self,
+        session: Session,
+        kind: str | None,
+        conditions: list[Condition],
+        metric: str,
+        group_by: list[str],
+        how: Reduce = "last",
+    ) -> list[dict[str, Any]]:
+        generation = repo.results_generation(session)
+        conds = json.dumps([[c.key, c.op, c.value] for c in conditions], sort_keys=True, default=str)
+        key = (kind, conds, metric, tuple(group_by), how)
+        with self.lock:
+            hit = self.entries.get(key)
+            if hit is not None and generation is not None and hit[0] == generation:
+                self.entries.move_to_end(key)
+                self.hits += 1
+                return hit[1]
+            self.misses += 1
+        rows = table_rows(session, kind, conditions, metric, group_by, how)
+        if generation is not None:  # the generation read before the table: a write between them recomputes
+            with self.lock:
+                self.entries[key] = (generation, rows)
+                self.entries.move_to_end(key)
+                while len(self.entries) > self.size:
+                    self.entries.popitem(last=False)
+        return rows
 
 
 def _fingerprint_fields(session: Session, hashes: list[str]) -> dict[str, dict[str, Any]]:
