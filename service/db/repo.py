@@ -112,9 +112,8 @@ def create_job(
 
 def bump_results_generation(session: Session) -> None:
     """Count a write that can change a results table (see `ResultsGeneration`), in the caller's transaction."""
-    counter = ResultsGeneration.__table__
-    # on the session's connection: a Core statement, without the ORM's autoflush and session synchronisation
-    session.connection().execute(update(counter).where(counter.c.id == 1).values(value=counter.c.value + 1))
+    bump = update(ResultsGeneration).where(ResultsGeneration.id == 1).values(value=ResultsGeneration.value + 1)
+    session.connection().execute(bump)  # on the connection: without the ORM's autoflush and session sync
 
 
 def results_generation(session: Session) -> int | None:
