@@ -89,6 +89,14 @@ function flatten(obj, prefix = "", out = {}) {
 }
 
 // --- jobs ---------------------------------------------------------------------------------------------
+// an SVG element with attributes and optional text (the lineage graph, the curves, the bar chart)
+function s(tag, attrs, text) {
+  const el = document.createElementNS("http://www.w3.org/2000/svg", tag);
+  for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, v);
+  if (text !== undefined) el.textContent = text;
+  return el;
+}
+
 const PAGE = 50; // jobs per page, paginated on the server (keyset tokens)
 function jobsView(params) {
   const f = { kind: params.get("kind") || "", status: params.get("status") || "", sweep: params.get("sweep") || "" };
@@ -179,13 +187,6 @@ function lineageEl(graph) {
     rows = Math.max(rows, list.length);
   }
   const W = 2 * P + (maxD + 1) * BW + maxD * GX, H = 2 * P + rows * (BH + GY) - GY;
-  const ns = "http://www.w3.org/2000/svg";
-  const s = (tag, attrs, text) => {
-    const el = document.createElementNS(ns, tag);
-    for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, v);
-    if (text !== undefined) el.textContent = text;
-    return el;
-  };
   const svg = s("svg", { class: "lineage", width: W, height: H, viewBox: `0 0 ${W} ${H}`, role: "img" });
   for (const e of graph.edges) {
     const a = pos[e.source], b = pos[e.target];
@@ -238,13 +239,6 @@ function curveChart(key, runs) {
   if (!ys.length) return null;
   const x0 = Math.min(...xs), x1 = Math.max(...xs) || 1, y0 = Math.min(...ys), y1 = Math.max(...ys);
   const sx = (v) => L + (W - L - R) * (v - x0) / ((x1 - x0) || 1), sy = (v) => T + (H - T - B) * (y1 - v) / ((y1 - y0) || 1);
-  const ns = "http://www.w3.org/2000/svg";
-  const s = (tag, attrs, text) => {
-    const el = document.createElementNS(ns, tag);
-    for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, v);
-    if (text !== undefined) el.textContent = text;
-    return el;
-  };
   const svg = s("svg", { class: "curve", "data-metric": key, width: W, height: H, viewBox: `0 0 ${W} ${H}`, role: "img" });
   svg.append(s("text", { x: L, y: 12 }, key), s("line", { x1: L, x2: W - R, y1: H - B, y2: H - B, stroke: "#999" }),
     s("line", { x1: L, x2: L, y1: T, y2: H - B, stroke: "#999" }),
@@ -437,13 +431,6 @@ function barChart(rows, keys) {
   const lo = Math.min(0, ...rows.map((r) => r.mean - (r.std || 0)));
   const span = hi - lo || 1;
   const y = (v) => T + (H - T - B) * (hi - v) / span;
-  const ns = "http://www.w3.org/2000/svg";
-  const s = (tag, attrs, text) => {
-    const el = document.createElementNS(ns, tag);
-    for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, v);
-    if (text !== undefined) el.textContent = text;
-    return el;
-  };
   const svg = s("svg", { id: "chart", width: W, height: H, viewBox: `0 0 ${W} ${H}`, role: "img" });
   svg.append(s("line", { x1: L, x2: W - R, y1: y(0), y2: y(0), stroke: "#999" }));
   for (let i = 0; i <= 4; i++) {
