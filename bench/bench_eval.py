@@ -1,11 +1,15 @@
-"""Benchmark evaluation throughput: episodes and env steps per second with 1 vs 2 parallel workers
-(one MuJoCo env per worker, reused), for a GCRL policy and the HD planner, on the same episodes side by side.
+"""Benchmark evaluation throughput: episodes and env steps per second one episode at a time against episodes in
+lockstep (`scots_core.evaluate.run_lockstep`: one env per slot, one batched policy forward per step, HD's
+replanning episodes' plans in one batched sampling), on 1 and 2 worker processes, on the same episodes side by
+side in one run; and the cost of OGBench's 50 episodes per task in lockstep against 10 one at a time.
 
-    .venv/bin/python bench/bench_eval.py [--checkpoint DIR ...] [--episodes 10] [--max-steps 1000]
+    .venv/bin/python bench/bench_eval.py [--checkpoint DIR ...] [--env E] [--episodes 10] [--target-episodes 50]
+        [--batch 32] [--max-steps N] [--out FILE]
 
 Without --checkpoint it trains two small checkpoints (GCIQL and HD, `smoke` profile) on a freshly generated
-20-episode dataset; their policies fail most tasks, so episodes run the full step budget (the worst case).
-Prints a table and writes bench/results/speed/eval.json. Results of the two worker counts must be identical.
+20-episode pointmaze-medium-stitch dataset; their policies fail most tasks, so episodes run the full step budget
+(the worst case). Every mode must give the same episodes bit for bit (checked). Prints a table and writes
+bench/results/speed/eval.json (or --out).
 """
 
 from __future__ import annotations
@@ -14,13 +18,15 @@ import argparse
 import json
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from benchio import save
 from rich.console import Console
 from rich.table import Table
 
 from scots_core.agents import agent_config, save_checkpoint, train
-from scots_core.evaluate import evaluate_checkpoint
+from scots_core.evaluate import EVAL_BATCH, evaluate_checkpoint
+from scots_core.experiment import checkpoint_step_budget
 from scots_core.generate import default_generate_config, generate_dataset
 
 
@@ -37,49 +43,67 @@ def small_checkpoints(root: Path) -> list[Path]:
     return out
 
 
+def measure(ck: Path, env: str, episodes: int, max_steps: int, workers: int, batch: int) -> dict[str, Any]:
+    summary, results = evaluate_checkpoint(ck, env, episodes, seed=0, max_steps=max_steps, workers=workers, batch=batch)
+    steps = sum(r.length for r in results)
+    return {
+        "workers": workers,
+        "batch": batch,
+        "episodes": summary["episodes"],
+        "env_steps": steps,
+        "seconds": summary["seconds"],
+        "episodes_per_s": summary["episodes_per_s"],
+        "steps_per_s": steps / summary["seconds"],
+        "success": summary["success"],
+        "_episodes": [(r.task_id, r.index, r.success, r.length, r.path) for r in results],
+    }
+
+
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", type=Path, nargs="*", default=None)
     p.add_argument("--env", default="pointmaze-medium-v0")
-    p.add_argument("--episodes", type=int, default=10, help="episodes per task (5 tasks)")
-    p.add_argument("--max-steps", type=int, default=1000)
+    p.add_argument("--episodes", type=int, default=10, help="episodes per task (5 tasks) of the side-by-side modes")
+    p.add_argument("--target-episodes", type=int, default=50, help="episodes per task of the lockstep-only run")
+    p.add_argument("--batch", type=int, default=EVAL_BATCH, help="episodes per worker in lockstep")
+    p.add_argument("--max-steps", type=int, default=None, help="default: the checkpoint's cell budget")
     p.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "speed" / "eval.json")
     args = p.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-eval-"))
     checkpoints = args.checkpoint or small_checkpoints(tmp)
-    rows = []
+    modes = [(1, 1), (1, args.batch), (2, 1), (2, args.batch)]
+    rows, targets = [], []
     for ck in checkpoints:
-        runs = {}
-        for workers in (1, 2):
-            summary, results = evaluate_checkpoint(
-                ck, args.env, args.episodes, seed=0, max_steps=args.max_steps, workers=workers
-            )
-            steps = sum(r.length for r in results)
-            runs[workers] = (summary, [(r.success, r.length) for r in results], steps)
-        assert runs[1][1] == runs[2][1], "1 and 2 workers must give identical episodes"
         agent = json.loads((ck / "config.json").read_text())["agent"]
-        for workers, (summary, _, steps) in runs.items():
-            rows.append(
+        budget = args.max_steps or checkpoint_step_budget(ck)
+        runs = [measure(ck, args.env, args.episodes, budget, w, b) for w, b in modes]
+        for r in runs[1:]:
+            assert r["_episodes"] == runs[0]["_episodes"], f"{agent}: {r['workers']} x {r['batch']} differs"
+        base = runs[0]["seconds"]
+        for r in runs:
+            r.pop("_episodes")
+            rows.append({"checkpoint": str(ck), "agent": agent, "max_steps": budget, **r, "speedup": base / r["seconds"]})
+        if args.target_episodes:
+            t = measure(ck, args.env, args.target_episodes, budget, 1, args.batch)
+            t.pop("_episodes")
+            targets.append(
                 {
                     "checkpoint": str(ck),
                     "agent": agent,
-                    "workers": workers,
-                    "episodes": summary["episodes"],
-                    "env_steps": steps,
-                    "seconds": summary["seconds"],
-                    "episodes_per_s": summary["episodes_per_s"],
-                    "steps_per_s": steps / summary["seconds"],
-                    "speedup": runs[1][0]["seconds"] / summary["seconds"],
-                    "success": summary["success"],
+                    "max_steps": budget,
+                    "one_at_a_time": {"episodes_per_task": args.episodes, "seconds": base},
+                    "lockstep": {"episodes_per_task": args.target_episodes, **t},
+                    "cost_ratio": t["seconds"] / base,
                 }
             )
-    table = Table(title=f"evaluation throughput on {args.env} (max {args.max_steps} steps)")
-    for col in ("agent", "workers", "episodes", "env steps", "seconds", "episodes/s", "steps/s", "speedup"):
+    table = Table(title=f"evaluation throughput on {args.env}, side by side (speedup against 1 worker, batch 1)")
+    for col in ("agent", "workers", "batch", "episodes", "env steps", "seconds", "episodes/s", "steps/s", "speedup"):
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(
             r["agent"],
             str(r["workers"]),
+            str(r["batch"]),
             str(r["episodes"]),
             str(r["env_steps"]),
             f"{r['seconds']:.1f}",
@@ -88,7 +112,21 @@ def main() -> None:
             f"{r['speedup']:.2f}x",
         )
     Console().print(table)
-    save(args.out, rows)
+    if targets:
+        cost = Table(title="OGBench's episodes per task in lockstep (1 worker) against fewer one at a time")
+        for col in ("agent", "one at a time", "seconds", "lockstep", "seconds", "cost ratio"):
+            cost.add_column(col, justify="right")
+        for t in targets:
+            cost.add_row(
+                t["agent"],
+                f"{t['one_at_a_time']['episodes_per_task']}/task",
+                f"{t['one_at_a_time']['seconds']:.1f}",
+                f"{t['lockstep']['episodes_per_task']}/task",
+                f"{t['lockstep']['seconds']:.1f}",
+                f"{t['cost_ratio']:.2f}",
+            )
+        Console().print(cost)
+    save(args.out, {"env": args.env, "batch": args.batch, "modes": rows, "target": targets})
 
 
 if __name__ == "__main__":

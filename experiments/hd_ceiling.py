@@ -73,8 +73,10 @@ class BFSPlanHD(HDPlanner):
         super().__init__(high, low, controller, cfg)
         self.geo, self.spacing = geo, spacing
 
-    def plan(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return bfs_plan(self.geo, xy, goal_xy, self.spacing)
+    def plan_many(
+        self, xy: np.ndarray, goal_xy: np.ndarray, rngs: list[np.random.Generator], obs: np.ndarray
+    ) -> list[np.ndarray]:
+        return [bfs_plan(self.geo, a, b, self.spacing) for a, b in zip(xy, goal_xy, strict=True)]
 
 
 def follow_bfs(

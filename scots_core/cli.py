@@ -309,7 +309,14 @@ def evaluate(
             "2000 on giant mazes and antmaze large and explore, as the reproduction and the pipeline use)"
         ),
     ] = None,
-    workers: Annotated[int, typer.Option(help="Parallel worker processes, one env each")] = 1,
+    workers: Annotated[int, typer.Option(help="Parallel worker processes")] = 1,
+    batch: Annotated[
+        int | None,
+        typer.Option(
+            help="Episodes each worker steps in lockstep, one env each, with one batched policy forward per step "
+            "(default: scots_core.evaluate.EVAL_BATCH; the results do not depend on it)"
+        ),
+    ] = None,
     set_: Annotated[
         list[str] | None,
         typer.Option("--set", help="hd only: a planning setting, e.g. plan_samples=8 (repeatable)"),
@@ -350,7 +357,7 @@ def evaluate(
     from scots_core.agents.checkpoint import check_controller, check_planning
     from scots_core.config import parse_overrides
     from scots_core.envs import maze_geometry
-    from scots_core.evaluate import ORACLE, evaluate_checkpoint, parse_tasks
+    from scots_core.evaluate import EVAL_BATCH, ORACLE, evaluate_checkpoint, parse_tasks
     from scots_core.experiment import cell_evaluation, checkpoint_step_budget, eval_seed, write_eval
     from scots_core.suites import PROTOCOLS, SUITES, heldout_pairs, record_name
 
@@ -401,8 +408,9 @@ def evaluate(
         record = record_name(env, PROTOCOLS[protocol], suite)  # type: ignore[arg-type]
     episodes = 50 if episodes is None else episodes
     suite_seed = 0 if suite_seed is None else suite_seed
-    if episodes < 1 or max_steps < 1 or workers < 1 or pairs < 1:
-        _fail("--episodes, --max-steps, --workers and --pairs must be >= 1")
+    batch = EVAL_BATCH if batch is None else batch
+    if episodes < 1 or max_steps < 1 or workers < 1 or pairs < 1 or batch < 1:
+        _fail("--episodes, --max-steps, --workers, --batch and --pairs must be >= 1")
     if suite not in SUITES:
         _fail(f"--suite: '{suite}' is not one of {', '.join(SUITES)}")
     if suite == "heldout":
@@ -429,6 +437,7 @@ def evaluate(
             suite=suite,  # type: ignore[arg-type]
             pairs=pairs,
             suite_seed=suite_seed,
+            batch=batch,
         )
     summary["checkpoint"] = str(checkpoint)
     base = Path(".") if oracle else checkpoint

@@ -20,6 +20,7 @@ import numpy as np
 
 from scots_core.agents import Policy, load_policy
 from scots_core.agents.checkpoint import check_controller, check_planning
+from scots_core.agents.policy import BatchPolicy, as_batch_policy
 from scots_core.device import DeviceLike, resolve_device
 from scots_core.envs import MazeEnv, make_env
 from scots_core.expert import AntExpert, load_expert
@@ -156,29 +157,74 @@ def parse_tasks(spec: str) -> list[int]:
     return sorted(out)
 
 
-def run_episodes(
-    policy: Policy, env: MazeEnv, episodes: Sequence[Episode], seed: int, max_steps: int, keep_paths: int = 2
+def _episode_seeds(ep: Episode, seed: int) -> tuple[int, np.random.Generator]:
+    """An episode's env reset seed and policy generator: SeedSequence([seed, task, index]) (held-out pairs:
+    [seed, HELDOUT_STREAM, pair, index]), whatever else runs."""
+    stream = [ep.task_id, ep.index] if ep.pair is None else [HELDOUT_STREAM, ep.task_id, ep.index]
+    env_seed, policy_seed = np.random.SeedSequence([seed, *stream]).spawn(2)
+    return int(env_seed.generate_state(1)[0]), np.random.default_rng(policy_seed)
+
+
+def run_lockstep(
+    policy: Policy | BatchPolicy,
+    envs: Sequence[MazeEnv],
+    episodes: Sequence[Episode],
+    seed: int,
+    max_steps: int,
+    keep_paths: int = 2,
+    make_policy: Callable[[], Policy] | None = None,
+    on_result: Callable[[EpisodeResult], None] | None = None,
 ) -> list[EpisodeResult]:
-    """Roll out `episodes` one after another on the one `env`."""
-    results = []
-    for ep in episodes:
-        stream = [ep.task_id, ep.index] if ep.pair is None else [HELDOUT_STREAM, ep.task_id, ep.index]
-        env_seed, policy_seed = np.random.SeedSequence([seed, *stream]).spawn(2)
-        reset_seed = int(env_seed.generate_state(1)[0])
+    """Roll out `episodes` with one env per slot, `len(envs)` episodes at a time in lockstep: each step asks
+    the policy once for the actions of every live episode (`BatchPolicy.act_batch`), and a slot whose episode
+    ends takes the next one. A plain `Policy` is driven per slot (`agents.policy.as_batch_policy`; slots past
+    the first need `make_policy`). Results come back in `episodes`' order; each is what that episode gives alone
+    (`agents.policy`: the forwards' rows are independent). `on_result` sees each as its episode ends."""
+    batch = as_batch_policy(policy, make_policy)
+    queue = list(enumerate(episodes))
+    results: dict[int, EpisodeResult] = {}
+    live: dict[int, list[Any]] = {}  # slot -> [order, episode, obs, steps, path]
+
+    def begin(slot: int) -> None:
+        order, ep = queue.pop(0)
+        reset_seed, rng = _episode_seeds(ep, seed)
+        env = envs[slot]
         obs, goal = env.reset_task(ep.task_id, reset_seed) if ep.pair is None else env.reset_pair(*ep.pair, reset_seed)
-        policy.reset(goal, np.random.default_rng(policy_seed))
-        keep = ep.index < keep_paths
-        path = [obs[:2].tolist()] if keep else None
-        success, steps = False, 0
-        while steps < max_steps:
-            obs, success, time_up = env.step(np.clip(policy.act(obs), -1.0, 1.0))
-            steps += 1
-            if path is not None:
-                path.append(obs[:2].tolist())
-            if success or time_up:
-                break
-        results.append(EpisodeResult(ep.task_id, ep.index, bool(success), steps, path))
-    return results
+        batch.start(slot, goal, rng)
+        live[slot] = [order, ep, obs, 0, [obs[:2].tolist()] if ep.index < keep_paths else None]
+
+    for slot in range(min(len(envs), len(queue))):
+        begin(slot)
+    while live:
+        slots = np.array(sorted(live), np.int64)
+        actions = batch.act_batch(slots, np.stack([live[int(s)][2] for s in slots]))
+        for s, action in zip(slots.tolist(), actions, strict=True):
+            state = live[s]
+            obs, success, time_up = envs[s].step(np.clip(action, -1.0, 1.0))
+            state[2], state[3] = obs, state[3] + 1
+            if state[4] is not None:
+                state[4].append(obs[:2].tolist())
+            if success or time_up or state[3] >= max_steps:
+                ep = state[1]
+                results[state[0]] = EpisodeResult(ep.task_id, ep.index, bool(success), state[3], state[4])
+                if on_result is not None:
+                    on_result(results[state[0]])
+                del live[s]
+                if queue:
+                    begin(s)
+    return [results[k] for k in range(len(episodes))]
+
+
+def run_episodes(
+    policy: Policy | BatchPolicy,
+    env: MazeEnv,
+    episodes: Sequence[Episode],
+    seed: int,
+    max_steps: int,
+    keep_paths: int = 2,
+) -> list[EpisodeResult]:
+    """Roll out `episodes` one after another on the one `env` (`run_lockstep` with one slot)."""
+    return run_lockstep(policy, [env], episodes, seed, max_steps, keep_paths)
 
 
 def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
@@ -234,6 +280,7 @@ def oracle_success(
 
 _WORKER: dict[str, Any] = {}
 ORACLE = "oracle"  # the checkpoint name that evaluates `OraclePolicy` (with the shipped expert on antmaze)
+EVAL_BATCH = 32  # episodes a worker steps in lockstep by default (bench/bench_eval.py measured the choice)
 
 
 def _worker_init(
@@ -249,17 +296,34 @@ def _worker_init(
 
     torch.set_num_threads(threads)
     env = make_env(env_name, max_episode_steps=max_steps, terminate_at_goal=True)
-    _WORKER["env"] = env
+    _WORKER.update(envs=[env], env_name=env_name, max_steps=max_steps, make_policy=None)
     if checkpoint == ORACLE:
         expert = load_expert() if getattr(env, "robot", "point") == "ant" else None
         _WORKER["policy"] = OraclePolicy(env, expert=expert)
+        _WORKER["make_policy"] = lambda: OraclePolicy(env, expert=expert)
     else:
         _WORKER["policy"] = load_policy(Path(checkpoint), device, planning, Path(controller) if controller else None)
 
 
-def _worker_run(args: tuple[list[Episode], int, int, int]) -> list[EpisodeResult]:
-    episodes, seed, max_steps, keep = args
-    return run_episodes(_WORKER["policy"], _WORKER["env"], episodes, seed, max_steps, keep)
+def worker_envs(envs: list[MazeEnv], count: int, env_name: str, max_steps: int) -> list[MazeEnv]:
+    """The first `count` of `envs`, creating the missing ones (kept in `envs` for reuse: OGBench leaks a temp
+    file and a descriptor per env created)."""
+    while len(envs) < count:
+        envs.append(make_env(env_name, max_episode_steps=max_steps, terminate_at_goal=True))
+    return envs[:count]
+
+
+def _worker_close() -> None:
+    for env in _WORKER.pop("envs", []):
+        env.close()
+
+
+def _worker_run(
+    args: tuple[list[Episode], int, int, int, int], on_result: Callable[[EpisodeResult], None] | None = None
+) -> list[EpisodeResult]:
+    episodes, seed, max_steps, keep, batch = args
+    envs = worker_envs(_WORKER["envs"], max(1, min(batch, len(episodes))), _WORKER["env_name"], _WORKER["max_steps"])
+    return run_lockstep(_WORKER["policy"], envs, episodes, seed, max_steps, keep, _WORKER["make_policy"], on_result)
 
 
 def evaluate_checkpoint(
@@ -278,8 +342,10 @@ def evaluate_checkpoint(
     suite: Suite = "ogbench",
     pairs: int = 50,
     suite_seed: int = 0,
+    batch: int = EVAL_BATCH,
 ) -> tuple[dict[str, Any], list[EpisodeResult]]:
-    """Evaluate a checkpoint directory; `workers` > 1 runs episode chunks in that many processes. The policy
+    """Evaluate a checkpoint directory; `workers` > 1 runs episode chunks in that many processes, each stepping
+    up to `batch` episodes in lockstep (`run_lockstep`; the results do not depend on either). The policy
     runs on `device` (`scots_core.device`, resolved here so a missing GPU fails before any process starts);
     `planning` overrides an HD checkpoint's planning-time settings and `controller` (a GCIQL or CRL checkpoint
     directory) its low-level controller, both checked here, before any episode. `suite`: OGBench's `tasks`
@@ -299,20 +365,26 @@ def evaluate_checkpoint(
     plan = ev.episodes
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
+    if batch < 1:
+        raise ValueError(f"batch: {batch} episodes in lockstep; give at least 1")
     if workers <= 1:
         _worker_init(str(checkpoint), env_name, max_steps, 1, dev, planning, ctrl)
+        done = [0]
+
+        def tick(_: EpisodeResult) -> None:
+            done[0] += 1
+            if progress is not None:
+                progress(done[0], len(plan))
+
         try:
-            for k, ep in enumerate(plan):
-                results += _worker_run(([ep], seed, max_steps, keep_paths))
-                if progress is not None:
-                    progress(k + 1, len(plan))
+            results += _worker_run((plan, seed, max_steps, keep_paths, batch), tick)
         finally:
-            _WORKER.pop("env").close()
+            _worker_close()
     else:
         chunks = [plan[i::workers] for i in range(workers)]
         ctx = mp.get_context("spawn")  # MuJoCo envs and torch threads do not survive fork
         with ctx.Pool(workers, _worker_init, (str(checkpoint), env_name, max_steps, 1, dev, planning, ctrl)) as pool:
-            for part in pool.imap_unordered(_worker_run, [(c, seed, max_steps, keep_paths) for c in chunks]):
+            for part in pool.imap_unordered(_worker_run, [(c, seed, max_steps, keep_paths, batch) for c in chunks]):
                 results += part
                 if progress is not None:
                     progress(len(results), len(plan))
@@ -324,6 +396,7 @@ def evaluate_checkpoint(
         seed=seed,
         max_steps=max_steps,
         workers=workers,
+        batch=batch,
         device=dev,
         seconds=elapsed,
         episodes_per_s=len(results) / elapsed if elapsed > 0 else 0.0,

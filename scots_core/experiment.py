@@ -40,7 +40,7 @@ from scots_core.suites import PROTOCOLS, SUITES, VALIDATION, Protocol, Suite, re
 
 EVAL_SEED_OFFSET = VALIDATION.eval_seed_offset  # the validation protocol's (`scots_core.suites`)
 # the fields of an evaluation summary that describe how it was run, not what it measured
-RUN_FIELDS = ("workers", "device", "seconds", "episodes_per_s", "checkpoint")
+RUN_FIELDS = ("workers", "batch", "device", "seconds", "episodes_per_s", "checkpoint")
 
 
 def eval_seed(train_seed: int) -> int:

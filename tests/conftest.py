@@ -13,6 +13,26 @@ import pytest
 from scots_core.envs import MazeEnv, make_env
 from scots_core.generate import default_generate_config, generate_episodes
 
+# the files that take longest (`make test` prints the slowest tests), collected first: `--dist loadfile` hands
+# files to the two workers in collection order, so the long ones start at once and the short ones fill in after
+LONG_FILES = (
+    "test_service_pipeline.py",
+    "test_service_rerun.py",
+    "test_service_two_servers.py",
+    "test_e2e_client.py",
+    "test_resume.py",
+    "test_service_dispatch.py",
+    "test_antmaze_augment.py",
+    "test_cluster_topology.py",
+    "test_diffusion.py",
+    "test_dashboard.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: k for k, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))  # stable: file order kept otherwise
+
 
 @pytest.fixture(scope="session")
 def medium_env() -> MazeEnv:

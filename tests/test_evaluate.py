@@ -66,18 +66,25 @@ def test_evaluation_is_reproducible_and_identical_across_worker_counts(tmp_path,
     ck = tmp_path / "hd"
     res = runner.invoke(app, ["train", "hd", "--dataset", str(data), "--out", str(ck), "--profile", "smoke"])
     assert res.exit_code == 0, res.output
-    _one, r1 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=1)
+    # one episode at a time, all four in lockstep, and two workers of two: the same episodes, bit for bit
+    _one, r1 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=1, batch=1)
+    lock, r0 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=1)
     _two, r2 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=2)
-    assert [(r.task_id, r.index, r.success, r.length, r.path) for r in r1] == [
-        (r.task_id, r.index, r.success, r.length, r.path) for r in r2
-    ]
+    assert lock["batch"] == 32 and _one["batch"] == 1
+    for other in (r0, r2):
+        assert [(r.task_id, r.index, r.success, r.length, r.path) for r in r1] == [
+            (r.task_id, r.index, r.success, r.length, r.path) for r in other
+        ]
     _other, r3 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=6, max_steps=60, workers=1)
     assert [r.path for r in r3] != [r.path for r in r1]  # the seed matters
     # planning-time settings reach every worker process: best-of-3 plans, same episodes on 1 and 2 workers
     best = {"plan_samples": 3}
     b1, r4 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=1, planning=best)
     _b2, r5 = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=2, planning=best)
-    assert [(r.task_id, r.path) for r in r4] == [(r.task_id, r.path) for r in r5]
+    _b3, r6 = evaluate_checkpoint(
+        ck, "pointmaze-medium-v0", 2, [1, 3], seed=5, max_steps=60, workers=1, planning=best, batch=1
+    )
+    assert [(r.task_id, r.path) for r in r4] == [(r.task_id, r.path) for r in r5] == [(r.task_id, r.path) for r in r6]
     assert [r.path for r in r4] != [r.path for r in r1] and b1["planning"] == best
 
 
@@ -114,6 +121,10 @@ def test_every_agent_trains_and_evaluates_through_the_cli(tmp_path, stitch_small
     assert config["machine"] == provenance.machine()  # and the CPU that trained it
     history = json.loads((ck / "train_metrics.json").read_text())
     assert history and all(np.isfinite(v) for row in history for v in row.values() if isinstance(v, float))
+    # its episodes stepped three at a time in lockstep (a slot refilled as one ends) are its episodes alone
+    _, alone = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 2], seed=3, max_steps=25, batch=1)
+    _, together = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 2], seed=3, max_steps=25, batch=3)
+    assert [r.path for r in alone] == [r.path for r in together] and len({str(r.path) for r in alone}) == 4
     res = runner.invoke(
         app,
         ["evaluate", str(ck), "--env", "pointmaze-medium-v0", "--episodes", "1", "--tasks", "2", "--max-steps", "30"],

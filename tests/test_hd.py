@@ -79,11 +79,11 @@ def test_pointer_advances_by_pointer_step_and_replans(hd_models):
     line = np.stack([np.arange(101.0), np.zeros(101)], -1)  # a straight 101-point plan along x
     calls = []
 
-    def fake_plan(xy, goal_xy, rng):
+    def fake_plan_many(xy, goal_xy, rngs, obs):
         calls.append(xy.copy())
-        return line
+        return [line] * len(xy)
 
-    planner.plan = fake_plan  # type: ignore[method-assign]
+    planner.plan_many = fake_plan_many  # type: ignore[method-assign]
     planner.reset(np.array([100.0, 0.0]), np.random.default_rng(0))
     planner.act(np.array([0.0, 0.0]))  # step 0: plan, pointer = 10
     assert rec.goals[-1][0] == 10
@@ -109,7 +109,7 @@ def test_skip_outside_sends_the_controller_past_plan_points_outside_the_support(
         rec = _Recorder()
         planner = HDPlanner(high, low, rec, cfg.model_copy(update={"skip_outside": skip}))
         planner.high = dataclasses.replace(high, support=support)  # the trained high level, with this support
-        planner.plan = lambda xy, goal_xy, rng: line  # type: ignore[method-assign]
+        planner.plan_many = lambda xy, goal_xy, rngs, obs: [line] * len(xy)  # type: ignore[method-assign]
         planner.reset(np.array([100.0, 0.5]), np.random.default_rng(0))
         planner.act(np.array([0.0, 0.5]))  # step 0: pointer 10, inside the support
         assert rec.goals[-1][0] == first
@@ -451,3 +451,23 @@ def test_hd_strides_are_validated_and_reach_both_levels(stitch_small, monkeypatc
     assert seen == {"hd_high": (25, 50), "hd_low": (1, 2)}
     paper = agent_config("hd", "paper", "pointmaze-medium-stitch-v0.npz")
     assert paper.high_strides == () and paper.low_strides == ()  # the paper: one stride per level
+
+
+def test_episodes_replanning_together_draw_the_plans_each_draws_alone(hd_models):
+    _ds, high, low, cfg = hd_models
+    planner = HDPlanner(high, low, _Recorder(), cfg.model_copy(update={"plan_samples": 3}))
+    starts = np.array([[1.3, 0.7], [5.0, 5.0], [9.0, 1.0]])
+    goals = np.array([[18.2, 19.9], [1.0, 9.0], [17.0, 3.0]])
+    together = planner.plan_many(starts, goals, [np.random.default_rng(k) for k in range(3)], np.zeros((3, 2)))
+    for k in range(3):
+        np.testing.assert_array_equal(together[k], planner.plan(starts[k], goals[k], np.random.default_rng(k)))
+    # the rows a network forward runs on do not change a row's output from ROW_FLOOR rows on (what makes
+    # lockstep episodes equal to lone ones): checked on this machine's kernels, for the controller's forward
+    from scots_core.agents.policy import ROW_FLOOR, floor_rows
+
+    net = torch.nn.Sequential(torch.nn.Linear(4, 64), torch.nn.GELU(), torch.nn.Linear(64, 2))
+    x = torch.randn(3 * ROW_FLOOR, 4)
+    with torch.inference_mode():
+        full = net(x)
+        for n in (1, 2, 3, ROW_FLOOR, 2 * ROW_FLOOR + 1):
+            assert torch.equal(floor_rows(net, x[:n]), full[:n])

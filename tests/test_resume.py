@@ -159,7 +159,7 @@ def test_scots_train_killed_outright_and_rerun_writes_the_uninterrupted_checkpoi
     """The real entry point, killed with SIGKILL once its first state is on disk, then run again."""
     path = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", data)
     scots = [str(Path(sys.executable).parent / "scots"), "train", "gciql", "--dataset", str(path), "--profile", "smoke"]
-    args = ["--seed", "2", "--set", "steps=1500", "--set", "threads=1", "--checkpoint-every", "0.5"]
+    args = ["--seed", "2", "--set", "steps=800", "--set", "threads=1", "--checkpoint-every", "0.3"]
     env = {**os.environ, "SCOTS_DEVICE": "cpu"}
     subprocess.run([*scots, "--out", str(tmp_path / "plain"), *args], check=True, env=env, capture_output=True)
     out = tmp_path / "killed"

@@ -255,26 +255,28 @@ def agent_train(
 
 
 # --- evaluate ------------------------------------------------------------------------------------------
-_EVAL_CACHE: dict[tuple[str, str, int], tuple[Any, Any]] = {}
+_EVAL_CACHE: dict[tuple[str, str, int], tuple[Any, list[Any]]] = {}
 
 
-def _policy_and_env(checkpoint_dir: str, env: str, max_steps: int) -> tuple[Any, Any]:
-    """One env (and policy) per worker process, reused by every evaluation chunk it runs. Ray keeps worker
-    processes alive between tasks, so this is the actor pool's 'one env per actor' without pinning chunks
-    to actors; the env of an older checkpoint is closed when another one arrives (each env holds an fd)."""
+def _policy_and_envs(checkpoint_dir: str, env: str, max_steps: int, count: int) -> tuple[Any, list[Any]]:
+    """A policy and `count` envs per worker process, reused by every evaluation chunk it runs. Ray keeps worker
+    processes alive between tasks, so this is the actor pool's 'envs per actor' without pinning chunks to
+    actors; the envs of an older checkpoint are closed when another one arrives (each env holds an fd)."""
     import torch
 
     from scots_core.agents import load_policy
-    from scots_core.envs import make_env
+    from scots_core.evaluate import worker_envs
 
     key = (checkpoint_dir, env, max_steps)
     if key not in _EVAL_CACHE:
         for old in list(_EVAL_CACHE):
-            _EVAL_CACHE.pop(old)[1].close()
+            for e in _EVAL_CACHE.pop(old)[1]:
+                e.close()
         torch.set_num_threads(1)
         policy = load_policy(Path(checkpoint_dir), CPU_ONLY)  # evaluation is not a GPU task
-        _EVAL_CACHE[key] = (policy, make_env(env, max_episode_steps=max_steps, terminate_at_goal=True))
-    return _EVAL_CACHE[key]
+        _EVAL_CACHE[key] = (policy, [])
+    policy, envs = _EVAL_CACHE[key]
+    return policy, worker_envs(envs, count, env, max_steps)
 
 
 def _pair(cells: Any) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -283,18 +285,25 @@ def _pair(cells: Any) -> tuple[tuple[int, int], tuple[int, int]]:
 
 
 def evaluate_chunk(
-    checkpoint_dir: str, env: str, episodes: list[list[Any]], seed: int, max_steps: int, keep_paths: int = 2
+    checkpoint_dir: str,
+    env: str,
+    episodes: list[list[Any]],
+    seed: int,
+    max_steps: int,
+    keep_paths: int = 2,
+    batch: int = 32,
 ) -> dict[str, Any]:
     """Roll out `episodes` ([task_id, index], or [pair number, index, [start cell, goal cell]] in a held-out
-    suite) of a checkpoint on `env`; one env per worker, reused."""
+    suite) of a checkpoint on `env`, up to `batch` of them in lockstep (`scots_core.evaluate.run_lockstep`),
+    with envs kept per worker and reused."""
     from dataclasses import asdict
 
-    from scots_core.evaluate import Episode, run_episodes
+    from scots_core.evaluate import Episode, run_lockstep
 
     t0 = time.perf_counter()
-    policy, maze_env = _policy_and_env(checkpoint_dir, env, max_steps)
     plan = [Episode(int(e[0]), int(e[1]), _pair(e[2]) if len(e) > 2 else None) for e in episodes]
-    results = run_episodes(policy, maze_env, plan, seed, max_steps, keep_paths)
+    policy, envs = _policy_and_envs(checkpoint_dir, env, max_steps, max(1, min(batch, len(plan))))
+    results = run_lockstep(policy, envs, plan, seed, max_steps, keep_paths)
     return {"episodes": [asdict(r) for r in results], "seconds": time.perf_counter() - t0, "files": []}
 
 

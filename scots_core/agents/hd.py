@@ -50,6 +50,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scots_core.agents.common import GCAgent
 from scots_core.agents.crl import CRLConfig
 from scots_core.agents.gciql import GCIQLConfig
+from scots_core.agents.policy import floor_rows
 from scots_core.config import StitcherConfig
 from scots_core.datasets import Dataset, Normalizer, XYSupport
 from scots_core.device import DeviceLike, module_device, resolve_device, to_numpy, to_tensor
@@ -219,23 +220,46 @@ def train_hd_diffusers(
 
 
 class HDPlanner:
-    """Stateful policy: `reset(goal, rng)` per episode, then `act(obs)` every step. Each model runs on the
-    device its weights are on (numpy in and out)."""
+    """Stateful policy for episodes in lockstep (`BatchPolicy`): `start(slot, goal, rng)` per episode, then
+    `act_batch(slots, obs)` every step; `reset`/`act` are slot 0's. The episodes that replan at a step draw
+    their plans in one batched call per level, each episode's noise from its own generator in the order one
+    episode alone draws it, so an episode's plans do not depend on which episodes share its step. Each model
+    runs on the device its weights are on (numpy in and out)."""
 
     def __init__(self, high: StitcherModel, low: StitcherModel, controller: GCAgent, cfg: HDConfig):
         self.high, self.low, self.controller, self.cfg = high, low, controller, cfg
-        self.plan_xy = np.zeros((0, 2))
-        self.plan_inside = np.zeros(0, dtype=bool)  # per plan point: inside the xy support (skip_outside)
-        self.pointer, self.t = 0, 0
-        self.goal = np.zeros(2)
-        self.obs = np.zeros(2)  # the last observation `act` saw (plan_values builds the controller's states on it)
-        self.rng = np.random.default_rng(0)
+        self.plans: list[np.ndarray] = []  # per slot: its dense xy plan
+        self.inside: list[np.ndarray] = []  # per slot, per plan point: inside the xy support (skip_outside)
+        self.pointers = np.zeros(0, np.int64)
+        self.steps = np.zeros(0, np.int64)  # per slot: the episode's steps so far
+        self.goals: list[np.ndarray] = []
+        self.rngs: list[np.random.Generator] = []
+        self.obs = np.zeros(2)  # the last observation act_batch saw (plan_values builds its states on it)
+
+    @property
+    def plan_xy(self) -> np.ndarray:
+        """Slot 0's plan."""
+        return self.plans[0]
+
+    @property
+    def pointer(self) -> int:
+        """Slot 0's pointer into its plan."""
+        return int(self.pointers[0])
 
     def plan(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Dense xy plan [(H_h - 1)·stride + 1, 2] from xy to goal_xy: the best of `plan_samples` drawn."""
+        return self.plan_many(xy[None], goal_xy[None], [rng], np.asarray(self.obs)[None])[0]
+
+    def plan_many(
+        self, xy: np.ndarray, goal_xy: np.ndarray, rngs: list[np.random.Generator], obs: np.ndarray
+    ) -> list[np.ndarray]:
+        """One plan per episode (xy [E, 2] -> goal_xy [E, 2], episode e drawing from rngs[e]; obs [E, d] its last
+        observations, which plan_select=value reads): the best of `plan_samples` drawn for each, all drawn in
+        one batched call per level."""
         n = self.cfg.plan_samples
-        plans = self.plan_batch(np.repeat(xy[None], n, 0), np.repeat(goal_xy[None], n, 0), rng)
-        return plans[self.best(plans)] if n > 1 else plans[0]
+        plans = self._sample(np.repeat(xy, n, 0), np.repeat(goal_xy, n, 0), rngs, n)
+        groups = plans.reshape(len(rngs), n, *plans.shape[1:])
+        return [grp[self.best(grp, o)] if n > 1 else grp[0] for grp, o in zip(groups, obs, strict=True)]
 
     def support(self) -> XYSupport:
         """The high level's xy support (plan selection and skip_outside read it)."""
@@ -243,12 +267,12 @@ class HDPlanner:
             raise ValueError("this HD checkpoint has no xy support to read plans with (high.support_resolution = 0)")
         return self.high.support
 
-    def best(self, plans: np.ndarray) -> int:
+    def best(self, plans: np.ndarray, obs: np.ndarray | None = None) -> int:
         """Index of the plan [N, T, 2] to follow (the first among equals): the least outside the high level's xy
-        support, with plan_select=value the one the controller's value rates best (`plan_values`), with
-        plan_select=arrival the soonest to arrive (`arrival_index`) of those no more outside than the median."""
+        support, with plan_select=value the one the controller's value rates best (`plan_values`, from `obs`),
+        with plan_select=arrival the soonest to arrive (`arrival_index`) of those no more outside than the median."""
         if self.cfg.plan_select == "value":
-            return int(np.argmax(self.plan_values(plans)))
+            return int(np.argmax(self.plan_values(plans, obs)))
         outside = self.support().path_outside_fraction(plans)
         if self.cfg.plan_select == "arrival":
             # the better-supported half (at or below the median), then the soonest arrival, then the least outside
@@ -261,63 +285,96 @@ class HDPlanner:
         """The distance from the goal at which a plan has arrived (arrive_tol, else goal_tol)."""
         return self.cfg.arrive_tol if self.cfg.arrive_tol is not None else self.cfg.goal_tol
 
-    def plan_values(self, plans: np.ndarray) -> np.ndarray:
+    def plan_values(self, plans: np.ndarray, obs: np.ndarray | None = None) -> np.ndarray:
         """[N, T, 2] dense plans -> [N]: the controller's V(s, g) summed over each plan's consecutive subgoals
         (every subgoal_stride points, and the end). With rewards of -1 per step V(s, g) is minus the discounted
         steps from s to g, so the sum is highest for the plan the controller expects to follow fastest, and a
-        pair across a wall (a long way round, or none) weighs heavily. States are the last observation given
-        to `act` with their xy replaced by the plan's, as the controller's goals are."""
+        pair across a wall (a long way round, or none) weighs heavily. States are `obs` (default: the last
+        observation given to `act_batch`) with their xy replaced by the plan's, as the controller's goals are."""
         t = plans.shape[1]
         idx = np.unique(np.r_[np.arange(0, t, self.cfg.subgoal_stride), t - 1])
         n, k = plans.shape[0], len(idx)
-        states = np.repeat(np.asarray(self.obs, np.float32)[None, None], n, 0).repeat(k, 1)
+        base = np.asarray(self.obs if obs is None else obs, np.float32)
+        states = np.repeat(base[None, None], n, 0).repeat(k, 1)
         states[..., :2] = plans[:, idx]
         s, g = states[:, :-1].reshape(n * (k - 1), -1), states[:, 1:].reshape(n * (k - 1), -1)
         dev = module_device(self.controller)
         with torch.inference_mode():
-            v = self.controller.v(to_tensor(s, dev), to_tensor(g, dev))  # type: ignore[attr-defined]
+            v = floor_rows(self.controller.v, to_tensor(s, dev), to_tensor(g, dev))  # type: ignore[attr-defined]
         return to_numpy(v).reshape(n, k - 1).sum(1).astype(np.float64)
 
     def plan_batch(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """B dense plans [B, (H_h - 1)·stride + 1, 2] from xy [B, 2] to goal_xy [B, 2], sampled in two batched
-        calls (B = 1 draws exactly what `plan` draws)."""
+        calls (B = 1 draws exactly what `plan` draws with plan_samples = 1)."""
+        return self._sample(xy, goal_xy, [rng], len(xy))
+
+    def _sample(self, xy: np.ndarray, goal_xy: np.ndarray, rngs: list[np.random.Generator], rows: int) -> np.ndarray:
+        """Dense plans for xy [len(rngs)·rows, 2] -> goal_xy: group g (rows g·rows ... ) draws its noise from
+        rngs[g], the high level's first, then the low level's."""
         mode = self.cfg.project_support
-        sub = self.high.sample(xy.astype(np.float32), goal_xy.astype(np.float32), rng, project=mode != "none")
+        xy32, goal32 = xy.astype(np.float32), goal_xy.astype(np.float32)
+        h_shape = (rows, self.high.cfg.horizon, xy.shape[1])
+        noise = np.concatenate([r.standard_normal(h_shape).astype(np.float32) for r in rngs])
+        sub = self.high.sample_with_noise(xy32, goal32, noise, project=mode != "none")
         b, h = sub.shape[:2]
         low = replace(self.low, support=self.support()) if mode == "all" else self.low  # the levels share one xy
-        seg = low.sample(sub[:, :-1].reshape(-1, 2), sub[:, 1:].reshape(-1, 2), rng, project=mode == "all")
+        l_shape = (rows * (h - 1), low.cfg.horizon, xy.shape[1])
+        noise = np.concatenate([r.standard_normal(l_shape).astype(np.float32) for r in rngs])
+        seg = low.sample_with_noise(sub[:, :-1].reshape(-1, 2), sub[:, 1:].reshape(-1, 2), noise, project=mode == "all")
         seg = seg.reshape(b, h - 1, -1, 2)
         plans = np.concatenate([seg[:, :, :-1].reshape(b, -1, 2), sub[:, -1:]], axis=1)
         return cut_plans_at_goal(plans, goal_xy, self.arrive_radius) if self.cfg.cut_at_goal else plans
 
-    def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
-        self.goal, self.rng, self.t = np.asarray(goal, np.float64), rng, 0
+    def start(self, slot: int, goal: np.ndarray, rng: np.random.Generator) -> None:
+        if slot >= len(self.rngs):
+            grow = slot + 1 - len(self.rngs)
+            self.plans += [np.zeros((0, 2))] * grow
+            self.inside += [np.zeros(0, bool)] * grow
+            self.goals += [np.zeros(2)] * grow
+            self.rngs += [rng] * grow
+            self.pointers = np.r_[self.pointers, np.zeros(grow, np.int64)]
+            self.steps = np.r_[self.steps, np.zeros(grow, np.int64)]
+        self.goals[slot], self.rngs[slot], self.steps[slot] = np.asarray(goal, np.float64), rng, 0
 
-    def target(self, pointer: int) -> int:
-        """The plan index the controller is sent to for `pointer`: `pointer` itself, or with `skip_outside` the
-        first index from it whose point lies inside the xy support (the plan's end if none does)."""
+    def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
+        self.start(0, goal, rng)
+
+    def target(self, pointer: int, slot: int = 0) -> int:
+        """The plan index the controller of `slot` is sent to for `pointer`: `pointer` itself, or with
+        `skip_outside` the first index from it whose point lies inside the xy support (the plan's end if none)."""
         if not self.cfg.skip_outside:
             return pointer
-        later = np.flatnonzero(self.plan_inside[pointer:])
-        return pointer + int(later[0]) if len(later) else len(self.plan_xy) - 1
+        later = np.flatnonzero(self.inside[slot][pointer:])
+        return pointer + int(later[0]) if len(later) else len(self.plans[slot]) - 1
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        xy = obs[:2]
-        self.obs = obs
-        if self.t % self.cfg.replan_every == 0:
-            self.plan_xy = self.plan(xy, self.goal[:2], self.rng)
-            if self.cfg.skip_outside:
-                self.plan_inside = self.support().contains(self.plan_xy)
-            self.pointer = self.target(min(self.cfg.pointer_step, len(self.plan_xy) - 1))
-        elif np.linalg.norm(xy - self.plan_xy[self.pointer]) <= self.cfg.goal_tol:
-            self.pointer = self.target(min(self.pointer + self.cfg.pointer_step, len(self.plan_xy) - 1))
-        self.t += 1
-        sub_goal = np.array(obs, np.float32)
-        sub_goal[:2] = self.plan_xy[self.pointer]
+    def act_batch(self, slots: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        slots, obs = np.asarray(slots, np.int64), np.asarray(obs)
+        self.obs = obs[-1]
+        replan = [i for i, s in enumerate(slots) if self.steps[s] % self.cfg.replan_every == 0]
+        if replan:
+            who = slots[replan]
+            goals = np.stack([self.goals[s][:2] for s in who])
+            new = self.plan_many(obs[replan, :2], goals, [self.rngs[s] for s in who], obs[replan])
+            for s, plan in zip(who, new, strict=True):
+                self.plans[s] = plan
+                if self.cfg.skip_outside:
+                    self.inside[s] = self.support().contains(plan)
+                self.pointers[s] = self.target(min(self.cfg.pointer_step, len(plan) - 1), s)
+        fresh = set(replan)
+        for i, s in enumerate(slots):
+            plan = self.plans[s]
+            if i not in fresh and np.linalg.norm(obs[i, :2] - plan[self.pointers[s]]) <= self.cfg.goal_tol:
+                self.pointers[s] = self.target(min(self.pointers[s] + self.cfg.pointer_step, len(plan) - 1), s)
+        self.steps[slots] += 1
+        sub_goals = np.array(obs, np.float32)
+        sub_goals[:, :2] = np.stack([self.plans[s][self.pointers[s]] for s in slots])
         dev = module_device(self.controller)
         with torch.inference_mode():
-            o = to_tensor(np.asarray(obs, np.float32)[None], dev)
-            return to_numpy(self.controller.act(o, to_tensor(sub_goal[None], dev))[0]).astype(np.float64)
+            o = to_tensor(np.asarray(obs, np.float32), dev)
+            return to_numpy(floor_rows(self.controller.act, o, to_tensor(sub_goals, dev))).astype(np.float64)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.act_batch(np.zeros(1, np.int64), np.asarray(obs)[None])[0]
 
 
 def arrival_index(plans: np.ndarray, tol: float) -> np.ndarray:
