@@ -111,7 +111,7 @@ def main() -> None:
             f"{r['steps_per_s']:.0f}",
             f"{r['speedup']:.2f}x",
         )
-    Console().print(table)
+    Console(width=150).print(table)
     if targets:
         cost = Table(title="OGBench's episodes per task in lockstep (1 worker) against fewer one at a time")
         for col in ("agent", "one at a time", "seconds", "lockstep", "seconds", "cost ratio"):
@@ -125,7 +125,7 @@ def main() -> None:
                 f"{t['lockstep']['seconds']:.1f}",
                 f"{t['cost_ratio']:.2f}",
             )
-        Console().print(cost)
+        Console(width=150).print(cost)
     save(args.out, {"env": args.env, "batch": args.batch, "modes": rows, "target": targets})
 
 
