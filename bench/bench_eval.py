@@ -82,7 +82,8 @@ def main() -> None:
         base = runs[0]["seconds"]
         for r in runs:
             r.pop("_episodes")
-            rows.append({"checkpoint": str(ck), "agent": agent, "max_steps": budget, **r, "speedup": base / r["seconds"]})
+            speedup = base / r["seconds"]
+            rows.append({"checkpoint": str(ck), "agent": agent, "max_steps": budget, **r, "speedup": speedup})
         if args.target_episodes:
             t = measure(ck, args.env, args.target_episodes, budget, 1, args.batch)
             t.pop("_episodes")

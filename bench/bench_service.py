@@ -4,8 +4,9 @@
   by the same uvicorn from the same venv, on the same database.
 - Saturation: `wrk -t1 -c100 -d10s` of `GET /v1/jobs/{id}` (req/s), service and floor.
 - Paced: `hey -z 20s -c 100 -q 2` (100 clients polling at 2 req/s each): p99 and errors, service and floor.
-- The ablation table (`GET /v1/results/table`, grouped by one param over `--runs` runs of 7 metric rows each),
-  cold (recomputed: the results generation bumped before each request) and warm (the cached table).
+- The ablation table (`GET /v1/results/table`, grouped by one param over `--runs` runs of 7 metric rows each):
+  built from scratch (a query not asked before), after a write (one run's metric written before each request:
+  the cached table brought up to date) and warm (repeated).
 - The jobs list's first page (`GET /v1/jobs?limit=50`, unfiltered and filtered by kind and status) over those runs.
 - The dashboard's jobs page (`/#/jobs`) in headless Chromium (Playwright, Debian's `chromium`): from navigation
   in a fresh browser context until its first page's 50 rows are in the DOM.
@@ -162,24 +163,33 @@ def paced(url: str, seconds: int, clients: int, rate: float) -> dict[str, float]
 
 
 def table_query(url: str, db_url: str, runs: int, repeats: int = 7) -> dict[str, dict[str, float]]:
-    """`GET /v1/results/table` cold (the results generation bumped before each request, as a newly written
-    metric does: the table is recomputed) and warm (repeated: the cached table)."""
+    """`GET /v1/results/table` built from scratch (a query not asked before: each request filters by another
+    value no run has, so it reads every run), after a write (one run's metric written through `repo` before
+    each request, as a running sweep writes: the cached table re-reads that run alone) and warm (repeated)."""
+    from sqlalchemy import select
+
     from service.db import repo
     from service.db.engine import make_engine, session_factory
+    from service.db.models import Job
 
     params = {"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"}
     engine = make_engine(db_url)
+    factory = session_factory(engine)
+    with factory() as s:
+        some = list(s.scalars(select(Job.id).where(Job.kind == "augment").limit(1000)))
+    rng = np.random.default_rng(1)
     out = {}
     try:
         with httpx.Client(base_url=url, timeout=120) as client:
-            for name in ("cold", "warm"):
+            for name in ("first", "after_write", "warm"):
                 times = []
-                for _ in range(repeats):
-                    if name == "cold":
-                        with session_factory(engine).begin() as s:
-                            repo.bump_results_generation(s)
+                for k in range(repeats):
+                    query = params | {"filter": f"augment.stitch.beta!={1000 + k}"} if name == "first" else params
+                    if name == "after_write":
+                        with factory.begin() as s:
+                            repo.append_metrics(s, str(rng.choice(some)), [("data/coverage", 10 + k, 0.5)])
                     t0 = time.perf_counter()
-                    r = client.get("/v1/results/table", params=params)
+                    r = client.get("/v1/results/table", params=query)
                     times.append((time.perf_counter() - t0) * 1e3)
                     assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
                 out[name] = {"median_ms": statistics.median(times), "min_ms": min(times), "repeats": repeats}
@@ -406,7 +416,8 @@ def main() -> None:
         "met": {
             "saturation": sat_ratio >= TARGETS["saturation_ratio_min"],
             "paced_p99": p99_ratio <= TARGETS["paced_p99_ratio_max"] and service["paced"]["errors"] == 0,
-            "table_cold": table["cold"]["median_ms"] <= TARGETS["table_ms_max"],
+            "table_first": table["first"]["median_ms"] <= TARGETS["table_ms_max"],
+            "table_after_write": table["after_write"]["median_ms"] <= TARGETS["table_ms_max"],
             "table_warm": table["warm"]["median_ms"] <= TARGETS["table_ms_max"],
             "jobs_page": max(v["median_ms"] for v in jobs_page.values()) <= TARGETS["jobs_page_ms_max"],
             "dashboard": None
@@ -434,9 +445,9 @@ def main() -> None:
         f"{p99_ratio:.2f}x",
         "<= 2x, 0 errors",
     )
-    for name in ("cold", "warm"):
+    for name in ("first", "after_write", "warm"):
         t.add_row(
-            f"results table {name}, {args.runs} runs / {args.runs * METRIC_STEPS} metric rows (median ms)",
+            f"results table {name.replace('_', ' ')}, {args.runs} runs / {args.runs * METRIC_STEPS} metric rows (ms)",
             f"{table[name]['median_ms']:.1f}",
             "",
             "",

@@ -79,3 +79,67 @@ def test_a_database_without_the_counter_row_never_serves_from_the_cache(client):
         _run(s, "a", 1, 0.5)
     assert table(client) == {1: (0.5, 1)}
     assert table(client) == {1: (0.5, 1)} and cache.hits == 0
+
+
+def test_a_table_brought_up_to_date_by_its_written_runs_equals_one_built_afresh(client):
+    """Random writes of every kind that can change a table; after each, every cached table (refreshed from the
+    jobs written since it was built) equals the table computed from scratch, row for row."""
+    import random
+
+    from service.jobs import results
+
+    rng = random.Random(7)
+    factory, cache = client.app.state.session_factory, client.app.state.table_cache
+    with factory.begin() as s:
+        sweep, _ = repo.create_job(s, "sweep", {"name": "sw"}, "sw", "sw")
+    queries = [
+        ([], "", "last"),
+        (["g"], "", "last"),
+        (["g"], "", "best"),
+        (["g", "h"], "h!=1", "mean"),
+        (["h"], f"sweep={sweep.id}", "last"),
+    ]
+    jobs: list[tuple[str, set[str], bool]] = []  # (id, param keys written, succeeded)
+    members, linked = 0, set()
+    for step in range(60):
+        with factory.begin() as s:
+            action = rng.choice(["new", "new", "metric", "param", "succeed", "member"]) if jobs else "new"
+            if action == "new":
+                name = f"run{step}"
+                job, _ = repo.create_job(s, "augment", {"name": name}, name, name)
+                seed_key = "seed" if step > 20 else rng.choice(["embed.seed", "stitch.seed"])  # new seed keys late
+                params = {"g": rng.choice([1, 2, 2.0, "x"]), seed_key: step}
+                if rng.random() < 0.5:
+                    params["h"] = rng.choice([0, 1])
+                repo.write_params(s, job.id, params)
+                repo.append_metrics(s, job.id, [("m", rng.randrange(3), rng.random())])
+                done = rng.random() < 0.7
+                if done:
+                    repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.SUCCEEDED, "done")
+                jobs.append((job.id, set(params), done))
+            else:
+                k = rng.randrange(len(jobs))
+                jid, keys, done = jobs[k]
+                if action == "metric":
+                    repo.append_metrics(s, jid, [("m", rng.randrange(4), rng.random() * 10)])
+                elif action == "param" and "h" not in keys:  # params are written once: a late one is new
+                    late = {"h": rng.choice([0, 1])}
+                    if "seed" not in keys and rng.random() < 0.5:
+                        late["seed"] = 1000 + step  # a seed key that takes precedence over the run's own
+                    repo.write_params(s, jid, late)
+                    jobs[k] = (jid, keys | set(late), done)
+                elif action == "succeed" and not done:
+                    repo.transition(s, jid, [JobStatus.PENDING], JobStatus.SUCCEEDED, "done")
+                    jobs[k] = (jid, keys, True)
+                elif action == "member":
+                    repo.add_sweep_member(s, sweep.id, members, jid, reused=True)
+                    members, linked = members + 1, linked | {jid}
+        for group_by, text, how in queries:
+            conditions = results.parse_filter(text)
+            with factory() as s:
+                kept = cache.rows(s, "augment", conditions, "m", group_by, how)
+                fresh = results.table_rows(s, "augment", conditions, "m", group_by, how)
+            assert kept == fresh, (step, action, group_by, text, how)
+    assert cache.updates > 100 and cache.misses == len(queries)  # brought up to date, never rebuilt
+    succeeded = {jid for jid, _, done in jobs if done}
+    assert sum(r["n"] for r in fresh) == len(linked & succeeded) > 3  # the last query: the sweep's runs

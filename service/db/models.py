@@ -63,6 +63,9 @@ class Job(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow, index=True)
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    # the results generation of the job's last write that can change a results table (`ResultsGeneration`);
+    # None: none since the column was added. A cached table re-reads the jobs above its own generation.
+    results_generation: Mapped[int | None] = mapped_column(Integer, nullable=True, index=True)
 
 
 class Chunk(Base):
@@ -155,7 +158,9 @@ class Param(Base):
 
 class ResultsGeneration(Base):
     """One row counting the writes that can change a results table (metrics, params, a job's success, a sweep's
-    members); `repo` bumps it in the same transaction, and a cached table is valid while the count is equal."""
+    members); `repo` bumps it in the same transaction and stamps the written job with the new count
+    (`Job.results_generation`): a cached table is valid while the count is equal, and is brought up to date
+    by the jobs stamped above the count it was built at."""
 
     __tablename__ = "results_generation"
 

@@ -110,10 +110,20 @@ def create_job(
     return job, True
 
 
-def bump_results_generation(session: Session) -> None:
-    """Count a write that can change a results table (see `ResultsGeneration`), in the caller's transaction."""
-    bump = update(ResultsGeneration).where(ResultsGeneration.id == 1).values(value=ResultsGeneration.value + 1)
-    session.connection().execute(bump)  # on the connection: without the ORM's autoflush and session sync
+def bump_results_generation(session: Session, job_id: str) -> None:
+    """Count a write to `job_id` that can change a results table (see `ResultsGeneration`) and stamp the job
+    with the new count, in the caller's transaction (the counter's row lock orders concurrent writers)."""
+    if any(isinstance(o, Job) for o in session.new):
+        session.flush()  # a job created in this transaction: its row must exist to be stamped
+    conn = session.connection()  # on the connection: without the ORM's autoflush and session sync
+    conn.execute(update(ResultsGeneration).where(ResultsGeneration.id == 1).values(value=ResultsGeneration.value + 1))
+    now = select(ResultsGeneration.value).where(ResultsGeneration.id == 1).scalar_subquery()
+    conn.execute(update(Job).where(Job.id == job_id).values(results_generation=now))
+
+
+def jobs_written_since(session: Session, generation: int) -> list[str]:
+    """The jobs with a write that can change a results table after `generation` (`Job.results_generation`)."""
+    return list(session.scalars(select(Job.id).where(Job.results_generation > generation)))
 
 
 def results_generation(session: Session) -> int | None:
@@ -138,7 +148,7 @@ def transition(
     res = session.execute(update(Job).where(Job.id == job_id, Job.status.in_(sources)).values(**values))
     moved = res.rowcount == 1  # type: ignore[attr-defined]
     if moved and to == JobStatus.SUCCEEDED:  # results tables read succeeded jobs only
-        bump_results_generation(session)
+        bump_results_generation(session, job_id)
     return moved
 
 
@@ -228,7 +238,7 @@ def newest_succeeded(session: Session, kind: str, config_hash: str) -> Job | Non
 def add_sweep_member(session: Session, sweep_id: str, position: int, job_id: str, reused: bool) -> None:
     session.add(SweepMember(sweep_id=sweep_id, position=position, job_id=job_id, reused=reused))
     session.flush()
-    bump_results_generation(session)  # a results filter `sweep=ID` covers the members
+    bump_results_generation(session, job_id)  # a results filter `sweep=ID` covers the members
 
 
 def sweep_members(session: Session, sweep_id: str) -> list[tuple[Job, bool]]:
@@ -429,7 +439,9 @@ def children_ids_of(session: Session, parent_ids: Sequence[str]) -> dict[str, li
     return out
 
 
-JOB_COLUMNS = tuple(c for c in Job.__table__.c if c.name not in ("idempotency_key", "cancel_requested"))
+JOB_COLUMNS = tuple(
+    c for c in Job.__table__.c if c.name not in ("idempotency_key", "cancel_requested", "results_generation")
+)
 _STATUS_QUERY = (
     select(*JOB_COLUMNS, Chunk.stage, Chunk.status.label("chunk_status"), func.count(Chunk.id).label("n"))
     .select_from(Job.__table__.outerjoin(Chunk.__table__, Chunk.job_id == Job.id))
@@ -529,7 +541,7 @@ def append_metrics(session: Session, job_id: str, rows: Iterable[tuple[str, int,
     if not rows:
         return
     session.add_all(Metric(job_id=job_id, key=k, step=s, value=v) for k, s, v in rows)
-    bump_results_generation(session)
+    bump_results_generation(session, job_id)
     keys = sorted({k for k, _, _ in rows})
     found = session.scalars(select(MetricSummary).where(MetricSummary.job_id == job_id, MetricSummary.key.in_(keys)))
     summaries = {m.key: m for m in found}
@@ -558,7 +570,7 @@ def write_params(session: Session, job_id: str, params: dict[str, Any]) -> None:
         session.add(Param(job_id=job_id, key=key, value=text))
         added = True
     if added:
-        bump_results_generation(session)
+        bump_results_generation(session, job_id)
 
 
 def params_of(session: Session, job_id: str) -> dict[str, Any]:

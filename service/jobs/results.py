@@ -149,27 +149,6 @@ def page_runs(
     return page, token
 
 
-def _aggregate(groups: dict[tuple, list[tuple[float, Any]]], group_by: list[str], metric: str) -> list[dict]:
-    rows = []
-    for key in sorted(groups):
-        values = [v for v, _ in groups[key]]
-        n = len(values)
-        mean = sum(values) / n
-        std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
-        row = {g: json.loads(k) for g, k in zip(group_by, key, strict=True)}
-        row.update(
-            {
-                "metric": metric,
-                "mean": mean,
-                "std": std,
-                "n": n,
-                "seeds": sorted(s for _, s in groups[key] if s is not None),
-            }
-        )
-        rows.append(row)
-    return rows
-
-
 def _run_values(metric: str, how: Reduce) -> Any:
     """(job_id, value): the value that represents each run, one `metric_summaries` row per run. `last` is the
     value at the highest step (the first written of equal steps), `best` the largest, `mean` the mean."""
@@ -198,6 +177,13 @@ FINGERPRINT_FIELDS = "eval.fingerprint_fields"  # and its fields (`scots_core.fi
 FINGERPRINT_KINDS = {"evaluate"}  # the job kinds whose runs carry one (plans/evaluate.py writes it)
 
 
+def _table_keys(kind: str | None, group_by: list[str]) -> list[str]:
+    """The keys a table groups its runs by: `group_by`, and the fingerprint where the runs carry one."""
+    if FINGERPRINT in group_by or (kind is not None and kind not in FINGERPRINT_KINDS):
+        return list(group_by)
+    return [*group_by, FINGERPRINT]
+
+
 def table_rows(
     session: Session,
     kind: str | None,
@@ -206,14 +192,28 @@ def table_rows(
     group_by: list[str],
     how: Reduce = "last",
 ) -> list[dict[str, Any]]:
-    """The ablation table (`_grouped_rows`), where runs of different protocol fingerprints never share a row:
-    the fingerprint is a group key of its own. Each row of evaluation runs carries its `eval.fingerprint`;
-    where a group's runs were measured under several, each of its rows also names the fields that differ
-    (`fingerprint_differs`) and its values of them (`fingerprint_values`). Tables of runs without a
-    fingerprint (data metrics, evaluations recorded before fingerprints) are unchanged."""
-    if FINGERPRINT in group_by or (kind is not None and kind not in FINGERPRINT_KINDS):
-        return _grouped_rows(session, kind, conditions, metric, group_by, how)
-    rows = _grouped_rows(session, kind, conditions, metric, [*group_by, FINGERPRINT], how)
+    """The ablation table: one row per group of `group_by` param values with the mean, std (sample, ddof 1; 0
+    for one run), n and seeds (the `seed` param, else the first `<stage>.seed` by key) of the succeeded runs'
+    `metric`, each run reduced by `how`; runs filtered by `conditions` (a missing param equals null).
+
+    Runs of different protocol fingerprints never share a row: the fingerprint is a group key of its own. Each
+    row of evaluation runs carries its `eval.fingerprint`; where a group's runs were measured under several,
+    each of its rows also names the fields that differ (`fingerprint_differs`) and its values of them
+    (`fingerprint_values`). Tables of runs without a fingerprint (data metrics, evaluations recorded before
+    fingerprints) have no fingerprint column."""
+    keys = _table_keys(kind, group_by)
+    table = RunTable.build(session, kind, conditions, metric, keys, how)
+    return _with_fingerprints(session, table.rows(), group_by, keys)
+
+
+def _with_fingerprints(
+    session: Session, rows: list[dict[str, Any]], group_by: list[str], keys: list[str]
+) -> list[dict[str, Any]]:
+    """`rows` grouped by `keys` as `table_rows` returns them: without a fingerprint column where no run has
+    one, else with the differing fields named in groups of several fingerprints. New dicts: `rows` is kept."""
+    rows = [dict(r) for r in rows]
+    if keys == group_by:
+        return rows
     if all(r[FINGERPRINT] is None for r in rows):
         for r in rows:
             del r[FINGERPRINT]
@@ -233,17 +233,134 @@ def table_rows(
     return rows
 
 
-class TableCache:
-    """Results tables kept per query while the database's results generation (`repo.results_generation`,
-    bumped in the transaction of every write that can change a table) is unchanged: a repeated table costs one
-    counter read, and any new metric, param, succeeded job or sweep member recomputes it. Rows are shared
-    between callers: treat them as read-only."""
+class RunTable:
+    """A table's runs, each with its group key (the keys' param values as stored JSON texts), value and seed,
+    and the table's rows aggregated from them. Runs can be replaced or dropped one by one; only the rows of the
+    groups they touched are aggregated again (`TableCache` keeps a table up to date this way)."""
 
-    def __init__(self, size: int = 64) -> None:
-        self.size = size
-        self.entries: OrderedDict[tuple[Any, ...], tuple[int, list[dict[str, Any]]]] = OrderedDict()
+    def __init__(self, metric: str, keys: list[str], seed_keys: list[str] | None = None) -> None:
+        self.metric, self.keys = metric, keys
+        self.seed_keys = seed_keys or []  # the param keys its runs' seeds were read from (`find_seed_keys`)
+        self.group_of: dict[str, tuple[str, ...]] = {}  # job id -> group key
+        self.groups: dict[tuple[str, ...], dict[str, tuple[float, Any]]] = {}  # group key -> job id -> (value, seed)
+        self.entries: dict[tuple[str, ...], dict[str, Any]] = {}  # group key -> its row (when aggregated)
+
+    def __len__(self) -> int:
+        return len(self.group_of)
+
+    def drop(self, job_id: str) -> None:
+        key = self.group_of.pop(job_id, None)
+        if key is None:
+            return
+        members = self.groups[key]
+        del members[job_id]
+        self.entries.pop(key, None)
+        if not members:
+            del self.groups[key]
+
+    def put(self, job_id: str, key: tuple[str, ...], value: float, seed_text: str | None) -> None:
+        self.drop(job_id)
+        seed = json.loads(seed_text) if seed_text is not None else None
+        self.group_of[job_id] = key
+        self.groups.setdefault(key, {})[job_id] = (float(value), seed)
+        self.entries.pop(key, None)
+
+    def load(self, session: Session, query: Any) -> None:
+        """Put every run the per-run query (`_run_query`) returns."""
+        width = len(self.keys)
+        fresh = not self.group_of  # a table being built: no run to replace
+        for job_id, *texts, value, seed_text in session.execute(query):
+            if value is None:
+                continue
+            if not fresh:
+                self.put(job_id, tuple(texts[:width]), value, seed_text)
+                continue
+            key = tuple(texts[:width])
+            self.group_of[job_id] = key
+            members = self.groups.get(key)
+            if members is None:
+                members = self.groups[key] = {}
+            members[job_id] = (float(value), json.loads(seed_text) if seed_text is not None else None)
+        if fresh:
+            self.entries.clear()
+
+    @classmethod
+    def build(
+        cls, session: Session, kind: str | None, conditions: list[Condition], metric: str, keys: list[str], how: Reduce
+    ) -> RunTable:
+        """The table of every run `_run_query` admits."""
+        table = cls(metric, keys, find_seed_keys(session))
+        table.load(session, _run_query(session, kind, conditions, metric, keys, how, seed_keys=table.seed_keys))
+        return table
+
+    def update(
+        self,
+        session: Session,
+        kind: str | None,
+        conditions: list[Condition],
+        how: Reduce,
+        job_ids: list[str],
+    ) -> None:
+        """Bring the runs `job_ids` up to date (`refresh`), in batches that bound a statement's parameters. A seed
+        key new to the table can only be a param of these jobs: it joins the table's keys, the other runs'
+        seeds stay as read."""
+        for part in range(0, len(job_ids), 5000):
+            ids = job_ids[part : part + 5000]
+            new = set(find_seed_keys(session, ids)) - set(self.seed_keys)
+            if new:
+                self.seed_keys = sorted({*self.seed_keys, *new}, key=lambda k: (k != "seed", k))
+            query = _run_query(session, kind, conditions, self.metric, self.keys, how, ids, self.seed_keys)
+            self.refresh(session, query, ids)
+
+    def refresh(self, session: Session, query: Any, job_ids: list[str]) -> None:
+        """Bring the runs `job_ids` up to date from `query` (`_run_query`, restricted to them): each is
+        replaced by what the query returns of it, or dropped where it no longer belongs to the table."""
+        for job_id in job_ids:
+            self.drop(job_id)
+        self.load(session, query)
+
+    def rows(self) -> list[dict[str, Any]]:
+        """One row per group, in the order of the groups' stored texts (shared: treat them as read-only)."""
+        out = []
+        for key in sorted(self.groups):
+            entry = self.entries.get(key)
+            if entry is None:
+                entry = self.entries[key] = self._aggregate(key, list(self.groups[key].values()))
+            out.append(entry)
+        return out
+
+    def _aggregate(self, key: tuple[str, ...], members: list[tuple[float, Any]]) -> dict[str, Any]:
+        values = [v for v, _ in members]
+        n = len(values)
+        mean = math.fsum(values) / n
+        var = math.fsum((v - mean) ** 2 for v in values) / (n - 1) if n > 1 else 0.0
+        entry: dict[str, Any] = {g: json.loads(t) for g, t in zip(self.keys, key, strict=True)}
+        seeds = sorted((s for _, s in members if s is not None), key=lambda s: (str(type(s)), s))
+        entry.update({"metric": self.metric, "mean": mean, "std": math.sqrt(var), "n": n, "seeds": seeds})
+        return entry
+
+
+class _Cached:
+    def __init__(self, generation: int, table: RunTable, rows: list[dict[str, Any]]) -> None:
+        self.generation, self.table, self.rows = generation, table, rows
         self.lock = threading.Lock()
-        self.hits = self.misses = 0
+
+
+class TableCache:
+    """Results tables kept per query, each with its runs (`RunTable`), up to date with the database's results
+    generation (`repo.results_generation`, bumped in the transaction of every write that can change a table,
+    which also stamps the written job with it). A repeated table costs one counter read; after writes, the
+    jobs stamped above the table's generation are read again (one indexed query for them alone) and only
+    their groups aggregated again, so a table over 100,000 runs stays cheap while a sweep writes. A table is
+    built in full when first asked for, or when more jobs changed than `rebuild_share` of its runs. Tables
+    are dropped oldest first beyond `size` or `max_runs` runs in all. Rows are shared between callers: treat
+    them as read-only."""
+
+    def __init__(self, size: int = 64, max_runs: int = 2_000_000, rebuild_share: float = 0.25) -> None:
+        self.size, self.max_runs, self.rebuild_share = size, max_runs, rebuild_share
+        self.entries: OrderedDict[tuple[Any, ...], _Cached] = OrderedDict()
+        self.lock = threading.Lock()
+        self.hits = self.misses = self.updates = 0
 
     def rows(
         self,
@@ -255,22 +372,43 @@ class TableCache:
         how: Reduce = "last",
     ) -> list[dict[str, Any]]:
         generation = repo.results_generation(session)
+        if generation is None:  # no counter: nothing can be cached
+            with self.lock:
+                self.misses += 1
+            return table_rows(session, kind, conditions, metric, group_by, how)
         conds = json.dumps([[c.key, c.op, c.value] for c in conditions], sort_keys=True, default=str)
         key = (kind, conds, metric, tuple(group_by), how)
+        keys = _table_keys(kind, group_by)
         with self.lock:
-            hit = self.entries.get(key)
-            if hit is not None and generation is not None and hit[0] == generation:
+            cached = self.entries.get(key)
+            if cached is not None:
                 self.entries.move_to_end(key)
-                self.hits += 1
-                return hit[1]
+        if cached is not None:
+            with cached.lock:  # one refresh per table at a time; a caller behind it then finds it current
+                if cached.generation == generation:
+                    with self.lock:
+                        self.hits += 1
+                    return cached.rows
+                if cached.generation < generation:
+                    changed = repo.jobs_written_since(session, cached.generation)
+                    if len(changed) <= max(1000, self.rebuild_share * len(cached.table)):
+                        cached.table.update(session, kind, conditions, how, changed)
+                        cached.rows = _with_fingerprints(session, cached.table.rows(), group_by, keys)
+                        cached.generation = generation  # read before the jobs: a later write is read again
+                        with self.lock:
+                            self.updates += 1
+                        return cached.rows
+        with self.lock:
             self.misses += 1
-        rows = table_rows(session, kind, conditions, metric, group_by, how)
-        if generation is not None:  # the generation read before the table: a write between them recomputes
-            with self.lock:
-                self.entries[key] = (generation, rows)
-                self.entries.move_to_end(key)
-                while len(self.entries) > self.size:
-                    self.entries.popitem(last=False)
+        table = RunTable.build(session, kind, conditions, metric, keys, how)
+        rows = _with_fingerprints(session, table.rows(), group_by, keys)
+        with self.lock:
+            self.entries[key] = _Cached(generation, table, rows)
+            self.entries.move_to_end(key)
+            while len(self.entries) > self.size or (
+                len(self.entries) > 1 and sum(len(c.table) for c in self.entries.values()) > self.max_runs
+            ):
+                self.entries.popitem(last=False)
         return rows
 
 
@@ -292,35 +430,45 @@ def _fingerprint_fields(session: Session, hashes: list[str]) -> dict[str, dict[s
     return out
 
 
-def _grouped_rows(
+def find_seed_keys(session: Session, job_ids: list[str] | None = None) -> list[str]:
+    """The param keys a run's seed is read from, in precedence order: `seed`, then every `<stage>.seed` by key
+    (of the jobs `job_ids` only, when given: an indexed lookup instead of a scan of every param). A run's seed
+    is the first of them it has; each is one indexed join of the table's query."""
+    q = select(Param.key).distinct().where(or_(Param.key == "seed", Param.key.like("%.seed")))
+    if job_ids is not None:
+        q = q.where(Param.job_id.in_(job_ids))
+    found = (k for k in session.scalars(q) if k == "seed" or k.endswith(".seed"))  # LIKE ignores case
+    return sorted(found, key=lambda k: (k != "seed", k))
+
+
+def _run_query(
     session: Session,
     kind: str | None,
     conditions: list[Condition],
     metric: str,
-    group_by: list[str],
+    keys: list[str],
     how: Reduce = "last",
-) -> list[dict[str, Any]]:
-    """The ablation table: one row per group of `group_by` param values with the mean, std (sample, ddof 1; 0
-    for one run), n and seeds (the `seed` param, else the first `<stage>.seed` by key) of the succeeded runs'
-    `metric`, each run reduced by `how`; runs filtered by `conditions` (a missing param equals null).
-
-    One query, aggregated in SQL: the per-run values are one `metric_summaries` row per run, the group-by,
-    filter and seed params come from the index on params(key, job_id); Python receives one row per group."""
+    job_ids: list[str] | None = None,
+    seed_keys: list[str] | None = None,
+) -> Any:
+    """The table's runs, one row each: (job id, the `keys`' param texts (null where missing), the run's
+    `metric` reduced by `how`, its seed text) of the succeeded runs of `kind` that `conditions` admit; with
+    `job_ids`, those of them only. Per-run values are one `metric_summaries` row per run; the group-by, filter
+    and seed params come from the index on params(key, job_id). `seed_keys`: the param keys a seed is read
+    from (`seed_keys`; found here when not given)."""
     conditions, scopes = _sweep_scope(conditions)
-    values = _run_values(metric, how).subquery()
-    # a run's seed: `seed`, else its first `<stage>.seed` by key; the few such keys are looked up first, so each
-    # is one indexed join and the seed the first of them the run has
-    like_seed = select(Param.key).distinct().where(or_(Param.key == "seed", Param.key.like("%.seed")))
-    seed_keys = sorted(
-        (k for k in session.scalars(like_seed) if k == "seed" or k.endswith(".seed")),  # LIKE ignores case
-        key=lambda k: (k != "seed", k),
-    )
-    q = select(values.c.value.label("v")).select_from(values.join(Job, Job.id == values.c.job_id))
+    values = _run_values(metric, how)
+    if job_ids is not None:
+        values = values.where(MetricSummary.job_id.in_(job_ids))
+    values = values.subquery()
+    if seed_keys is None:
+        seed_keys = find_seed_keys(session)
+    q = select(values.c.job_id).select_from(values.join(Job, Job.id == values.c.job_id))
     q = q.where(Job.status == JobStatus.SUCCEEDED, *scopes)
     if kind:
         q = q.where(Job.kind == kind)
     joined: dict[str, Any] = {}
-    for i, key in enumerate(dict.fromkeys([*group_by, *(c.key for c in conditions), *seed_keys])):
+    for i, key in enumerate(dict.fromkeys([*keys, *(c.key for c in conditions), *seed_keys])):
         p = aliased(Param, name=f"p{i}")
         q = q.outerjoin(p, and_(p.job_id == values.c.job_id, p.key == key))
         joined[key] = p.value
@@ -330,31 +478,8 @@ def _grouped_rows(
     for c in conditions:
         same = joined[c.key].in_(_equal_texts(c.value))
         q = q.where(same if c.op == "=" else ~same)
-    gcols = [joined[g] for g in group_by]
-    v = values.c.value
-    # one pass: the std comes from the sum of squares (clamped at 0 against rounding)
-    sums = (func.avg(v), func.count(), func.sum(v * v), func.aggregate_strings(seed, ","))
-    final = q.with_only_columns(*gcols, *sums, maintain_column_froms=True).group_by(*gcols)
-    out = []
-    for row in session.execute(final):
-        *texts, mean_value, n, squares, seed_texts = tuple(row)
-        if not n:
-            continue  # no group by and no run: the aggregate's one row
-        entry: dict[str, Any] = {g: json.loads(t) for g, t in zip(group_by, texts, strict=True)}
-        seeds_of = json.loads(f"[{seed_texts}]") if seed_texts else []
-        mean_value, n = float(mean_value), int(n)
-        var = (float(squares) - n * mean_value * mean_value) / (n - 1) if n > 1 else 0.0
-        entry.update(
-            {
-                "metric": metric,
-                "mean": mean_value,
-                "std": math.sqrt(max(var, 0.0)),
-                "n": n,
-                "seeds": sorted(x for x in seeds_of if x is not None),
-            }
-        )
-        out.append((tuple(texts), entry))
-    return [entry for _, entry in sorted(out, key=lambda te: te[0])]
+    gcols = [joined[g] for g in keys]
+    return q.with_only_columns(values.c.job_id, *gcols, values.c.value, seed, maintain_column_froms=True)
 
 
 def render(rows: list[dict[str, Any]], group_by: list[str], fmt: str, digits: int = 3) -> str:
