@@ -1,8 +1,10 @@
 """MuJoCo evaluation on OGBench's 5 tasks: success from the env, per task and overall.
 
 An episode is (task_id, index). Its env reset seed and its policy randomness (HD's diffusion noise) come
-from SeedSequence([seed, task_id, index]) only, so any split of the episodes into chunks, run in any
-order by any number of workers (one env each, reused across episodes), gives the same results.
+from SeedSequence([seed, task_id, index]) only. A worker steps up to `batch` episodes in lockstep, one env
+each (reused across episodes), with one batched policy forward per step (`run_lockstep`); since a forward's
+rows do not change each other's bits (`agents.policy.ROW_FLOOR`), any split of the episodes into chunks, run in
+any order by any number of workers at any batch size, gives the same results.
 An episode ends at the first step whose `info['success']` is 1 (the env terminates at the goal) or after
 `max_steps` steps (OGBench: 1000 for every pointmaze size; the SCoTS code gives HD 2000 on giant).
 """
@@ -280,7 +282,7 @@ def oracle_success(
 
 _WORKER: dict[str, Any] = {}
 ORACLE = "oracle"  # the checkpoint name that evaluates `OraclePolicy` (with the shipped expert on antmaze)
-EVAL_BATCH = 32  # episodes a worker steps in lockstep by default (bench/bench_eval.py measured the choice)
+EVAL_BATCH = 32  # episodes a worker steps in lockstep by default, one env each (created as first needed)
 
 
 def _worker_init(
