@@ -121,10 +121,14 @@ def test_every_agent_trains_and_evaluates_through_the_cli(tmp_path, stitch_small
     assert config["machine"] == provenance.machine()  # and the CPU that trained it
     history = json.loads((ck / "train_metrics.json").read_text())
     assert history and all(np.isfinite(v) for row in history for v in row.values() if isinstance(v, float))
-    # its episodes stepped three at a time in lockstep (a slot refilled as one ends) are its episodes alone
-    _, alone = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 2], seed=3, max_steps=25, batch=1)
-    _, together = evaluate_checkpoint(ck, "pointmaze-medium-v0", 2, [1, 2], seed=3, max_steps=25, batch=3)
-    assert [r.path for r in alone] == [r.path for r in together] and len({str(r.path) for r in alone}) == 4
+    # its episodes in lockstep, 3 at a time (a slot refilled as one ends: forwards of 3 rows, padded) and 10 at
+    # a time (forwards above the row floor), are its episodes alone, bit for bit
+    kw = {"seed": 3, "max_steps": 25, "keep_paths": 5}
+    _, alone = evaluate_checkpoint(ck, "pointmaze-medium-v0", 5, [1, 2], batch=1, **kw)
+    for batch in (3, 10):
+        _, together = evaluate_checkpoint(ck, "pointmaze-medium-v0", 5, [1, 2], batch=batch, **kw)
+        assert [r.path for r in alone] == [r.path for r in together]
+    assert len({str(r.path) for r in alone}) == 10
     res = runner.invoke(
         app,
         ["evaluate", str(ck), "--env", "pointmaze-medium-v0", "--episodes", "1", "--tasks", "2", "--max-steps", "30"],

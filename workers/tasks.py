@@ -291,15 +291,16 @@ def evaluate_chunk(
     seed: int,
     max_steps: int,
     keep_paths: int = 2,
-    batch: int = 32,
+    batch: int | None = None,
 ) -> dict[str, Any]:
     """Roll out `episodes` ([task_id, index], or [pair number, index, [start cell, goal cell]] in a held-out
-    suite) of a checkpoint on `env`, up to `batch` of them in lockstep (`scots_core.evaluate.run_lockstep`),
-    with envs kept per worker and reused."""
+    suite) of a checkpoint on `env`, up to `batch` of them (default `EVAL_BATCH`) in lockstep
+    (`scots_core.evaluate.run_lockstep`), with envs kept per worker and reused."""
     from dataclasses import asdict
 
-    from scots_core.evaluate import Episode, run_lockstep
+    from scots_core.evaluate import EVAL_BATCH, Episode, run_lockstep
 
+    batch = EVAL_BATCH if batch is None else batch
     t0 = time.perf_counter()
     plan = [Episode(int(e[0]), int(e[1]), _pair(e[2]) if len(e) > 2 else None) for e in episodes]
     policy, envs = _policy_and_envs(checkpoint_dir, env, max_steps, max(1, min(batch, len(plan))))
