@@ -242,7 +242,8 @@ class RunTable:
         self.metric, self.keys = metric, keys
         self.seed_keys = seed_keys or []  # the param keys its runs' seeds were read from (`find_seed_keys`)
         self.group_of: dict[str, tuple[str, ...]] = {}  # job id -> group key
-        self.groups: dict[tuple[str, ...], dict[str, tuple[float, Any]]] = {}  # group key -> job id -> (value, seed)
+        # group key -> job id -> (value, the seed's JSON text)
+        self.groups: dict[tuple[str, ...], dict[str, tuple[float, str | None]]] = {}
         self.entries: dict[tuple[str, ...], dict[str, Any]] = {}  # group key -> its row (when aggregated)
 
     def __len__(self) -> int:
@@ -260,29 +261,31 @@ class RunTable:
 
     def put(self, job_id: str, key: tuple[str, ...], value: float, seed_text: str | None) -> None:
         self.drop(job_id)
-        seed = json.loads(seed_text) if seed_text is not None else None
         self.group_of[job_id] = key
-        self.groups.setdefault(key, {})[job_id] = (float(value), seed)
+        self.groups.setdefault(key, {})[job_id] = (float(value), seed_text)
         self.entries.pop(key, None)
 
     def load(self, session: Session, query: Any) -> None:
         """Put every run the per-run query (`_run_query`) returns."""
-        width = len(self.keys)
-        fresh = not self.group_of  # a table being built: no run to replace
-        for job_id, *texts, value, seed_text in session.execute(query):
+        end = len(self.keys) + 1
+        rows = session.execute(query).tuples().all()
+        if self.group_of:  # runs to replace
+            for row in rows:
+                if row[end] is not None:
+                    self.put(row[0], row[1:end], row[end], row[end + 1])
+            return
+        group_of, groups = self.group_of, self.groups  # a table being built: every run is new
+        for row in rows:
+            value = row[end]
             if value is None:
                 continue
-            if not fresh:
-                self.put(job_id, tuple(texts[:width]), value, seed_text)
-                continue
-            key = tuple(texts[:width])
-            self.group_of[job_id] = key
-            members = self.groups.get(key)
+            key = row[1:end]
+            group_of[row[0]] = key
+            members = groups.get(key)
             if members is None:
-                members = self.groups[key] = {}
-            members[job_id] = (float(value), json.loads(seed_text) if seed_text is not None else None)
-        if fresh:
-            self.entries.clear()
+                members = groups[key] = {}
+            members[row[0]] = (float(value), row[end + 1])
+        self.entries.clear()
 
     @classmethod
     def build(
@@ -329,13 +332,15 @@ class RunTable:
             out.append(entry)
         return out
 
-    def _aggregate(self, key: tuple[str, ...], members: list[tuple[float, Any]]) -> dict[str, Any]:
+    def _aggregate(self, key: tuple[str, ...], members: list[tuple[float, str | None]]) -> dict[str, Any]:
         values = [v for v, _ in members]
         n = len(values)
         mean = math.fsum(values) / n
         var = math.fsum((v - mean) ** 2 for v in values) / (n - 1) if n > 1 else 0.0
         entry: dict[str, Any] = {g: json.loads(t) for g, t in zip(self.keys, key, strict=True)}
-        seeds = sorted((s for _, s in members if s is not None), key=lambda s: (str(type(s)), s))
+        texts = [t for _, t in members if t is not None]  # the seeds' JSON texts, parsed in one call
+        parsed = json.loads(f"[{','.join(texts)}]") if texts else []
+        seeds = sorted((x for x in parsed if x is not None), key=lambda x: (str(type(x)), x))
         entry.update({"metric": self.metric, "mean": mean, "std": math.sqrt(var), "n": n, "seeds": seeds})
         return entry
 
@@ -434,11 +439,18 @@ def find_seed_keys(session: Session, job_ids: list[str] | None = None) -> list[s
     """The param keys a run's seed is read from, in precedence order: `seed`, then every `<stage>.seed` by key
     (of the jobs `job_ids` only, when given: an indexed lookup instead of a scan of every param). A run's seed
     is the first of them it has; each is one indexed join of the table's query."""
-    q = select(Param.key).distinct().where(or_(Param.key == "seed", Param.key.like("%.seed")))
     if job_ids is not None:
-        q = q.where(Param.job_id.in_(job_ids))
-    found = (k for k in session.scalars(q) if k == "seed" or k.endswith(".seed"))  # LIKE ignores case
-    return sorted(found, key=lambda k: (k != "seed", k))
+        q = select(Param.key).distinct().where(Param.job_id.in_(job_ids))
+        keys: list[str] = list(session.scalars(q))
+    else:  # the distinct keys by one index seek each past the last (a loose index scan), not a scan of every row
+        keys, last = [], None
+        while True:
+            after = select(Param.key).order_by(Param.key).limit(1)
+            key = session.scalar(after if last is None else after.where(Param.key > last))
+            if key is None:
+                break
+            keys.append(last := key)
+    return sorted((k for k in keys if k == "seed" or k.endswith(".seed")), key=lambda k: (k != "seed", k))
 
 
 def _run_query(
