@@ -8,7 +8,7 @@
 #
 # Arguments: dataset, controller agent, training seed, the core to pin to. State lives in $SCOTS_RUNS (default
 # ~/scots-runs), outside the checkout. Resumable: run it again with the same arguments; the generation is skipped
-# when its files exist, the training resumes from OUT/resume (written every 5 minutes), finished ceilings are kept.
+# when its files exist, the training resumes from OUT/resume (written every 5 minutes), the ceilings --out already holds are kept.
 set -euo pipefail
 ds=$1; agent=$2; seed=$3; core=${4:-1}
 repo=$(cd "$(dirname "$0")/.." && pwd)

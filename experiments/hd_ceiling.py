@@ -18,7 +18,10 @@ Same episodes as the cell's record (5 tasks x N, the validation protocol's evalu
 a ceiling chooses budgets, so it never reads the test protocol; the SCoTS step budget); the cell's own success
 (its `eval-<env>.json`, the diffusion plans) is printed beside it when N matches. `--controllers` takes GCRL
 checkpoints instead (HD's controller trained alone, e.g. the snapshots of one long training): each follows the
-BFS plans with the execution settings of HD's `--profile` for its dataset.
+BFS plans with the execution settings of HD's `--profile` for its dataset. A controller that `--out` already
+holds, measured on the same checkpoint (config hash, steps) with the same settings, is kept with the stamp of
+the run that measured it (`--redo` evaluates it again): a curve run again after its training went on evaluates
+the new snapshots only.
 """
 
 from __future__ import annotations
@@ -130,11 +133,19 @@ def ceiling(ck: Path, env_name: str, episodes: int, spacing: float, max_steps: i
 
 
 def controller_ceiling(
-    ctrl: Path, env_name: str, episodes: int, spacing: float, max_steps: int | None, profile: str
+    ctrl: Path,
+    env_name: str,
+    episodes: int,
+    spacing: float,
+    max_steps: int | None,
+    profile: str,
+    previous: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """A GCRL checkpoint (HD's controller, trained alone: `scots train crl|gciql`) following BFS plans with the
     execution settings of HD's `profile` for the controller's dataset (skip_outside off: no planner here). The
-    budget curve of a controller: its snapshots `OUT/step-N` evaluated one by one."""
+    budget curve of a controller: its snapshots `OUT/step-N` evaluated one by one. `previous`: this
+    checkpoint's result from an earlier run, returned as it is when it was measured on the same checkpoint
+    (config hash and steps) with the same execution and evaluation settings (episodes are deterministic)."""
     from scots_core.agents import agent_config
 
     saved = json.loads((ctrl / "config.json").read_text())
@@ -142,15 +153,9 @@ def controller_ceiling(
     cfg = agent_config("hd", profile, dataset, {"controller": {"agent": saved["agent"]}})  # type: ignore[arg-type]
     assert isinstance(cfg, HDConfig)
     cfg = cfg.model_copy(update={"skip_outside": False})
-    agent = load_trained(ctrl, "cpu").agent
-    if agent is None:
-        raise SystemExit(f"{ctrl} is an HD checkpoint: pass it as a positional checkpoint")
     max_steps = max_steps or step_budget("hd", dataset)
     seed = tuning_protocol().eval_seed(int(saved.get("seed", 0)))
-    planner = BFSPlanHD(None, None, agent, cfg, maze_geometry(env_name), spacing)
-    return {
-        "bfs_plans": follow_bfs(planner, env_name, episodes, seed, max_steps),
-        "own_plans": None,
+    head = {
         "controller": saved["agent"],
         "controller_steps": saved["config"]["steps"],
         "controller_seed": saved.get("seed"),
@@ -164,6 +169,14 @@ def controller_ceiling(
             "spacing": spacing,
         },
     }
+    if previous is not None and head["controller_config_hash"] is not None:
+        if all(previous.get(k) == v for k, v in head.items()) and "bfs_plans" in previous:
+            return previous
+    agent = load_trained(ctrl, "cpu").agent
+    if agent is None:
+        raise SystemExit(f"{ctrl} is an HD checkpoint: pass it as a positional checkpoint")
+    planner = BFSPlanHD(None, None, agent, cfg, maze_geometry(env_name), spacing)
+    return {"bfs_plans": follow_bfs(planner, env_name, episodes, seed, max_steps), "own_plans": None, **head}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -184,6 +197,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="step budget (default: the cell's record's)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path)
+    p.add_argument(
+        "--redo",
+        action="store_true",
+        help="evaluate every controller again, even those --out already holds with equal settings",
+    )
     args = p.parse_args(argv)
     if args.spacing <= 0 or args.episodes <= 0:
         p.error("--spacing and --episodes must be positive")
@@ -191,9 +209,22 @@ def main(argv: list[str] | None = None) -> None:
         p.error("give HD checkpoint directories or --controllers")
     provenance = stamp()
     torch.set_num_threads(args.threads)
+    earlier: dict[str, Any] = {}
+    if args.out and args.out.exists() and not args.redo:  # a resumed curve keeps what it measured already
+        old = json.loads(args.out.read_text())
+        if old.get("env") == args.env:
+            measured = {k: old[k] for k in ("commit", "command", "date", "machine") if k in old}
+            earlier = {k: {"measured": measured, **r} for k, r in old.get("results", {}).items()}
     results = {str(ck): ceiling(ck, args.env, args.episodes, args.spacing, args.max_steps) for ck in args.checkpoints}
     for ck in args.controllers:
-        results[str(ck)] = controller_ceiling(ck, args.env, args.episodes, args.spacing, args.max_steps, args.profile)
+        r = controller_ceiling(
+            ck, args.env, args.episodes, args.spacing, args.max_steps, args.profile, earlier.get(str(ck))
+        )
+        if "measured" not in r:
+            r = {"measured": provenance, **r}
+        elif r is earlier.get(str(ck)):
+            print(f"{ck}: kept from {args.out} (measured {r['measured'].get('date')}, {r['measured'].get('commit')})")
+        results[str(ck)] = r
         if args.out:  # what has landed, after every checkpoint
             atomic_write_json(
                 args.out, {**provenance, "env": args.env, "results": results, "complete": False}, indent=1

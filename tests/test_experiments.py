@@ -121,7 +121,7 @@ def test_hd_plans_judges_and_evaluates_each_planning_setting(tmp_path, stitch_sm
     assert 0 <= part["checkpoints"][f"{ck} [replan_every=10]"]["success"] <= 1
 
 
-def test_hd_ceiling_sends_the_cells_own_controller_along_the_mazes_shortest_path(tmp_path, stitch_small):
+def test_hd_ceiling_sends_the_cells_own_controller_along_the_mazes_shortest_path(tmp_path, stitch_small, monkeypatch):
     from scots_core.agents.checkpoint import load_trained
     from scots_core.envs import make_env, maze_geometry
     from scots_core.metrics import path_metrics
@@ -182,6 +182,18 @@ def test_hd_ceiling_sends_the_cells_own_controller_along_the_mazes_shortest_path
     for r in saved["results"].values():
         assert r["controller"] == "gciql" and r["eval"]["seed"] == 1001 and r["eval"]["protocol"] == "validation"
         assert r["execution"] == {"pointer_step": 10, "goal_tol": 1.0, "replan_every": 50}
+        assert r["measured"]["commit"] == saved["commit"]
+    # resumed with the same --out: what was measured with equal settings is kept, the rest is evaluated
+    runs: list[int] = []
+    follow = hd_ceiling.follow_bfs
+    monkeypatch.setattr(hd_ceiling, "follow_bfs", lambda *a: runs.append(a[3]) or follow(*a))
+    hd_ceiling.main([*argv, "--max-steps", "30", "--out", str(curve)])
+    assert runs == [] and json.loads(curve.read_text())["results"] == saved["results"]
+    hd_ceiling.main([*argv, "--max-steps", "20", "--out", str(curve)])  # another budget: measured again
+    again = json.loads(curve.read_text())["results"]
+    assert len(runs) == 2 and all(r["eval"]["max_steps"] == 20 for r in again.values())
+    hd_ceiling.main([*argv, "--max-steps", "20", "--out", str(curve), "--redo"])
+    assert len(runs) == 4
 
 
 def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, stitch_small):

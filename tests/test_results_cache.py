@@ -143,3 +143,34 @@ def test_a_table_brought_up_to_date_by_its_written_runs_equals_one_built_afresh(
     assert cache.updates > 100 and cache.misses == len(queries)  # brought up to date, never rebuilt
     succeeded = {jid for jid, _, done in jobs if done}
     assert sum(r["n"] for r in fresh) == len(linked & succeeded) > 3  # the last query: the sweep's runs
+
+
+def test_on_sqlite_the_tables_query_walks_the_metrics_rows_in_job_id_order(client):
+    """SQLite joins by nested loops: the table's query must drive from the metric's covering index (job ids in
+    order, so each job's lookups land next to the previous one's) and look jobs and params up from there,
+    whatever order its planner would choose by itself; the rows are those of the plain join."""
+    from sqlalchemy import select
+
+    from service.db.engine import refresh_statistics
+    from service.db.models import Job
+    from service.jobs import results
+
+    factory = client.app.state.session_factory
+    with factory.begin() as s:
+        for i in range(30):
+            jid = _run(s, f"r{i}", i % 3, i / 7, JobStatus.SUCCEEDED if i % 4 else JobStatus.PENDING)
+            repo.append_metrics(s, jid, [(f"other{k}", 0, 1.0) for k in range(4)])  # as training curves do
+    refresh_statistics(factory.kw["bind"])
+    with factory() as s:
+        conds = results.parse_filter("g!=2")
+        q = results._run_query(s, "augment", conds, "m", ["g"], "last")
+        conn = s.connection()
+        assert " CROSS JOIN jobs " in str(q.compile(conn))
+        compiled = q.compile(conn, compile_kwargs={"literal_binds": True})
+        plan = [r[-1] for r in conn.exec_driver_sql("EXPLAIN QUERY PLAN " + str(compiled)).all()]
+        assert "metric_summaries" in plan[0] and "INDEX" in plan[0], plan  # in the index's order
+        assert "jobs" in plan[1] and "id=?" in plan[1], plan
+        got = sorted(conn.execute(q).all())
+        ids = {j for (j,) in s.execute(select(Job.id).where(Job.status == JobStatus.SUCCEEDED))}
+        assert len(got) == len(ids) - sum(1 for i in range(30) if i % 4 and i % 3 == 2)
+        assert all(row[0] in ids and row[1] != "2" for row in got)

@@ -13,7 +13,9 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from sqlalchemy import and_, func, null, or_, select
+from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import Session, aliased
+from sqlalchemy.sql.selectable import Join
 
 from scots_core.fingerprint import differing_fields
 from service.db import repo
@@ -160,6 +162,25 @@ def _run_values(metric: str, how: Reduce) -> Any:
     return select(MetricSummary.job_id, value.label("value")).where(MetricSummary.key == metric)
 
 
+class _DrivingJoin(Join):
+    """An inner join whose left side drives the loop: SQLite (nested loops only) must scan the metric's rows,
+    which its covering index on metric_summaries(key, job_id, ...) yields in job id order, and look each job's
+    params and status up from there; ids in order keep those lookups on the pages the previous one read.
+    Left to itself SQLite drives from jobs(kind, status) in creation order, a random walk through every other
+    index, 2-2.5x slower at 100,000 runs. Rendered as SQLite's CROSS JOIN, its documented way of fixing the
+    order of a join; a plain JOIN elsewhere (PostgreSQL chooses its own join)."""
+
+    inherit_cache = True
+
+
+@compiles(_DrivingJoin, "sqlite")
+def _driving_join_sqlite(join: _DrivingJoin, compiler: Any, **kw: Any) -> str:
+    kw["asfrom"] = True
+    left = compiler.process(join.left, **kw)
+    right = compiler.process(join.right, **kw)
+    return f"{left} CROSS JOIN {right} ON {compiler.process(join.onclause, **kw)}"
+
+
 def _equal_texts(value: Any) -> list[str]:
     """The stored JSON texts of every param value Python finds equal to `value` (1 == 1.0 == True)."""
     texts = {json.dumps(value, sort_keys=True)}
@@ -268,7 +289,8 @@ class RunTable:
     def load(self, session: Session, query: Any) -> None:
         """Put every run the per-run query (`_run_query`) returns."""
         end = len(self.keys) + 1
-        rows = session.execute(query).tuples().all()
+        # Core rows: the query selects plain columns, so the ORM's per-row loading would only cost time
+        rows = session.connection().execute(query).all()
         if self.group_of:  # runs to replace
             for row in rows:
                 if row[end] is not None:
@@ -340,7 +362,11 @@ class RunTable:
         entry: dict[str, Any] = {g: json.loads(t) for g, t in zip(self.keys, key, strict=True)}
         texts = [t for _, t in members if t is not None]  # the seeds' JSON texts, parsed in one call
         parsed = json.loads(f"[{','.join(texts)}]") if texts else []
-        seeds = sorted((x for x in parsed if x is not None), key=lambda x: (str(type(x)), x))
+        seeds = [x for x in parsed if x is not None]
+        if len({type(x) for x in seeds}) > 1:  # by type, then value (1 and "1" cannot be compared)
+            seeds.sort(key=lambda x: (str(type(x)), x))
+        else:  # the same order, without a key per seed
+            seeds.sort()
         entry.update({"metric": self.metric, "mean": mean, "std": math.sqrt(var), "n": n, "seeds": seeds})
         return entry
 
@@ -475,7 +501,7 @@ def _run_query(
     values = values.subquery()
     if seed_keys is None:
         seed_keys = find_seed_keys(session)
-    q = select(values.c.job_id).select_from(values.join(Job, Job.id == values.c.job_id))
+    q = select(values.c.job_id).select_from(_DrivingJoin(values, Job, Job.id == values.c.job_id))
     q = q.where(Job.status == JobStatus.SUCCEEDED, *scopes)
     if kind:
         q = q.where(Job.kind == kind)
