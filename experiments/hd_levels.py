@@ -24,7 +24,8 @@ The plans are judged on the maze grid:
 - the plan's share outside the data's xy support (`XYSupport.path_outside_fraction`, 0.25-unit grid; what
   `plan_samples` selects on), and the same for the best of 8 draws.
 
-Trained models are saved under `--work/NAME/high.pt`, so a rerun judges them again without training.
+Trained models are saved under `--work/NAME/high.pt`, so a rerun judges them again without training; a training
+killed on the way resumes from `--work/NAME/resume-HASH` (written every 5 minutes) with the same draws.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -46,13 +48,14 @@ from scots_core.agents.hd import HDConfig, fitted_high_horizon, xy_dataset
 from scots_core.agents.registry import agent_config
 from scots_core.atomic import atomic_write_json
 from scots_core.checkpoints import load_stitcher, save_stitcher
-from scots_core.config import StitcherConfig, parse_overrides
+from scots_core.config import StitcherConfig, canonical_hash, parse_overrides
 from scots_core.datasets import Dataset, Normalizer, load_npz
 from scots_core.diffusion import StitcherModel, train_stitcher
 from scots_core.envs import maze_geometry
 from scots_core.mazes import MazeGeometry
 from scots_core.metrics import densify, path_metrics
 from scots_core.provenance import stamp
+from scots_core.resume import Resume
 
 
 def walk_metrics(paths: np.ndarray, geo: MazeGeometry) -> list[dict[str, float]]:
@@ -144,6 +147,9 @@ def judge_high(
     return out
 
 
+RESUME_EVERY_STEPS: int | None = None  # also write the loop state every that many steps (tests)
+
+
 def train_high(
     ds: Dataset,
     norm: Normalizer,
@@ -152,21 +158,61 @@ def train_high(
     strides: Any,
     snapshots: dict[int, Path],
     name: str,
+    work: Path | None = None,
 ) -> tuple[StitcherModel, float, dict[int, float], list[Any]]:
     """Train one variant's high level as `train_hd_diffusers` does, saving its EMA model at each step of
-    `snapshots` to that path: (model, seconds, seconds to reach each snapshot, the loss log)."""
-    t0 = time.perf_counter()
+    `snapshots` to that path: (model, seconds, seconds to reach each snapshot, the loss log). With `work`, the
+    training is resumable: its loop state is kept under `work/resume-HASH` (HASH: the config, strides and
+    seed), so a killed run picks up there with the same draws; the seconds of the processes before are read
+    back from the progress written at every log row and snapshot (to within one log interval)."""
+    resume, progress_path, before = None, None, 0.0
     reached: dict[int, float] = {}
+    if work is not None:
+        tag = canonical_hash({"cfg": cfg.model_dump(mode="json"), "strides": strides, "seed": seed})[:12]
+        resume = Resume(work / f"resume-{tag}", every_steps=RESUME_EVERY_STEPS)
+        progress_path = resume.dir / "progress.json"
+        if progress_path.exists():
+            progress = json.loads(progress_path.read_text())
+            before = float(progress["seconds"])
+            reached = {int(k): float(v) for k, v in progress["snapshot_seconds"].items()}
+            print(f"{name}: resuming after step {progress['step']} ({before:.0f} s so far)", flush=True)
+    t0 = time.perf_counter()
+    last = [0]
+
+    def elapsed() -> float:
+        return before + time.perf_counter() - t0
+
+    def note(step: int) -> None:
+        last[0] = max(last[0], step)
+        if progress_path is not None:
+            progress_path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(
+                progress_path,
+                {"step": last[0], "seconds": elapsed(), "snapshot_seconds": {str(k): v for k, v in reached.items()}},
+            )
 
     def keep(step: int, snapshot: StitcherModel) -> None:
-        reached[step] = time.perf_counter() - t0  # the time to reach it (earlier snapshots' saving included)
+        reached[step] = elapsed()  # the time to reach it (earlier snapshots' saving included)
+        note(step)
         save_stitcher(snapshots[step], snapshot, 2)
         print(f"{name}: snapshot at step {step} ({reached[step]:.0f} s)", flush=True)
 
     result = train_stitcher(
-        ds, norm, cfg, seed, stride=strides, prefix="hd_high", snapshot_steps=tuple(snapshots), on_snapshot=keep
+        ds,
+        norm,
+        cfg,
+        seed,
+        lambda step, _info: note(step),
+        stride=strides,
+        prefix="hd_high",
+        snapshot_steps=tuple(snapshots),
+        on_snapshot=keep,
+        resume=resume,
     )
-    return result.model, time.perf_counter() - t0, reached, result.history
+    seconds = elapsed()
+    if resume is not None:  # done: the loop state is no longer needed
+        shutil.rmtree(resume.dir, ignore_errors=True)
+    return result.model, seconds, reached, result.history
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -242,7 +288,9 @@ def main(argv: list[str] | None = None) -> None:
             snap_seconds = {s: meta["snapshot_seconds"][str(s)] for s in snaps}
         else:
             path.parent.mkdir(parents=True, exist_ok=True)
-            model, seconds, snap_seconds, history = train_high(ds, norm, cfg, args.seed, strides, snap_path, name)
+            model, seconds, snap_seconds, history = train_high(
+                ds, norm, cfg, args.seed, strides, snap_path, name, path.parent
+            )
             save_stitcher(path, model, 2)
             meta = {
                 "cfg": cfg.model_dump(mode="json"),

@@ -10,6 +10,7 @@ from types import ModuleType
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from scots_core import provenance
@@ -248,6 +249,49 @@ def test_hd_levels_walks_subgoal_polylines_and_judges_each_variant(tmp_path, sti
     assert [row[0] for row in meta["log"]][-1] == 3 and set(meta["snapshot_seconds"]) == {"1", "2"}
     hd_levels.main(curve)  # snapshots kept: nothing retrained
     assert [r["train_seconds"] for r in json.loads(out.read_text())["variants"].values()] == secs
+    assert not list((tmp_path / "work" / "mlp").glob("resume-*"))  # a finished training leaves no loop state
+
+
+def test_hd_levels_training_killed_at_a_snapshot_resumes_to_the_same_models(
+    tmp_path, stitch_small, monkeypatch, capsys
+):
+    """A high-level curve stopped on the way (here: right after its first snapshot) and run again resumes
+    from the loop state it kept: the same snapshots and final model, byte for byte, as one uninterrupted run."""
+    from scots_core.checkpoints import load_stitcher
+
+    hd_levels = _script("hd_levels")
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+
+    def argv(work: Path) -> list[str]:
+        return [str(data), "--env", "pointmaze-medium-v0", "--plans", "2", "--work", str(work),
+                "--variant", "mlp=denoiser=mlp,d_model=16,depth=1,steps=6", "--snapshots", "2", "4",
+                "--out", str(work / "out.json")]  # fmt: skip
+
+    hd_levels.main(argv(tmp_path / "whole"))
+    monkeypatch.setattr(hd_levels, "RESUME_EVERY_STEPS", 1)  # the loop state written at every step
+    save = hd_levels.save_stitcher
+
+    def stop_after_first_snapshot(path, model, *a):
+        save(path, model, *a)
+        if path.name == "high@2.pt":
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(hd_levels, "save_stitcher", stop_after_first_snapshot)
+    with pytest.raises(KeyboardInterrupt):
+        hd_levels.main(argv(tmp_path / "cut"))
+    assert list((tmp_path / "cut" / "mlp").glob("resume-*/hd_high.pt"))
+    monkeypatch.setattr(hd_levels, "save_stitcher", save)
+    capsys.readouterr()
+    hd_levels.main(argv(tmp_path / "cut"))
+    assert "mlp: resuming after step" in capsys.readouterr().out
+    for name in ("high@2.pt", "high@4.pt", "high.pt"):
+        a, b = (load_stitcher(tmp_path / w / "mlp" / name) for w in ("whole", "cut"))
+        sa, sb = a.ema.state_dict(), b.ema.state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa), name
+    meta = json.loads((tmp_path / "cut" / "mlp" / "high.json").read_text())
+    assert set(meta["snapshot_seconds"]) == {"2", "4"}
+    assert not list((tmp_path / "cut" / "mlp").glob("resume-*"))
 
 
 def reproduce_hash(spec):
