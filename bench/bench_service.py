@@ -6,7 +6,8 @@
 - Paced: `hey -z 20s -c 100 -q 2` (100 clients polling at 2 req/s each): p99 and errors, service and floor.
 - The ablation table (`GET /v1/results/table`, grouped by one param over `--runs` runs of 7 metric rows each):
   built from scratch (a query not asked before), after a write (one run's metric written before each request:
-  the cached table brought up to date) and warm (repeated).
+  the cached table brought up to date), warm (repeated), and after a restart (a server started anew on the
+  same database builds the tables asked most recently before; the first request once it has).
 - The jobs list's first page (`GET /v1/jobs?limit=50`, unfiltered and filtered by kind and status) over those runs.
 - The dashboard's jobs page (`/#/jobs`) in headless Chromium (Playwright, Debian's `chromium`): from navigation
   in a fresh browser context until its first page's 50 rows are in the DOM.
@@ -196,6 +197,24 @@ def table_query(url: str, db_url: str, runs: int, repeats: int = 7) -> dict[str,
     finally:
         engine.dispose()
     return out
+
+
+def table_after_restart(url: str, runs: int, timeout: float = 300) -> dict[str, float]:
+    """The table `table_query` asked, asked again from a server started anew on the same database, once the
+    tables asked most recently before are built (`/v1/health`'s `tables_warm`): the first request's time, and
+    how long the start-up's building took."""
+    t0 = time.perf_counter()
+    while not httpx.get(f"{url}/v1/health", timeout=30).json().get("tables_warm"):
+        if time.perf_counter() - t0 > timeout:
+            raise TimeoutError("the restarted server did not build its tables")
+        time.sleep(0.05)
+    warm_s = time.perf_counter() - t0
+    params = {"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"}
+    t1 = time.perf_counter()
+    r = httpx.get(f"{url}/v1/results/table", params=params, timeout=120)
+    ms = (time.perf_counter() - t1) * 1e3
+    assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
+    return {"median_ms": ms, "min_ms": ms, "repeats": 1, "tables_built_within_s": warm_s}
 
 
 def jobs_first_page(url: str, repeats: int = 15) -> dict[str, dict[str, float]]:
@@ -390,6 +409,8 @@ def main() -> None:
                 table = table_query(server.url, db_url, args.runs)
                 jobs_page = jobs_first_page(server.url)
                 dashboard = dashboard_first_page(server.url)
+            with local_server(data_dir, TOKEN, extra_env={"SCOTS_DATABASE_URL": db_url}) as server:
+                table["after_restart"] = table_after_restart(server.url, args.runs)
     shutil.rmtree(data_dir, ignore_errors=True)
     first = {"bare_app": bare, "service": service, "results_table_ms": table, "jobs_page": jobs_page}
     print(json.dumps(first | {"dashboard": dashboard}))  # before the Ray part
@@ -419,6 +440,7 @@ def main() -> None:
             "table_first": table["first"]["median_ms"] <= TARGETS["table_ms_max"],
             "table_after_write": table["after_write"]["median_ms"] <= TARGETS["table_ms_max"],
             "table_warm": table["warm"]["median_ms"] <= TARGETS["table_ms_max"],
+            "table_after_restart": table["after_restart"]["median_ms"] <= TARGETS["table_ms_max"],
             "jobs_page": max(v["median_ms"] for v in jobs_page.values()) <= TARGETS["jobs_page_ms_max"],
             "dashboard": None
             if dashboard is None
@@ -445,7 +467,7 @@ def main() -> None:
         f"{p99_ratio:.2f}x",
         "<= 2x, 0 errors",
     )
-    for name in ("first", "after_write", "warm"):
+    for name in ("first", "after_write", "warm", "after_restart"):
         t.add_row(
             f"results table {name.replace('_', ' ')}, {args.runs} runs / {args.runs * METRIC_STEPS} metric rows (ms)",
             f"{table[name]['median_ms']:.1f}",

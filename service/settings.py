@@ -84,6 +84,11 @@ class Settings(BaseSettings):
         True, description="GET endpoints answer without the token; false: all but /v1/health need it"
     )
     start_dispatcher: bool = Field(True, description="Run the dispatcher inside the API process")
+    warm_tables: int = Field(
+        8,
+        ge=0,
+        description="Results tables built in the background at start-up: the most recently asked (0: none)",
+    )
 
     @property
     def upload_limit_bytes(self) -> int:

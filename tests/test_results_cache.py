@@ -174,3 +174,38 @@ def test_on_sqlite_the_tables_query_walks_the_metrics_rows_in_job_id_order(clien
         ids = {j for (j,) in s.execute(select(Job.id).where(Job.status == JobStatus.SUCCEEDED))}
         assert len(got) == len(ids) - sum(1 for i in range(30) if i % 4 and i % 3 == 2)
         assert all(row[0] in ids and row[1] != "2" for row in got)
+
+
+def test_the_tables_asked_most_recently_are_built_when_the_server_starts(tmp_path):
+    """A server records the tables it was asked for (off the request path: a table it builds, and one it serves
+    from the cache at most hourly) and builds the most recent `warm_tables` of them when it starts again, so
+    they are hits before anyone asks; a recorded query that no longer parses is skipped."""
+    from datetime import timedelta
+
+    from service.db.models import TableQuery, utcnow
+
+    other = {"metric": "m", "kind": "augment", "filter": "g=1"}
+    with TestClient(create_app(settings_for(tmp_path))) as c:
+        with c.app.state.session_factory.begin() as s:
+            for i in range(6):
+                _run(s, f"r{i}", i % 2, float(i))
+        first = c.get("/v1/results/table", params=Q).json()
+        c.get("/v1/results/table", params=other)
+        c.get("/v1/results/table", params=Q)  # served from the cache: not recorded again within the hour
+    with TestClient(create_app(settings_for(tmp_path, warm_tables=0))) as c:  # the shutdown wrote the records
+        cache = c.app.state.table_cache
+        assert cache.warmed.wait(30) and not cache.entries
+        with c.app.state.session_factory.begin() as s:
+            asked = {r.query: r.asked_at for r in s.query(TableQuery)}
+            assert len(asked) == 2
+            assert max(asked, key=asked.__getitem__) == (
+                '{"filter": [["g", "=", 1]], "group_by": [], "kind": "augment", "metric": "m", "reduce": "last"}'
+            )
+            s.add(TableQuery(key="0" * 64, query="{not json", asked_at=utcnow() + timedelta(days=1)))
+    with TestClient(create_app(settings_for(tmp_path, warm_tables=2))) as c:
+        cache = c.app.state.table_cache
+        assert cache.warmed.wait(30)
+        assert (cache.misses, len(cache.entries)) == (1, 1)  # the broken one skipped, then the newest: `other`
+        c.get("/v1/results/table", params=other)
+        assert (cache.hits, cache.misses) == (1, 1)
+        assert c.get("/v1/results/table", params=Q).json() == first and cache.misses == 2

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -47,7 +48,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         refresh_statistics(engine)
         app.state.settings = settings
         app.state.session_factory = session_factory(engine)
-        app.state.table_cache = results.TableCache()
+        app.state.table_cache = results.TableCache(factory=app.state.session_factory)
+        warm_stop = threading.Event()  # the tables asked most recently, built before they are asked again
+        warming = threading.Thread(
+            target=app.state.table_cache.warm, args=(settings.warm_tables, warm_stop), name="table-warm", daemon=True
+        )
+        warming.start()
         app.state.token = settings.resolved_token()
         app.state.dispatcher = None
         if settings.start_dispatcher:
@@ -63,6 +69,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            warm_stop.set()
+            warming.join(timeout=30)  # a table being built finishes; the rest are skipped
+            app.state.table_cache.close()
             if app.state.dispatcher is not None:
                 app.state.dispatcher.stop()
                 if app.state.dispatcher.owns_ray:  # this server connected Ray: leave no processes behind

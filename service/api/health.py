@@ -15,4 +15,10 @@ def health(request: Request) -> dict[str, Any]:
     with request.app.state.session_factory() as s:
         s.execute(text("SELECT 1"))
     dispatcher = request.app.state.dispatcher
-    return {"status": "ok", "version": __version__, "dispatcher": dispatcher is not None}
+    return {
+        "status": "ok",
+        "version": __version__,
+        "dispatcher": dispatcher is not None,
+        # the results tables asked most recently before the start are built (SCOTS_WARM_TABLES)
+        "tables_warm": request.app.state.table_cache.warmed.is_set(),
+    }

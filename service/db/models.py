@@ -168,6 +168,20 @@ class ResultsGeneration(Base):
     value: Mapped[int] = mapped_column(Integer, default=0)
 
 
+class TableQuery(Base):
+    """A results table that was asked for (its query as canonical JSON) and when it was last asked: a server
+    starting builds the most recently asked ones before they are asked again (`results.TableCache.warm`), so
+    the tables a dashboard shows are warm after a restart. Written off the request path when a table is built,
+    and at most once an hour for a table served from the cache; the oldest beyond a few hundred are dropped."""
+
+    __tablename__ = "table_queries"
+    __table_args__ = (Index("ix_table_queries_asked_at", "asked_at"),)
+
+    key: Mapped[str] = mapped_column(String(64), primary_key=True)  # sha256 of `query`
+    query: Mapped[str] = mapped_column(Text)
+    asked_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
 class SweepMember(Base):
     """A sweep's cell (its grid position) and the job that answers it: a child the sweep created, or an earlier
     succeeded job of the same kind and config hash (`reused`), so a resubmitted sweep re-runs only what failed."""

@@ -3,25 +3,43 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
+import logging
 import math
 import re
 import threading
+import time
 from collections import OrderedDict, defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from sqlalchemy import and_, func, null, or_, select
+from sqlalchemy import and_, delete, func, null, or_, select
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.ext.compiler import compiles
-from sqlalchemy.orm import Session, aliased
+from sqlalchemy.orm import Session, aliased, sessionmaker
 from sqlalchemy.sql.selectable import Join
 
 from scots_core.fingerprint import differing_fields
 from service.db import repo
-from service.db.models import Artifact, Job, JobStatus, Metric, MetricSummary, Param, SweepMember
+from service.db.models import (
+    Artifact,
+    Job,
+    JobStatus,
+    Metric,
+    MetricSummary,
+    Param,
+    SweepMember,
+    TableQuery,
+    utcnow,
+)
 
 Reduce = Literal["last", "best", "mean"]
+log = logging.getLogger(__name__)
+RECORD_EVERY_S = 3600.0  # a table served from the cache is recorded as asked at most this often
+KEEP_QUERIES = 256  # asked tables remembered (the most recent)
 
 
 @dataclass(frozen=True)
@@ -387,11 +405,87 @@ class TableCache:
     are dropped oldest first beyond `size` or `max_runs` runs in all. Rows are shared between callers: treat
     them as read-only."""
 
-    def __init__(self, size: int = 64, max_runs: int = 2_000_000, rebuild_share: float = 0.25) -> None:
+    def __init__(
+        self,
+        size: int = 64,
+        max_runs: int = 2_000_000,
+        rebuild_share: float = 0.25,
+        factory: sessionmaker[Session] | None = None,
+    ) -> None:
         self.size, self.max_runs, self.rebuild_share = size, max_runs, rebuild_share
         self.entries: OrderedDict[tuple[Any, ...], _Cached] = OrderedDict()
         self.lock = threading.Lock()
         self.hits = self.misses = self.updates = 0
+        # with a session factory, the tables asked are recorded (`TableQuery`) by one thread off the request path
+        self.factory = factory
+        self.recorded: dict[str, float] = {}  # query text -> when last recorded (monotonic)
+        self._recorder = ThreadPoolExecutor(1, thread_name_prefix="table-queries") if factory is not None else None
+        self.warmed = threading.Event()  # set once `warm` has returned
+
+    def close(self) -> None:
+        """Finish the recordings queued (at shutdown)."""
+        if self._recorder is not None:
+            self._recorder.shutdown(wait=True, cancel_futures=False)
+
+    def warm(self, limit: int, stop: threading.Event | None = None) -> int:
+        """Build the `limit` most recently asked tables (`TableQuery`), newest first, without recording them as
+        asked; stops early once `stop` is set. A query that no longer parses, or fails, is skipped with a
+        warning. Returns how many were built; sets `warmed` when done."""
+        built = 0
+        try:
+            if self.factory is None or limit <= 0:
+                return 0
+            with self.factory() as s:
+                order = TableQuery.asked_at.desc()
+                texts = list(s.scalars(select(TableQuery.query).order_by(order, TableQuery.key).limit(limit)))
+            for text in texts:
+                if stop is not None and stop.is_set():
+                    break
+                try:
+                    q = json.loads(text)
+                    conditions = [Condition(str(k), op, v) for k, op, v in q["filter"]]
+                    with self.factory() as s:
+                        self.rows(s, q["kind"], conditions, q["metric"], list(q["group_by"]), q["reduce"], False)
+                    built += 1
+                except (SQLAlchemyError, ValueError, KeyError, TypeError) as exc:
+                    log.warning("results table not warmed (%s): %s", exc, text[:200])
+            return built
+        finally:
+            self.warmed.set()
+
+    def _asked(self, text: str, built: bool) -> None:
+        """Queue the record that the table `text` was asked now: always when it was built, else at most every
+        `RECORD_EVERY_S` (so serving a warm table writes nothing)."""
+        if self._recorder is None:
+            return
+        now = time.monotonic()
+        with self.lock:
+            last = self.recorded.get(text)
+            if not built and last is not None and now - last < RECORD_EVERY_S:
+                return
+            self.recorded[text] = now
+        try:
+            self._recorder.submit(self._record, text)
+        except RuntimeError:  # shut down: the server is stopping
+            pass
+
+    def _record(self, text: str) -> None:
+        assert self.factory is not None
+        key = hashlib.sha256(text.encode()).hexdigest()
+        try:
+            with self.factory.begin() as s:
+                row = s.get(TableQuery, key)
+                if row is None:
+                    s.add(TableQuery(key=key, query=text, asked_at=utcnow()))
+                else:
+                    row.asked_at = utcnow()
+                    s.flush()
+                oldest = select(TableQuery.asked_at).order_by(TableQuery.asked_at.desc()).offset(KEEP_QUERIES)
+                cutoff = s.scalar(oldest.limit(1))
+                if cutoff is not None:
+                    s.execute(delete(TableQuery).where(TableQuery.asked_at <= cutoff))
+        except SQLAlchemyError as exc:  # a hint for the next start-up: never worth failing a request over
+            log.warning("results table query not recorded: %s", exc)
 
     def rows(
         self,
@@ -401,14 +495,21 @@ class TableCache:
         metric: str,
         group_by: list[str],
         how: Reduce = "last",
+        record: bool = True,
     ) -> list[dict[str, Any]]:
+        """The table `table_rows` computes, from the cache where it is up to date. `record`: note it as asked
+        (`TableQuery`: built again at the next start-up)."""
         generation = repo.results_generation(session)
         if generation is None:  # no counter: nothing can be cached
             with self.lock:
                 self.misses += 1
             return table_rows(session, kind, conditions, metric, group_by, how)
-        conds = json.dumps([[c.key, c.op, c.value] for c in conditions], sort_keys=True, default=str)
+        filters = [[c.key, c.op, c.value] for c in conditions]
+        conds = json.dumps(filters, sort_keys=True, default=str)
         key = (kind, conds, metric, tuple(group_by), how)
+        if record:
+            query = {"kind": kind, "filter": filters, "metric": metric, "group_by": list(group_by), "reduce": how}
+            text = json.dumps(query, sort_keys=True, default=str)
         keys = _table_keys(kind, group_by)
         with self.lock:
             cached = self.entries.get(key)
@@ -419,6 +520,8 @@ class TableCache:
                 if cached.generation == generation:
                     with self.lock:
                         self.hits += 1
+                    if record:
+                        self._asked(text, False)
                     return cached.rows
                 if cached.generation < generation:
                     changed = repo.jobs_written_since(session, cached.generation)
@@ -428,6 +531,8 @@ class TableCache:
                         cached.generation = generation  # read before the jobs: a later write is read again
                         with self.lock:
                             self.updates += 1
+                        if record:
+                            self._asked(text, False)
                         return cached.rows
         with self.lock:
             self.misses += 1
@@ -440,6 +545,8 @@ class TableCache:
                 len(self.entries) > 1 and sum(len(c.table) for c in self.entries.values()) > self.max_runs
             ):
                 self.entries.popitem(last=False)
+        if record:
+            self._asked(text, True)
         return rows
 
 
