@@ -40,7 +40,7 @@ on giant they leap over walls 4 units thick, little length against hundreds of s
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
@@ -219,6 +219,19 @@ def train_hd_diffusers(
     return high, low, cfg
 
 
+@dataclass
+class _Episode:
+    """One slot's episode in an `HDPlanner`: its goal, its noise generator, its steps so far, the dense xy plan
+    it follows, the plan points inside the xy support (skip_outside) and the pointer into the plan."""
+
+    goal: np.ndarray
+    rng: np.random.Generator
+    steps: int = 0
+    plan: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    inside: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    pointer: int = 0
+
+
 class HDPlanner:
     """Stateful policy for episodes in lockstep (`BatchPolicy`): `start(slot, goal, rng)` per episode, then
     `act_batch(slots, obs)` every step; `reset`/`act` are slot 0's. The episodes that replan at a step draw
@@ -228,23 +241,18 @@ class HDPlanner:
 
     def __init__(self, high: StitcherModel, low: StitcherModel, controller: GCAgent, cfg: HDConfig):
         self.high, self.low, self.controller, self.cfg = high, low, controller, cfg
-        self.plans: list[np.ndarray] = []  # per slot: its dense xy plan
-        self.inside: list[np.ndarray] = []  # per slot, per plan point: inside the xy support (skip_outside)
-        self.pointers = np.zeros(0, np.int64)
-        self.steps = np.zeros(0, np.int64)  # per slot: the episode's steps so far
-        self.goals: list[np.ndarray] = []
-        self.rngs: list[np.random.Generator] = []
+        self.episodes: dict[int, _Episode] = {}  # slot -> its episode
         self.obs = np.zeros(2)  # the last observation act_batch saw (plan_values builds its states on it)
 
     @property
     def plan_xy(self) -> np.ndarray:
         """Slot 0's plan."""
-        return self.plans[0]
+        return self.episodes[0].plan
 
     @property
     def pointer(self) -> int:
         """Slot 0's pointer into its plan."""
-        return int(self.pointers[0])
+        return self.episodes[0].pointer
 
     def plan(self, xy: np.ndarray, goal_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Dense xy plan [(H_h - 1)·stride + 1, 2] from xy to goal_xy: the best of `plan_samples` drawn."""
@@ -326,15 +334,7 @@ class HDPlanner:
         return cut_plans_at_goal(plans, goal_xy, self.arrive_radius) if self.cfg.cut_at_goal else plans
 
     def start(self, slot: int, goal: np.ndarray, rng: np.random.Generator) -> None:
-        if slot >= len(self.rngs):
-            grow = slot + 1 - len(self.rngs)
-            self.plans += [np.zeros((0, 2))] * grow
-            self.inside += [np.zeros(0, bool)] * grow
-            self.goals += [np.zeros(2)] * grow
-            self.rngs += [rng] * grow
-            self.pointers = np.r_[self.pointers, np.zeros(grow, np.int64)]
-            self.steps = np.r_[self.steps, np.zeros(grow, np.int64)]
-        self.goals[slot], self.rngs[slot], self.steps[slot] = np.asarray(goal, np.float64), rng, 0
+        self.episodes[slot] = _Episode(np.asarray(goal, np.float64), rng)
 
     def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
         self.start(0, goal, rng)
@@ -344,30 +344,31 @@ class HDPlanner:
         `skip_outside` the first index from it whose point lies inside the xy support (the plan's end if none)."""
         if not self.cfg.skip_outside:
             return pointer
-        later = np.flatnonzero(self.inside[slot][pointer:])
-        return pointer + int(later[0]) if len(later) else len(self.plans[slot]) - 1
+        ep = self.episodes[slot]
+        later = np.flatnonzero(ep.inside[pointer:])
+        return pointer + int(later[0]) if len(later) else len(ep.plan) - 1
 
     def act_batch(self, slots: np.ndarray, obs: np.ndarray) -> np.ndarray:
         slots, obs = np.asarray(slots, np.int64), np.asarray(obs)
         self.obs = obs[-1]
-        replan = [i for i, s in enumerate(slots) if self.steps[s] % self.cfg.replan_every == 0]
+        eps = [self.episodes[int(s)] for s in slots]
+        replan = [i for i, ep in enumerate(eps) if ep.steps % self.cfg.replan_every == 0]
         if replan:
-            who = slots[replan]
-            goals = np.stack([self.goals[s][:2] for s in who])
-            new = self.plan_many(obs[replan, :2], goals, [self.rngs[s] for s in who], obs[replan])
-            for s, plan in zip(who, new, strict=True):
-                self.plans[s] = plan
+            goals = np.stack([eps[i].goal[:2] for i in replan])
+            new = self.plan_many(obs[replan, :2], goals, [eps[i].rng for i in replan], obs[replan])
+            for i, plan in zip(replan, new, strict=True):
+                ep = eps[i]
+                ep.plan = plan
                 if self.cfg.skip_outside:
-                    self.inside[s] = self.support().contains(plan)
-                self.pointers[s] = self.target(min(self.cfg.pointer_step, len(plan) - 1), s)
+                    ep.inside = self.support().contains(plan)
+                ep.pointer = self.target(min(self.cfg.pointer_step, len(plan) - 1), int(slots[i]))
         fresh = set(replan)
-        for i, s in enumerate(slots):
-            plan = self.plans[s]
-            if i not in fresh and np.linalg.norm(obs[i, :2] - plan[self.pointers[s]]) <= self.cfg.goal_tol:
-                self.pointers[s] = self.target(min(self.pointers[s] + self.cfg.pointer_step, len(plan) - 1), s)
-        self.steps[slots] += 1
+        for i, ep in enumerate(eps):
+            if i not in fresh and np.linalg.norm(obs[i, :2] - ep.plan[ep.pointer]) <= self.cfg.goal_tol:
+                ep.pointer = self.target(min(ep.pointer + self.cfg.pointer_step, len(ep.plan) - 1), int(slots[i]))
+            ep.steps += 1
         sub_goals = np.array(obs, np.float32)
-        sub_goals[:, :2] = np.stack([self.plans[s][self.pointers[s]] for s in slots])
+        sub_goals[:, :2] = np.stack([ep.plan[ep.pointer] for ep in eps])
         dev = module_device(self.controller)
         with torch.inference_mode():
             o = to_tensor(np.asarray(obs, np.float32), dev)

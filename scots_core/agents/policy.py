@@ -87,21 +87,15 @@ class AgentPolicy:
     def __init__(self, agent: GCAgent):
         self.agent = agent.eval()
         self.device = module_device(agent)
-        self.goals = np.zeros((0, 0), np.float32)
+        self.goals: dict[int, np.ndarray] = {}  # slot -> its episode's goal (float32)
 
     def start(self, slot: int, goal: np.ndarray, rng: np.random.Generator) -> None:
-        goal = np.asarray(goal, np.float32)
-        if slot >= len(self.goals) or self.goals.shape[1] != goal.shape[0]:
-            grown = np.zeros((max(slot + 1, len(self.goals)), goal.shape[0]), np.float32)
-            if self.goals.shape[1:] == goal.shape:
-                grown[: len(self.goals)] = self.goals
-            self.goals = grown
-        self.goals[slot] = goal
+        self.goals[slot] = np.asarray(goal, np.float32)
 
     def act_batch(self, slots: np.ndarray, obs: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             o = to_tensor(np.asarray(obs, np.float32), self.device)
-            g = to_tensor(np.ascontiguousarray(self.goals[np.asarray(slots)]), self.device)
+            g = to_tensor(np.stack([self.goals[int(s)] for s in slots]), self.device)
             return to_numpy(floor_rows(self.agent.act, o, g)).astype(np.float64)
 
     def reset(self, goal: np.ndarray, rng: np.random.Generator) -> None:
