@@ -201,20 +201,22 @@ def table_query(url: str, db_url: str, runs: int, repeats: int = 7) -> dict[str,
 
 def table_after_restart(url: str, runs: int, timeout: float = 300) -> dict[str, float]:
     """The table `table_query` asked, asked again from a server started anew on the same database, once the
-    tables asked most recently before are built (`/v1/health`'s `tables_warm`): the first request's time, and
-    how long the start-up's building took."""
-    t0 = time.perf_counter()
-    while not httpx.get(f"{url}/v1/health", timeout=30).json().get("tables_warm"):
-        if time.perf_counter() - t0 > timeout:
-            raise TimeoutError("the restarted server did not build its tables")
-        time.sleep(0.05)
-    warm_s = time.perf_counter() - t0
+    tables asked most recently before are built (`/v1/health`'s `tables_warm`): the first request's time (on
+    a connection already open, as `table_query`'s), and how long the wait for the tables was after the server
+    first answered."""
     params = {"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"}
-    t1 = time.perf_counter()
-    r = httpx.get(f"{url}/v1/results/table", params=params, timeout=120)
-    ms = (time.perf_counter() - t1) * 1e3
+    with httpx.Client(base_url=url, timeout=120) as client:
+        t0 = time.perf_counter()
+        while not client.get("/v1/health").json().get("tables_warm"):
+            if time.perf_counter() - t0 > timeout:
+                raise TimeoutError("the restarted server did not build its tables")
+            time.sleep(0.05)
+        waited = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        r = client.get("/v1/results/table", params=params)
+        ms = (time.perf_counter() - t1) * 1e3
     assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
-    return {"median_ms": ms, "min_ms": ms, "repeats": 1, "tables_built_within_s": warm_s}
+    return {"median_ms": ms, "min_ms": ms, "repeats": 1, "waited_for_tables_s": waited}
 
 
 def jobs_first_page(url: str, repeats: int = 15) -> dict[str, dict[str, float]]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import gc
 import hashlib
 import io
 import json
@@ -315,16 +316,17 @@ class RunTable:
                     self.put(row[0], row[1:end], row[end], row[end + 1])
             return
         group_of, groups = self.group_of, self.groups  # a table being built: every run is new
+        shared: dict[tuple[str, ...], tuple[tuple[str, ...], dict[str, tuple[float, str | None]]]] = {}
         for row in rows:
             value = row[end]
             if value is None:
                 continue
             key = row[1:end]
-            group_of[row[0]] = key
-            members = groups.get(key)
-            if members is None:
-                members = groups[key] = {}
-            members[row[0]] = (float(value), row[end + 1])
+            found = shared.get(key)
+            if found is None:
+                found = shared[key] = (key, groups.setdefault(key, {}))
+            group_of[row[0]] = found[0]  # one key tuple per group, not one per run
+            found[1][row[0]] = (float(value), row[end + 1])
         self.entries.clear()
 
     @classmethod
@@ -449,6 +451,12 @@ class TableCache:
                     built += 1
                 except (SQLAlchemyError, ValueError, KeyError, TypeError) as exc:
                     log.warning("results table not warmed (%s): %s", exc, text[:200])
+            if built:
+                # The tables are long-lived: collected once here and then frozen (`gc.freeze`, as the start-up
+                # does with the imports), the collector's next full pass does not scan their ~2 objects per run
+                # inside the first request that allocates enough to trigger it.
+                gc.collect()
+                gc.freeze()
             return built
         finally:
             self.warmed.set()
