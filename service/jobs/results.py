@@ -181,6 +181,17 @@ def _run_values(metric: str, how: Reduce) -> Any:
     return select(MetricSummary.job_id, value.label("value")).where(MetricSummary.key == metric)
 
 
+def _plain_rows(session: Session, query: Any) -> list[tuple[Any, ...]]:
+    """The rows of a query of plain columns (texts and floats, which the driver returns as they are stored) as
+    the driver's own tuples: no ORM loading and no result-row objects, a third of the fetch of a 100,000-run
+    table. Executed through the session's connection, so in its transaction and with its bound parameters."""
+    result = session.connection().execute(query)
+    try:
+        return list(result.cursor.fetchall()) if result.cursor is not None else []
+    finally:
+        result.close()
+
+
 class _DrivingJoin(Join):
     """An inner join whose left side drives the loop: SQLite (nested loops only) must scan the metric's rows,
     which its covering index on metric_summaries(key, job_id, ...) yields in job id order, and look each job's
@@ -308,8 +319,7 @@ class RunTable:
     def load(self, session: Session, query: Any) -> None:
         """Put every run the per-run query (`_run_query`) returns."""
         end = len(self.keys) + 1
-        # Core rows: the query selects plain columns, so the ORM's per-row loading would only cost time
-        rows = session.connection().execute(query).all()
+        rows = _plain_rows(session, query)
         if self.group_of:  # runs to replace
             for row in rows:
                 if row[end] is not None:
