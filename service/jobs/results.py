@@ -183,8 +183,8 @@ def _run_values(metric: str, how: Reduce) -> Any:
 
 def _plain_rows(session: Session, query: Any) -> list[tuple[Any, ...]]:
     """The rows of a query of plain columns (texts and floats, which the driver returns as they are stored) as
-    the driver's own tuples: no ORM loading and no result-row objects, a third of the fetch of a 100,000-run
-    table. Executed through the session's connection, so in its transaction and with its bound parameters."""
+    the driver's own tuples: no ORM loading and no result-row objects (a fifth of the fetch of a 100,000-run
+    table). Executed through the session's connection, so in its transaction and with its bound parameters."""
     result = session.connection().execute(query)
     try:
         return list(result.cursor.fetchall()) if result.cursor is not None else []
@@ -481,6 +481,8 @@ class TableCache:
             last = self.recorded.get(text)
             if not built and last is not None and now - last < RECORD_EVERY_S:
                 return
+            if len(self.recorded) >= 16 * KEEP_QUERIES:  # bounded: forgetting only costs a repeated record
+                self.recorded.clear()
             self.recorded[text] = now
         try:
             self._recorder.submit(self._record, text)
@@ -525,9 +527,8 @@ class TableCache:
         filters = [[c.key, c.op, c.value] for c in conditions]
         conds = json.dumps(filters, sort_keys=True, default=str)
         key = (kind, conds, metric, tuple(group_by), how)
-        if record:
-            query = {"kind": kind, "filter": filters, "metric": metric, "group_by": list(group_by), "reduce": how}
-            text = json.dumps(query, sort_keys=True, default=str)
+        query = {"kind": kind, "filter": filters, "metric": metric, "group_by": list(group_by), "reduce": how}
+        text = json.dumps(query, sort_keys=True, default=str)  # what `warm` builds again
         keys = _table_keys(kind, group_by)
         with self.lock:
             cached = self.entries.get(key)
