@@ -163,8 +163,9 @@ def train_high(
     """Train one variant's high level as `train_hd_diffusers` does, saving its EMA model at each step of
     `snapshots` to that path: (model, seconds, seconds to reach each snapshot, the loss log). With `work`, the
     training is resumable: its loop state is kept under `work/resume-HASH` (HASH: the config, strides and
-    seed), so a killed run picks up there with the same draws; the seconds of the processes before are read
-    back from the progress written at every log row and snapshot (to within one log interval)."""
+    seed), so a killed run picks up there with the same draws. The seconds of the processes before are read
+    back from the progress written at every log row and snapshot: wall time spent, so the steps a resumed run
+    repeats (those after the last loop-state write, at most 5 minutes' worth) are counted twice."""
     resume, progress_path, before = None, None, 0.0
     reached: dict[int, float] = {}
     if work is not None:
