@@ -55,6 +55,7 @@ TARGETS = {
 }
 METRIC_STEPS = 7  # metric rows per run: 100k runs -> 700k rows
 PAGE = 50  # the dashboard's jobs per page
+TABLE = {"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"}  # the table timed
 
 
 def seed_runs(db_url: str, runs: int) -> str:
@@ -173,7 +174,6 @@ def table_query(url: str, db_url: str, runs: int, repeats: int = 7) -> dict[str,
     from service.db.engine import make_engine, session_factory
     from service.db.models import Job
 
-    params = {"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"}
     engine = make_engine(db_url)
     factory = session_factory(engine)
     with factory() as s:
@@ -185,7 +185,7 @@ def table_query(url: str, db_url: str, runs: int, repeats: int = 7) -> dict[str,
             for name in ("first", "after_write", "warm"):
                 times = []
                 for k in range(repeats):
-                    query = params | {"filter": f"augment.stitch.beta!={1000 + k}"} if name == "first" else params
+                    query = TABLE | {"filter": f"augment.stitch.beta!={1000 + k}"} if name == "first" else TABLE
                     if name == "after_write":
                         with factory.begin() as s:
                             repo.append_metrics(s, str(rng.choice(some)), [("data/coverage", 10 + k, 0.5)])
@@ -204,7 +204,6 @@ def table_after_restart(url: str, runs: int, timeout: float = 300) -> dict[str, 
     tables asked most recently before are built (`/v1/health`'s `tables_warm`): the first request's time (on
     a connection already open, as `table_query`'s), and how long the wait for the tables was after the server
     first answered."""
-    params = {"metric": "data/coverage", "group_by": "augment.stitch.beta", "kind": "augment"}
     with httpx.Client(base_url=url, timeout=120) as client:
         t0 = time.perf_counter()
         while not client.get("/v1/health").json().get("tables_warm"):
@@ -213,7 +212,7 @@ def table_after_restart(url: str, runs: int, timeout: float = 300) -> dict[str, 
             time.sleep(0.05)
         waited = time.perf_counter() - t0
         t1 = time.perf_counter()
-        r = client.get("/v1/results/table", params=params)
+        r = client.get("/v1/results/table", params=TABLE)
         ms = (time.perf_counter() - t1) * 1e3
     assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
     return {"median_ms": ms, "min_ms": ms, "repeats": 1, "waited_for_tables_s": waited}

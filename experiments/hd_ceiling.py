@@ -217,13 +217,12 @@ def main(argv: list[str] | None = None) -> None:
             earlier = {k: {"measured": measured, **r} for k, r in old.get("results", {}).items()}
     results = {str(ck): ceiling(ck, args.env, args.episodes, args.spacing, args.max_steps) for ck in args.checkpoints}
     for ck in args.controllers:
-        r = controller_ceiling(
-            ck, args.env, args.episodes, args.spacing, args.max_steps, args.profile, earlier.get(str(ck))
-        )
-        if "measured" not in r:
-            r = {"measured": provenance, **r}
-        elif r is earlier.get(str(ck)):
+        prev = earlier.get(str(ck))
+        r = controller_ceiling(ck, args.env, args.episodes, args.spacing, args.max_steps, args.profile, prev)
+        if r is prev:
             print(f"{ck}: kept from {args.out} (measured {r['measured'].get('date')}, {r['measured'].get('commit')})")
+        else:
+            r = {"measured": provenance, **r}
         results[str(ck)] = r
         if args.out:  # what has landed, after every checkpoint
             atomic_write_json(

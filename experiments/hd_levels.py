@@ -178,18 +178,16 @@ def train_high(
             reached = {int(k): float(v) for k, v in progress["snapshot_seconds"].items()}
             print(f"{name}: resuming after step {progress['step']} ({before:.0f} s so far)", flush=True)
     t0 = time.perf_counter()
-    last = [0]
 
     def elapsed() -> float:
         return before + time.perf_counter() - t0
 
-    def note(step: int) -> None:
-        last[0] = max(last[0], step)
+    def note(step: int) -> None:  # at every log row and snapshot, in step order
         if progress_path is not None:
             progress_path.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_json(
                 progress_path,
-                {"step": last[0], "seconds": elapsed(), "snapshot_seconds": {str(k): v for k, v in reached.items()}},
+                {"step": step, "seconds": elapsed(), "snapshot_seconds": {str(k): v for k, v in reached.items()}},
             )
 
     def keep(step: int, snapshot: StitcherModel) -> None:

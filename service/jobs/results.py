@@ -425,7 +425,7 @@ class TableCache:
         factory: sessionmaker[Session] | None = None,
     ) -> None:
         self.size, self.max_runs, self.rebuild_share = size, max_runs, rebuild_share
-        self.entries: OrderedDict[tuple[Any, ...], _Cached] = OrderedDict()
+        self.entries: OrderedDict[str, _Cached] = OrderedDict()  # the query's canonical JSON -> its table
         self.lock = threading.Lock()
         self.hits = self.misses = self.updates = 0
         # with a session factory, the tables asked are recorded (`TableQuery`) by one thread off the request path
@@ -498,8 +498,7 @@ class TableCache:
                 if row is None:
                     s.add(TableQuery(key=key, query=text, asked_at=utcnow()))
                 else:
-                    row.asked_at = utcnow()
-                    s.flush()
+                    row.asked_at = utcnow()  # flushed before the cutoff's query (autoflush)
                 oldest = select(TableQuery.asked_at).order_by(TableQuery.asked_at.desc()).offset(KEEP_QUERIES)
                 cutoff = s.scalar(oldest.limit(1))
                 if cutoff is not None:
@@ -525,15 +524,13 @@ class TableCache:
                 self.misses += 1
             return table_rows(session, kind, conditions, metric, group_by, how)
         filters = [[c.key, c.op, c.value] for c in conditions]
-        conds = json.dumps(filters, sort_keys=True, default=str)
-        key = (kind, conds, metric, tuple(group_by), how)
         query = {"kind": kind, "filter": filters, "metric": metric, "group_by": list(group_by), "reduce": how}
-        text = json.dumps(query, sort_keys=True, default=str)  # what `warm` builds again
+        text = json.dumps(query, sort_keys=True, default=str)  # the cache's key, and what `warm` builds again
         keys = _table_keys(kind, group_by)
         with self.lock:
-            cached = self.entries.get(key)
+            cached = self.entries.get(text)
             if cached is not None:
-                self.entries.move_to_end(key)
+                self.entries.move_to_end(text)
         if cached is not None:
             with cached.lock:  # one refresh per table at a time; a caller behind it then finds it current
                 if cached.generation == generation:
@@ -558,8 +555,8 @@ class TableCache:
         table = RunTable.build(session, kind, conditions, metric, keys, how)
         rows = _with_fingerprints(session, table.rows(), group_by, keys)
         with self.lock:
-            self.entries[key] = _Cached(generation, table, rows)
-            self.entries.move_to_end(key)
+            self.entries[text] = _Cached(generation, table, rows)
+            self.entries.move_to_end(text)
             while len(self.entries) > self.size or (
                 len(self.entries) > 1 and sum(len(c.table) for c in self.entries.values()) > self.max_runs
             ):
