@@ -5,9 +5,11 @@
 - Saturation: `wrk -t1 -c100 -d10s` of `GET /v1/jobs/{id}` (req/s), service and floor.
 - Paced: `hey -z 20s -c 100 -q 2` (100 clients polling at 2 req/s each): p99 and errors, service and floor.
 - The ablation table (`GET /v1/results/table`, grouped by one param over `--runs` runs of 7 metric rows each):
-  built from scratch (a query not asked before), after a write (one run's metric written before each request:
-  the cached table brought up to date), warm (repeated), and after a restart (a server started anew on the
-  same database builds the tables asked most recently before; the first request once it has).
+  built from scratch (a query not asked before: aggregated from the column store), after a write (one run's
+  metric written before each request: the store reads that job again, the table is aggregated anew), warm
+  (repeated), after a restart (a server started anew on the same database builds the tables asked most
+  recently before; the first request once it has), and cold (the first table of a server started with
+  `SCOTS_WARM_TABLES=0`: the store reads the jobs and the table's columns inside the request).
 - The jobs list's first page (`GET /v1/jobs?limit=50`, unfiltered and filtered by kind and status) over those runs.
 - The dashboard's jobs page (`/#/jobs`) in headless Chromium (Playwright, Debian's `chromium`): from navigation
   in a fresh browser context until its first page's 50 rows are in the DOM.
@@ -193,10 +195,28 @@ def table_query(url: str, db_url: str, runs: int, repeats: int = 7) -> dict[str,
                     r = client.get("/v1/results/table", params=query)
                     times.append((time.perf_counter() - t0) * 1e3)
                     assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
-                out[name] = {"median_ms": statistics.median(times), "min_ms": min(times), "repeats": repeats}
+                out[name] = {
+                    "median_ms": statistics.median(times),
+                    "min_ms": min(times),
+                    "first_ms": times[0],
+                    "repeats": repeats,
+                }
     finally:
         engine.dispose()
     return out
+
+
+def table_cold(url: str, runs: int) -> dict[str, float]:
+    """The first table of a server that has read nothing of the results (started with `SCOTS_WARM_TABLES=0`):
+    the column store reads the succeeded jobs, the param keys and the table's columns from the database
+    inside the request, on a connection already open."""
+    with httpx.Client(base_url=url, timeout=120) as client:
+        assert client.get("/v1/health").json()["table_store"]["generation"] is None
+        t0 = time.perf_counter()
+        r = client.get("/v1/results/table", params=TABLE)
+        ms = (time.perf_counter() - t0) * 1e3
+    assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
+    return {"median_ms": ms, "min_ms": ms, "repeats": 1}
 
 
 def table_after_restart(url: str, runs: int, timeout: float = 300) -> dict[str, float]:
@@ -412,6 +432,9 @@ def main() -> None:
                 dashboard = dashboard_first_page(server.url)
             with local_server(data_dir, TOKEN, extra_env={"SCOTS_DATABASE_URL": db_url}) as server:
                 table["after_restart"] = table_after_restart(server.url, args.runs)
+            cold_env = {"SCOTS_DATABASE_URL": db_url, "SCOTS_WARM_TABLES": "0"}
+            with local_server(data_dir, TOKEN, extra_env=cold_env) as server:
+                table["cold"] = table_cold(server.url, args.runs)
     shutil.rmtree(data_dir, ignore_errors=True)
     first = {"bare_app": bare, "service": service, "results_table_ms": table, "jobs_page": jobs_page}
     print(json.dumps(first | {"dashboard": dashboard}))  # before the Ray part
@@ -442,6 +465,7 @@ def main() -> None:
             "table_after_write": table["after_write"]["median_ms"] <= TARGETS["table_ms_max"],
             "table_warm": table["warm"]["median_ms"] <= TARGETS["table_ms_max"],
             "table_after_restart": table["after_restart"]["median_ms"] <= TARGETS["table_ms_max"],
+            "table_cold": table["cold"]["median_ms"] <= TARGETS["table_ms_max"],
             "jobs_page": max(v["median_ms"] for v in jobs_page.values()) <= TARGETS["jobs_page_ms_max"],
             "dashboard": None
             if dashboard is None
@@ -468,7 +492,7 @@ def main() -> None:
         f"{p99_ratio:.2f}x",
         "<= 2x, 0 errors",
     )
-    for name in ("first", "after_write", "warm", "after_restart"):
+    for name in ("first", "after_write", "warm", "after_restart", "cold"):
         t.add_row(
             f"results table {name.replace('_', ' ')}, {args.runs} runs / {args.runs * METRIC_STEPS} metric rows (ms)",
             f"{table[name]['median_ms']:.1f}",

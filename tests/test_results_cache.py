@@ -81,15 +81,20 @@ def test_a_database_without_the_counter_row_never_serves_from_the_cache(client):
     assert table(client) == {1: (0.5, 1)} and cache.hits == 0
 
 
-def test_a_table_brought_up_to_date_by_its_written_runs_equals_one_built_afresh(client):
-    """Random writes of every kind that can change a table; after each, every cached table (refreshed from the
-    jobs written since it was built) equals the table computed from scratch, row for row."""
+@pytest.mark.parametrize("store", ["synced", "reread"])
+def test_a_table_brought_up_to_date_by_its_written_runs_equals_one_built_afresh(client, store):
+    """Random writes of every kind that can change a table; after each, every cached table (aggregated from the
+    column store, which reads the jobs written since its last sync) equals the table the SQL reference
+    computes, row for row and bit for bit. `reread`: a store that reads every column afresh after any write
+    and holds one column at a time (so every table evicts another's), which must change nothing."""
     import random
 
     from service.jobs import results
 
     rng = random.Random(7)
     factory, cache = client.app.state.session_factory, client.app.state.table_cache
+    if store == "reread":
+        cache = results.TableCache(rebuild_share=0.0, rebuild_min=0, max_columns=1)
     with factory.begin() as s:
         sweep, _ = repo.create_job(s, "sweep", {"name": "sw"}, "sw", "sw")
     queries = [
@@ -140,7 +145,11 @@ def test_a_table_brought_up_to_date_by_its_written_runs_equals_one_built_afresh(
                 kept = cache.rows(s, "augment", conditions, "m", group_by, how)
                 fresh = results.table_rows(s, "augment", conditions, "m", group_by, how)
             assert kept == fresh, (step, action, group_by, text, how)
-    assert cache.updates > 100 and cache.misses == len(queries)  # brought up to date, never rebuilt
+    assert cache.updates > 100 and cache.misses == len(queries)
+    if store == "synced":  # read once, then brought up to date job by job
+        assert cache.columns.loads == 1 and cache.columns.syncs > 30
+    else:
+        assert cache.columns.loads > 30 and cache.columns.syncs == 0
     succeeded = {jid for jid, _, done in jobs if done}
     assert sum(r["n"] for r in fresh) == len(linked & succeeded) > 3  # the last query: the sweep's runs
 
@@ -206,6 +215,8 @@ def test_the_tables_asked_most_recently_are_built_when_the_server_starts(tmp_pat
         cache = c.app.state.table_cache
         assert cache.warmed.wait(30)
         assert (cache.misses, len(cache.entries)) == (1, 1)  # the broken one skipped, then the newest: `other`
+        store = c.get("/v1/health").json()["table_store"]
+        assert store["runs"] == 6 and store["columns"] == 3  # `other`'s: m, g and the seed key
         c.get("/v1/results/table", params=other)
         assert (cache.hits, cache.misses) == (1, 1)
         assert c.get("/v1/results/table", params=Q).json() == first and cache.misses == 2

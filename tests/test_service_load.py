@@ -85,7 +85,7 @@ def _reference(runs: list[dict], group_by: list[str], how: str, conditions) -> l
 
 
 @pytest.mark.usefixtures("db_backend")
-def test_the_results_table_in_sql_matches_its_python_definition(tmp_path):
+def test_the_results_table_in_sql_and_from_columns_matches_its_python_definition(tmp_path):
     rng = random.Random(0)
     runs = []
     with TestClient(create_app(settings_for(tmp_path))) as c:
@@ -117,6 +117,8 @@ def test_the_results_table_in_sql_matches_its_python_definition(tmp_path):
                     conditions = results.parse_filter(text)
                     with c.app.state.session_factory() as s:
                         got = results.table_rows(s, "augment", conditions, "m", group_by, how)
+                        # the served table (the column store's) is the SQL reference's, bit for bit
+                        assert c.app.state.table_cache.rows(s, "augment", conditions, "m", group_by, how) == got
                     want = _reference(runs, group_by, how, conditions)
                     assert [(r["n"], r["seeds"]) for r in got] == [(r["n"], r["seeds"]) for r in want], (group_by, how)
                     for g, w in zip(got, want, strict=True):

@@ -21,4 +21,6 @@ def health(request: Request) -> dict[str, Any]:
         "dispatcher": dispatcher is not None,
         # the results tables asked most recently before the start are built (SCOTS_WARM_TABLES)
         "tables_warm": request.app.state.table_cache.warmed.is_set(),
+        # the column store the tables are aggregated from (read without its lock: a snapshot of three counts)
+        "table_store": request.app.state.table_cache.columns.summary(),
     }

@@ -17,6 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Literal
 
+import numpy as np
 from sqlalchemy import and_, delete, func, null, or_, select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.ext.compiler import compiles
@@ -36,6 +37,7 @@ from service.db.models import (
     TableQuery,
     utcnow,
 )
+from service.jobs.columns import RunColumns, aggregate, distinct_param_keys, plain_rows, seed_order, sorted_seeds
 
 Reduce = Literal["last", "best", "mean"]
 log = logging.getLogger(__name__)
@@ -181,17 +183,6 @@ def _run_values(metric: str, how: Reduce) -> Any:
     return select(MetricSummary.job_id, value.label("value")).where(MetricSummary.key == metric)
 
 
-def _plain_rows(session: Session, query: Any) -> list[tuple[Any, ...]]:
-    """The rows of a query of plain columns (texts and floats, which the driver returns as they are stored) as
-    the driver's own tuples: no ORM loading and no result-row objects (a fifth of the fetch of a 100,000-run
-    table). Executed through the session's connection, so in its transaction and with its bound parameters."""
-    result = session.connection().execute(query)
-    try:
-        return list(result.cursor.fetchall()) if result.cursor is not None else []
-    finally:
-        result.close()
-
-
 class _DrivingJoin(Join):
     """An inner join whose left side drives the loop: SQLite (nested loops only) must scan the metric's rows,
     which its covering index on metric_summaries(key, job_id, ...) yields in job id order, and look each job's
@@ -285,59 +276,33 @@ def _with_fingerprints(
 
 
 class RunTable:
-    """A table's runs, each with its group key (the keys' param values as stored JSON texts), value and seed,
-    and the table's rows aggregated from them. Runs can be replaced or dropped one by one; only the rows of the
-    groups they touched are aggregated again (`TableCache` keeps a table up to date this way)."""
+    """A table's runs read by the SQL query (`_run_query`), each with its group key (the keys' param values as
+    stored JSON texts), value and seed, and the table's rows aggregated from them: the reference the column
+    store (`columns.RunColumns`, what `TableCache` serves) is held to, and the table where nothing is cached."""
 
     def __init__(self, metric: str, keys: list[str], seed_keys: list[str] | None = None) -> None:
         self.metric, self.keys = metric, keys
         self.seed_keys = seed_keys or []  # the param keys its runs' seeds were read from (`find_seed_keys`)
-        self.group_of: dict[str, tuple[str, ...]] = {}  # job id -> group key
         # group key -> job id -> (value, the seed's JSON text)
         self.groups: dict[tuple[str, ...], dict[str, tuple[float, str | None]]] = {}
-        self.entries: dict[tuple[str, ...], dict[str, Any]] = {}  # group key -> its row (when aggregated)
 
     def __len__(self) -> int:
-        return len(self.group_of)
-
-    def drop(self, job_id: str) -> None:
-        key = self.group_of.pop(job_id, None)
-        if key is None:
-            return
-        members = self.groups[key]
-        del members[job_id]
-        self.entries.pop(key, None)
-        if not members:
-            del self.groups[key]
-
-    def put(self, job_id: str, key: tuple[str, ...], value: float, seed_text: str | None) -> None:
-        self.drop(job_id)
-        self.group_of[job_id] = key
-        self.groups.setdefault(key, {})[job_id] = (float(value), seed_text)
-        self.entries.pop(key, None)
+        return sum(len(m) for m in self.groups.values())
 
     def load(self, session: Session, query: Any) -> None:
-        """Put every run the per-run query (`_run_query`) returns."""
+        """Put every run the per-run query (`_run_query`) returns; a null (or NaN) value is no value."""
         end = len(self.keys) + 1
-        rows = _plain_rows(session, query)
-        if self.group_of:  # runs to replace
-            for row in rows:
-                if row[end] is not None:
-                    self.put(row[0], row[1:end], row[end], row[end + 1])
-            return
-        group_of, groups = self.group_of, self.groups  # a table being built: every run is new
-        shared: dict[tuple[str, ...], tuple[tuple[str, ...], dict[str, tuple[float, str | None]]]] = {}
-        for row in rows:
+        groups = self.groups
+        shared: dict[tuple[str, ...], dict[str, tuple[float, str | None]]] = {}
+        for row in plain_rows(session, query):
             value = row[end]
-            if value is None:
+            if value is None or value != value:
                 continue
             key = row[1:end]
-            found = shared.get(key)
-            if found is None:
-                found = shared[key] = (key, groups.setdefault(key, {}))
-            group_of[row[0]] = found[0]  # one key tuple per group, not one per run
-            found[1][row[0]] = (float(value), row[end + 1])
-        self.entries.clear()
+            members = shared.get(key)
+            if members is None:
+                members = shared[key] = groups.setdefault(key, {})
+            members[row[0]] = (float(value), row[end + 1])
 
     @classmethod
     def build(
@@ -348,74 +313,35 @@ class RunTable:
         table.load(session, _run_query(session, kind, conditions, metric, keys, how, seed_keys=table.seed_keys))
         return table
 
-    def update(
-        self,
-        session: Session,
-        kind: str | None,
-        conditions: list[Condition],
-        how: Reduce,
-        job_ids: list[str],
-    ) -> None:
-        """Bring the runs `job_ids` up to date (`refresh`), in batches that bound a statement's parameters. A seed
-        key new to the table can only be a param of these jobs: it joins the table's keys, the other runs'
-        seeds stay as read."""
-        for part in range(0, len(job_ids), 5000):
-            ids = job_ids[part : part + 5000]
-            new = set(find_seed_keys(session, ids)) - set(self.seed_keys)
-            if new:
-                self.seed_keys = sorted({*self.seed_keys, *new}, key=lambda k: (k != "seed", k))
-            query = _run_query(session, kind, conditions, self.metric, self.keys, how, ids, self.seed_keys)
-            self.refresh(session, query, ids)
-
-    def refresh(self, session: Session, query: Any, job_ids: list[str]) -> None:
-        """Bring the runs `job_ids` up to date from `query` (`_run_query`, restricted to them): each is
-        replaced by what the query returns of it, or dropped where it no longer belongs to the table."""
-        for job_id in job_ids:
-            self.drop(job_id)
-        self.load(session, query)
-
     def rows(self) -> list[dict[str, Any]]:
-        """One row per group, in the order of the groups' stored texts (shared: treat them as read-only)."""
-        out = []
-        for key in sorted(self.groups):
-            entry = self.entries.get(key)
-            if entry is None:
-                entry = self.entries[key] = self._aggregate(key, list(self.groups[key].values()))
-            out.append(entry)
-        return out
+        """One row per group, in the order of the groups' stored texts."""
+        return [self._aggregate(key, list(self.groups[key].values())) for key in sorted(self.groups)]
 
     def _aggregate(self, key: tuple[str, ...], members: list[tuple[float, str | None]]) -> dict[str, Any]:
-        values = [v for v, _ in members]
-        n = len(values)
-        mean = math.fsum(values) / n
-        var = math.fsum((v - mean) ** 2 for v in values) / (n - 1) if n > 1 else 0.0
+        mean, std = aggregate(np.array([v for v, _ in members], dtype=np.float64))
         entry: dict[str, Any] = {g: json.loads(t) for g, t in zip(self.keys, key, strict=True)}
         texts = [t for _, t in members if t is not None]  # the seeds' JSON texts, parsed in one call
         parsed = json.loads(f"[{','.join(texts)}]") if texts else []
-        seeds = [x for x in parsed if x is not None]
-        if len({type(x) for x in seeds}) > 1:  # by type, then value (1 and "1" cannot be compared)
-            seeds.sort(key=lambda x: (str(type(x)), x))
-        else:  # the same order, without a key per seed
-            seeds.sort()
-        entry.update({"metric": self.metric, "mean": mean, "std": math.sqrt(var), "n": n, "seeds": seeds})
+        seeds = sorted_seeds([x for x in parsed if x is not None])
+        entry.update({"metric": self.metric, "mean": mean, "std": std, "n": len(members), "seeds": seeds})
         return entry
 
 
 class _Cached:
-    def __init__(self, generation: int, table: RunTable, rows: list[dict[str, Any]]) -> None:
-        self.generation, self.table, self.rows = generation, table, rows
-        self.lock = threading.Lock()
+    def __init__(self, generation: int, rows: list[dict[str, Any]]) -> None:
+        self.generation, self.rows = generation, rows
+        self.runs = sum(r["n"] for r in rows)
 
 
 class TableCache:
-    """Results tables kept per query, each with its runs (`RunTable`), up to date with the database's results
-    generation (`repo.results_generation`, bumped in the transaction of every write that can change a table,
-    which also stamps the written job with it). A repeated table costs one counter read; after writes, the
-    jobs stamped above the table's generation are read again (one indexed query for them alone) and only
-    their groups aggregated again, so a table over 100,000 runs stays cheap while a sweep writes. A table is
-    built in full when first asked for, or when more jobs changed than `rebuild_share` of its runs. Tables
-    are dropped oldest first beyond `size` or `max_runs` runs in all. Rows are shared between callers: treat
-    them as read-only."""
+    """Results tables, aggregated from a column store of every succeeded run (`columns.RunColumns`) and kept
+    per query with the database's results generation (`repo.results_generation`, bumped in the transaction
+    of every write that can change a table, which also stamps the written job with it). A repeated table costs
+    one counter read; after writes, the store reads the jobs stamped above its generation again (one indexed
+    query for them alone) and the table is aggregated anew from the columns, a few vectorised passes (~20 ms at
+    100,000 runs). Tables are dropped oldest first beyond `size` or `max_runs` runs in all. Rows are shared
+    between callers: treat them as read-only. `rebuild_share`, `max_columns` and `rebuild_min`: the store's
+    (`RunColumns`)."""
 
     def __init__(
         self,
@@ -423,8 +349,11 @@ class TableCache:
         max_runs: int = 2_000_000,
         rebuild_share: float = 0.25,
         factory: sessionmaker[Session] | None = None,
+        max_columns: int = 64,
+        rebuild_min: int = 1000,
     ) -> None:
-        self.size, self.max_runs, self.rebuild_share = size, max_runs, rebuild_share
+        self.size, self.max_runs = size, max_runs
+        self.columns = RunColumns(rebuild_share, max_columns, rebuild_min)
         self.entries: OrderedDict[str, _Cached] = OrderedDict()  # the query's canonical JSON -> its table
         self.lock = threading.Lock()
         self.hits = self.misses = self.updates = 0
@@ -440,14 +369,18 @@ class TableCache:
             self._recorder.shutdown(wait=True, cancel_futures=False)
 
     def warm(self, limit: int, stop: threading.Event | None = None) -> int:
-        """Build the `limit` most recently asked tables (`TableQuery`), newest first, without recording them as
-        asked; stops early once `stop` is set. A query that no longer parses, or fails, is skipped with a
-        warning. Returns how many were built; sets `warmed` when done."""
+        """Read the column store's jobs, then build the `limit` most recently asked tables (`TableQuery`, which
+        reads their columns), newest first, without recording them as asked; stops early once `stop` is set.
+        A query that no longer parses, or fails, is skipped with a warning. Returns how many were built; sets
+        `warmed` when done."""
         built = 0
         try:
             if self.factory is None or limit <= 0:
                 return 0
             with self.factory() as s:
+                generation = repo.results_generation(s)
+                if generation is not None:
+                    self.columns.sync(s, generation)
                 order = TableQuery.asked_at.desc()
                 texts = list(s.scalars(select(TableQuery.query).order_by(order, TableQuery.key).limit(limit)))
             for text in texts:
@@ -462,9 +395,9 @@ class TableCache:
                 except (SQLAlchemyError, ValueError, KeyError, TypeError) as exc:
                     log.warning("results table not warmed (%s): %s", exc, text[:200])
             if built:
-                # The tables are long-lived: collected once here and then frozen (`gc.freeze`, as the start-up
-                # does with the imports), the collector's next full pass does not scan their ~2 objects per run
-                # inside the first request that allocates enough to trigger it.
+                # The tables and the store's vocabulary are long-lived: collected once here and then frozen
+                # (`gc.freeze`, as the start-up does with the imports), the collector's next full pass does not
+                # scan their objects (a seed per run) inside the first request that allocates enough to trigger it.
                 gc.collect()
                 gc.freeze()
             return built
@@ -526,43 +459,37 @@ class TableCache:
         filters = [[c.key, c.op, c.value] for c in conditions]
         query = {"kind": kind, "filter": filters, "metric": metric, "group_by": list(group_by), "reduce": how}
         text = json.dumps(query, sort_keys=True, default=str)  # the cache's key, and what `warm` builds again
-        keys = _table_keys(kind, group_by)
         with self.lock:
             cached = self.entries.get(text)
             if cached is not None:
                 self.entries.move_to_end(text)
-        if cached is not None:
-            with cached.lock:  # one refresh per table at a time; a caller behind it then finds it current
                 if cached.generation == generation:
-                    with self.lock:
-                        self.hits += 1
-                    if record:
-                        self._asked(text, False)
-                    return cached.rows
-                if cached.generation < generation:
-                    changed = repo.jobs_written_since(session, cached.generation)
-                    if len(changed) <= max(1000, self.rebuild_share * len(cached.table)):
-                        cached.table.update(session, kind, conditions, how, changed)
-                        cached.rows = _with_fingerprints(session, cached.table.rows(), group_by, keys)
-                        cached.generation = generation  # read before the jobs: a later write is read again
-                        with self.lock:
-                            self.updates += 1
-                        if record:
-                            self._asked(text, False)
-                        return cached.rows
+                    self.hits += 1
+        if cached is not None and cached.generation == generation:
+            if record:
+                self._asked(text, False)
+            return cached.rows
+        keys = _table_keys(kind, group_by)
+        rest, scopes = _sweep_scope(conditions)
+        scope = set(session.scalars(select(Job.id).where(*scopes))) if scopes else None
+        terms = [(c.key, c.op, _equal_texts(c.value)) for c in rest]
+        with self.columns.lock:  # one table at a time: the store's arrays do not move beneath it
+            self.columns.sync(session, generation)
+            raw = self.columns.table(session, kind, terms, metric, keys, how, scope)
+        rows = _with_fingerprints(session, raw, group_by, keys)
         with self.lock:
-            self.misses += 1
-        table = RunTable.build(session, kind, conditions, metric, keys, how)
-        rows = _with_fingerprints(session, table.rows(), group_by, keys)
-        with self.lock:
-            self.entries[text] = _Cached(generation, table, rows)
+            if cached is None:
+                self.misses += 1
+            else:
+                self.updates += 1
+            self.entries[text] = _Cached(generation, rows)
             self.entries.move_to_end(text)
             while len(self.entries) > self.size or (
-                len(self.entries) > 1 and sum(len(c.table) for c in self.entries.values()) > self.max_runs
+                len(self.entries) > 1 and sum(c.runs for c in self.entries.values()) > self.max_runs
             ):
                 self.entries.popitem(last=False)
         if record:
-            self._asked(text, True)
+            self._asked(text, cached is None)
         return rows
 
 
@@ -589,17 +516,8 @@ def find_seed_keys(session: Session, job_ids: list[str] | None = None) -> list[s
     (of the jobs `job_ids` only, when given: an indexed lookup instead of a scan of every param). A run's seed
     is the first of them it has; each is one indexed join of the table's query."""
     if job_ids is not None:
-        q = select(Param.key).distinct().where(Param.job_id.in_(job_ids))
-        keys: list[str] = list(session.scalars(q))
-    else:  # the distinct keys by one index seek each past the last (a loose index scan), not a scan of every row
-        keys, last = [], None
-        while True:
-            after = select(Param.key).order_by(Param.key).limit(1)
-            key = session.scalar(after if last is None else after.where(Param.key > last))
-            if key is None:
-                break
-            keys.append(last := key)
-    return sorted((k for k in keys if k == "seed" or k.endswith(".seed")), key=lambda k: (k != "seed", k))
+        return seed_order(session.scalars(select(Param.key).distinct().where(Param.job_id.in_(job_ids))))
+    return seed_order(distinct_param_keys(session))
 
 
 def _run_query(
