@@ -220,3 +220,27 @@ def test_the_tables_asked_most_recently_are_built_when_the_server_starts(tmp_pat
         c.get("/v1/results/table", params=other)
         assert (cache.hits, cache.misses) == (1, 1)
         assert c.get("/v1/results/table", params=Q).json() == first and cache.misses == 2
+
+
+def test_a_table_asked_in_an_older_snapshot_reads_its_columns_as_new_as_the_store(postgres_cluster, tmp_path):
+    """A caller whose transaction began before another request synced the store (REPEATABLE READ on
+    PostgreSQL) asks a table over a column the store has not read yet: the store reads it in its own newer
+    transaction, so the runs it already holds get their values (read in the caller's snapshot, the newer run
+    would group as null, and its param would never be read again)."""
+    from service.jobs import results
+
+    settings = settings_for(tmp_path, database_url=postgres_cluster.create_database())
+    with TestClient(create_app(settings)) as c:
+        factory, cache = c.app.state.session_factory, c.app.state.table_cache
+        with factory.begin() as s:
+            _run(s, "a", 1, 0.5)
+        with factory() as old:
+            old.connection(execution_options={"isolation_level": "REPEATABLE READ"})
+            assert repo.results_generation(old) is not None  # its snapshot is taken here
+            with factory.begin() as s:
+                _run(s, "bb", 2, 1.0)
+            with factory() as s:  # the store syncs past the old snapshot, reading `m` only
+                assert [r["n"] for r in cache.rows(s, "augment", [], "m", [])] == [2]
+            rows = cache.rows(old, "augment", [], "m", ["g"])
+            assert {r["g"]: r["n"] for r in rows} == {1: 1, 2: 1}
+            assert results.table_rows(old, "augment", [], "m", ["g"]) == rows[:1]  # the snapshot's own view

@@ -83,6 +83,9 @@ def aggregate(values: np.ndarray) -> tuple[float, float]:
 class RunColumns:
     """The columns of every succeeded job (one row each, in the order they were read). Thread-safe: every
     public method holds `lock` (a table is aggregated under it, so a sync cannot move the arrays beneath it).
+    The session given to `sync` and `table` must see the database at least as new as the generation the
+    store holds (a transaction begun after its last sync): a column is read in it, and a write that an older
+    snapshot misses would not be read again.
 
     `rebuild_share`, `rebuild_min`: more jobs written since the last sync than this share of the rows and
     than `rebuild_min`, and the store is read afresh rather than job by job. `max_columns`: the param and

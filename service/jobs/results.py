@@ -473,9 +473,16 @@ class TableCache:
         rest, scopes = _sweep_scope(conditions)
         scope = set(session.scalars(select(Job.id).where(*scopes))) if scopes else None
         terms = [(c.key, c.op, _equal_texts(c.value)) for c in rest]
-        with self.columns.lock:  # one table at a time: the store's arrays do not move beneath it
-            self.columns.sync(session, generation)
-            raw = self.columns.table(session, kind, terms, metric, keys, how, scope)
+        # The store reads in a transaction of its own, begun after the caller's: its snapshot is never older
+        # than the generation the store holds (a caller's can be, when another request synced it meanwhile, and
+        # a column read in it would then miss writes the store will not read again).
+        with Session(bind=session.get_bind()) as own, self.columns.lock:  # one table at a time
+            at = repo.results_generation(own)
+            if at is None:  # the counter row went away meanwhile
+                return table_rows(session, kind, conditions, metric, group_by, how)
+            self.columns.sync(own, at)
+            raw = self.columns.table(own, kind, terms, metric, keys, how, scope)
+        generation = at
         rows = _with_fingerprints(session, raw, group_by, keys)
         with self.lock:
             if cached is None:
