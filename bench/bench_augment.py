@@ -25,12 +25,13 @@ from rich.table import Table
 
 from scots_core.augment import augment
 from scots_core.config import augment_spec, config_hash, parse_overrides
+from scots_core.profiles import PROFILES
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("data", type=Path, help="the original npz (e.g. runs/data/antmaze-medium-stitch-v0.npz)")
-    p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"])
+    p.add_argument("--profile", default="cpu", choices=PROFILES)
     p.add_argument("--threads", type=int, default=2, help="torch threads (2 = both cores of this machine)")
     p.add_argument("--set", dest="overrides", action="append", default=[], help="spec override KEY=V (repeatable)")
     p.add_argument("--work", type=Path, default=Path("runs/bench-augment"))

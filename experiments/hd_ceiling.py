@@ -44,6 +44,7 @@ from scots_core.evaluate import episode_plan, run_episodes, summarize
 from scots_core.experiment import checkpoint_step_budget, step_budget
 from scots_core.mazes import MazeGeometry
 from scots_core.metrics import densify
+from scots_core.profiles import PROFILES
 from scots_core.provenance import stamp
 from scots_core.suites import tuning_protocol
 
@@ -190,7 +191,7 @@ def main(argv: list[str] | None = None) -> None:
         help="GCRL checkpoint directories (CRL/GCIQL, e.g. a training's step-N snapshots) to follow BFS plans "
         "with HD's --profile execution settings, without an HD checkpoint",
     )
-    p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"], help="HD profile (--controllers)")
+    p.add_argument("--profile", default="cpu", choices=PROFILES, help="HD profile (--controllers)")
     p.add_argument("--env", default="pointmaze-large-v0")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task")
     p.add_argument("--spacing", type=float, default=0.2, help="xy units between dense plan points")

@@ -26,6 +26,7 @@ from scots_core.atomic import atomic_write_json
 from scots_core.config import augment_spec
 from scots_core.datasets import load_npz
 from scots_core.embedding import embed, train_embedding
+from scots_core.profiles import PROFILES
 from scots_core.stitching import build_pool, make_index, stitch_chunk
 
 
@@ -34,7 +35,7 @@ def main() -> None:
     p.add_argument("dataset", type=Path)
     p.add_argument("--steps", type=int, nargs="+", default=[3000, 10000])
     p.add_argument("--trajectories", type=int, default=200)
-    p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"])
+    p.add_argument("--profile", default="cpu", choices=PROFILES)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()

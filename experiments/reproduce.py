@@ -59,6 +59,7 @@ from scots_core.experiment import (
 )
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.hyperparams import hd_controller, hd_step_budget
+from scots_core.profiles import PROFILES
 from scots_core.provenance import git_commit, machine, run_commit, sha256_file
 from scots_core.resume import Resume
 from scots_core.suites import PROTOCOLS, SUITES, VALIDATION, Protocol, Suite, record_name
@@ -705,8 +706,8 @@ def merge_export(current: dict[str, Any], previous: dict[str, Any]) -> dict[str,
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"], help="agent profile")
-    p.add_argument("--augment-profile", default="cpu", choices=["smoke", "cpu", "paper"])
+    p.add_argument("--profile", default="cpu", choices=PROFILES, help="agent profile")
+    p.add_argument("--augment-profile", default="cpu", choices=PROFILES)
     p.add_argument(
         "--datasets", nargs="+", default=["medium", "large"], help="OGBench dataset names, or medium/large/giant"
     )

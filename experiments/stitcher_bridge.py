@@ -50,7 +50,7 @@ from scots_core.datasets import Dataset, Normalizer, load_npz
 from scots_core.diffusion import StartFrame, StitcherModel, offset_bounds, train_stitcher
 from scots_core.envs import make_env
 from scots_core.invdyn import label_actions
-from scots_core.profiles import ANT_TORSO_QUATERNION
+from scots_core.profiles import ANT_TORSO_QUATERNION, PROFILES
 from scots_core.refine import unit_quaternions
 
 
@@ -130,7 +130,7 @@ def main() -> None:
     )
     p.add_argument("--sampler", action="append", default=[], help="steps:temperature[:bf16], besides the saved one")
     p.add_argument("--train", action="append", default=[], metavar="NAME:FIELD=VALUE,...")
-    p.add_argument("--profile", default="cpu", choices=["smoke", "cpu", "paper"], help="base of --train variants")
+    p.add_argument("--profile", default="cpu", choices=PROFILES, help="base of --train variants")
     p.add_argument("--seed", type=int, default=0, help="seed of --train variants")
     p.add_argument("--work", type=Path, default=Path("runs/stitcher-variants"))
     p.add_argument("--threads", type=int, default=1)

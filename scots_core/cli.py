@@ -152,7 +152,7 @@ def metrics(
 def augment(
     dataset: Annotated[Path, typer.Argument(help="OGBench npz to augment (its name gives the env)")],
     out: Annotated[Path, typer.Option("--out", help="Output directory")],
-    profile: Annotated[str, typer.Option(help="smoke | cpu | paper")] = "cpu",
+    profile: Annotated[str, typer.Option(help="smoke | cpu | cpu-long | paper")] = "cpu",
     seed: Annotated[int, typer.Option(help="Root seed of every stage")] = 0,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override, e.g. stitch.beta=4 (repeatable)")] = None,
     env: Annotated[str | None, typer.Option(help="Env id, when the file name is not a dataset name")] = None,
@@ -206,7 +206,7 @@ def train(
     agent: Annotated[str, typer.Argument(help="gcbc | gciql | hiql | crl | qrl | hd")],
     dataset: Annotated[list[Path], typer.Option("--dataset", help="OGBench npz (repeat to concatenate)")],
     out: Annotated[Path, typer.Option("--out", help="Checkpoint directory")],
-    profile: Annotated[str, typer.Option(help="smoke | cpu | paper")] = "cpu",
+    profile: Annotated[str, typer.Option(help="smoke | cpu | cpu-long | paper")] = "cpu",
     seed: Annotated[int, typer.Option(help="Seed of the networks and the batches")] = 0,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override, e.g. alpha=0.01 (repeatable)")] = None,
     controller: Annotated[

@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from scots_core.profiles import PROFILES, merge, resolve
 
-Profile = Literal["smoke", "cpu", "paper"]
+Profile = Literal["smoke", "cpu", "cpu-long", "paper"]
 
 
 class _Frozen(BaseModel):

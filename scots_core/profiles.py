@@ -1,5 +1,6 @@
-"""The profiles as one declarative table: what `smoke`, `cpu` and `paper` change, per maze family, maze and
-dataset type, in each section of a config. One `resolve()` reads it.
+"""The profiles as one declarative table: what `smoke`, `cpu`, `cpu-long` and `paper` change, per maze family,
+maze and dataset type, in each section of a config. One `resolve()` reads it. `cpu-long` extends `cpu`
+(`PARENTS`): `cpu`'s rules, then its own longer training budgets on antmaze.
 
 A rule is keyed by (profile, family, maze, dataset type), each part a name or `"*"`, and holds overrides per
 section:
@@ -21,7 +22,9 @@ from typing import Any
 
 from scots_core.envs import DatasetName
 
-PROFILES: tuple[str, ...] = ("paper", "cpu", "smoke")
+PROFILES: tuple[str, ...] = ("paper", "cpu", "cpu-long", "smoke")
+# a profile that extends another: the parent's rules apply first, then its own (whatever their specificity)
+PARENTS: dict[str, str] = {"cpu-long": "cpu"}
 SECTIONS: tuple[str, ...] = (
     "augment",
     "agent",
@@ -154,6 +157,10 @@ TABLE: list[tuple[Key, dict[str, dict[str, Any]]]] = [
         {"hd.high": {"mask_fraction": 0.5}, "hd.subgoal_scale": {"scale": 1.5}, "hd.planning": _ARRIVAL},
     ),
     (("cpu", "pointmaze", "giant", "*"), {"hd.high": {"mask_fraction": 0.5}, "hd.planning": _ARRIVAL}),
+    # `cpu-long`: the `cpu` profile with the training budgets antmaze needs (antmaze-budget.md). The CRL
+    # controller's cap on BFS plans saturates at 200k steps (large-stitch, seed 0: 78 / 90 / 88 / 98 / 96 % at
+    # 22k / 50k / 100k / 200k / 300k), so every GCRL agent (and HD's controller) trains 200k steps.
+    (("cpu-long", "antmaze", "*", "*"), {"agent": {"steps": 200_000}}),
 ]
 
 
@@ -165,20 +172,30 @@ def merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def lineage(profile: str) -> list[str]:
+    """`profile` and the profiles it extends (`PARENTS`), the most basic first."""
+    chain = [profile]
+    while chain[-1] in PARENTS:
+        chain.append(PARENTS[chain[-1]])
+    return chain[::-1]
+
+
 def _matches(key: Key, profile: str, kind: DatasetName | None) -> bool:
     want = (profile, *((kind.family, kind.maze, kind.dataset_type) if kind is not None else (None, None, None)))
     return all(k == "*" or k == w for k, w in zip(key, want, strict=True))
 
 
 def resolve(section: str, profile: str, kind: DatasetName | None = None) -> dict[str, Any]:
-    """What `profile` sets in `section` on the dataset `kind` (None: no dataset, the profile's own rules)."""
+    """What `profile` sets in `section` on the dataset `kind` (None: no dataset, the profile's own rules): the
+    rules of the profiles it extends first, then its own; within a profile, from the least specific."""
     if profile not in PROFILES:
         raise ValueError(f"unknown profile '{profile}' (expected one of {sorted(PROFILES)})")
     if section not in SECTIONS and not section.startswith("agent:"):
         raise ValueError(f"unknown profile section '{section}' (expected one of {', '.join(SECTIONS)})")
+    chain = lineage(profile)
     rules = sorted(
-        (i for i, (key, _) in enumerate(TABLE) if _matches(key, profile, kind)),
-        key=lambda i: (4 - TABLE[i][0].count("*"), i),
+        (i for i, (key, _) in enumerate(TABLE) if any(_matches(key, p, kind) for p in chain)),
+        key=lambda i: (chain.index(TABLE[i][0][0]), 4 - TABLE[i][0].count("*"), i),
     )
     out: dict[str, Any] = {}
     for i in rules:

@@ -67,3 +67,24 @@ def test_unknown_profiles_and_sections_are_named():
     for key, sections in profiles.TABLE:
         assert len(key) == 4 and key[0] in profiles.PROFILES
         assert all(s in profiles.SECTIONS for s in sections), key
+
+
+def test_cpu_long_is_cpu_with_antmaze_training_budgets():
+    """`cpu-long` extends `cpu`: the same configs everywhere but the antmaze training budgets it sets (its own
+    rules apply after every `cpu` rule, however specific), and the augmentation is `cpu`'s."""
+    assert profiles.lineage("cpu-long") == ["cpu", "cpu-long"] and profiles.lineage("cpu") == ["cpu"]
+    for dataset in ("pointmaze-large-stitch-v0", "pointmaze-giant-stitch-v0", None):
+        path = f"{dataset}.npz" if dataset else None
+        for agent in ("hd", "crl", "hiql", "gciql"):
+            assert agent_config(agent, "cpu-long", path) == agent_config(agent, "cpu", path), (agent, dataset)
+    for dataset in ("antmaze-large-stitch-v0", "antmaze-giant-stitch-v0", "antmaze-medium-explore-v0"):
+        path = f"{dataset}.npz"
+        for agent in ("crl", "hiql", "gciql"):
+            assert agent_config(agent, "cpu-long", path) == agent_config(agent, "cpu", path, {"steps": 200_000})
+        hd_long, hd = agent_config("hd", "cpu-long", path), agent_config("hd", "cpu", path)
+        assert hd_long.controller == agent_config(hd.controller.agent, "cpu", path, {"steps": 200_000})
+        aug_long, aug = augment_spec("cpu-long", 0, None, path), augment_spec("cpu", 0, None, path)
+        assert aug_long.model_copy(update={"profile": "cpu"}) == aug
+    # the controller the budget curve measured at 200k steps is the cell `cpu-long` trains
+    crl = agent_config("crl", "cpu-long", "antmaze-large-stitch-v0.npz")
+    assert crl.steps == 200_000 and crl.hidden == (256, 256, 256) and crl.latent_dim == 256

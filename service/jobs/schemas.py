@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from scots_core.agents import AGENTS, agent_config
 from scots_core.agents.registry import config_model
-from scots_core.config import AugmentSpec, augment_spec, canonical_hash, identity
+from scots_core.config import AugmentSpec, Profile, augment_spec, canonical_hash, identity
 from scots_core.envs import parse_dataset_name, parse_env_id
 from scots_core.experiment import plan_cells
 from scots_core.generate import default_generate_config
@@ -52,7 +52,7 @@ class AugmentJob(_Spec):
 
     kind: Literal["augment"] = "augment"
     dataset_id: str = Field(description="Artefact id of the training npz to augment (from upload or a generate job)")
-    profile: Literal["smoke", "cpu", "paper"] = Field("cpu", description="Config profile")
+    profile: Profile = Field("cpu", description="Config profile")
     seed: int = Field(0, ge=0, description="Root seed of every stage")
     overrides: dict[str, Any] = Field(
         default_factory=dict, description="Nested config overrides, e.g. {stitch: {beta: 4}}"
@@ -79,7 +79,7 @@ class TrainJob(_Spec):
     kind: Literal["train"] = "train"
     agent: AgentName = Field(description="gcbc | gciql | hiql | crl | qrl | hd")
     dataset_ids: list[str] = Field(min_length=1, description="Dataset artefact ids (original and/or augmented)")
-    profile: Literal["smoke", "cpu", "paper"] = Field("cpu", description="Config profile")
+    profile: Profile = Field("cpu", description="Config profile")
     seed: int = Field(0, ge=0, description="Seed of the networks and batches")
     overrides: dict[str, Any] = Field(default_factory=dict, description="Config overrides, e.g. {alpha: 0.01}")
     controller_id: str | None = Field(
@@ -147,14 +147,14 @@ class PipelineJob(_Spec):
     dataset: str = Field(description="Dataset name, e.g. pointmaze-medium-stitch-v0")
     dataset_id: str | None = Field(None, description="Reuse this stored dataset instead of generating it")
     episodes: int | None = Field(None, gt=0, description="Generated training episodes (default: OGBench's)")
-    augment_profile: Literal["smoke", "cpu", "paper"] = Field("cpu", description="Profile of the augment job")
+    augment_profile: Profile = Field("cpu", description="Profile of the augment job")
     augment_overrides: dict[str, Any] = Field(default_factory=dict, description="Overrides of the augment job")
     agents: list[AgentName] = Field(
         default_factory=lambda: ["gciql"],  # type: ignore[arg-type]
         min_length=1,
         description="Agents to train",
     )
-    train_profile: Literal["smoke", "cpu", "paper"] = Field("cpu", description="Profile of the train jobs")
+    train_profile: Profile = Field("cpu", description="Profile of the train jobs")
     train_overrides: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="Per-agent overrides, e.g. {gciql: {steps: 5000}}"
     )
