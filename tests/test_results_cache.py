@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 from fastapi.testclient import TestClient
 from service_helpers import settings_for
@@ -244,3 +246,34 @@ def test_a_table_asked_in_an_older_snapshot_reads_its_columns_as_new_as_the_stor
             rows = cache.rows(old, "augment", [], "m", ["g"])
             assert {r["g"]: r["n"] for r in rows} == {1: 1, 2: 1}
             assert results.table_rows(old, "augment", [], "m", ["g"]) == rows[:1]  # the snapshot's own view
+
+
+def test_odd_params_and_seeds_aggregate_from_columns_as_in_sql(client):
+    """Seeds of every JSON type (a list, a bool, a string, a float, null, an int beyond 64 bits), group values
+    of mixed types and texts (1, 1.0, true, "1", a dict), a missing group param and a job of another kind: the
+    served table equals the SQL reference's, bit for bit, and keeps each value's type."""
+    from service.jobs import results
+
+    factory, cache = client.app.state.session_factory, client.app.state.table_cache
+    seeds = [[1, 2], True, "s", 2.5, None, 2**70, 3, 0]
+    groups = [1, 1.0, True, "1", {"a": 1}, 1, None, "x"]
+    with factory.begin() as s:
+        for i, (seed, g) in enumerate(zip(seeds, groups, strict=True)):
+            job, _ = repo.create_job(s, "augment" if i != 7 else "train", {"i": i}, f"h{i}", f"k{i}")
+            params = {"seed": seed} | ({"g": g} if g is not None else {})
+            repo.write_params(s, job.id, params)
+            repo.append_metrics(s, job.id, [("m", 0, i / 3), ("m", 1, (i + 1) / 7)])
+            repo.transition(s, job.id, [JobStatus.PENDING], JobStatus.SUCCEEDED, "done")
+    for group_by in ([], ["g"]):
+        for how in ("last", "best", "mean"):
+            for text in ("", "g=1", "g!=1", 'g="1"', "g=null"):
+                conditions = results.parse_filter(text)
+                with factory() as s:
+                    got = cache.rows(s, "augment", conditions, "m", group_by, how)
+                    assert got == results.table_rows(s, "augment", conditions, "m", group_by, how), (group_by, text)
+    with factory() as s:
+        (row,) = cache.rows(s, "augment", [], "m", [])
+    assert row["n"] == 7 and row["seeds"] == sorted([[1, 2], True, "s", 2.5, 2**70, 3], key=lambda x: (str(type(x)), x))
+    with factory() as s:
+        by_g = {json.dumps(r["g"]): r["n"] for r in cache.rows(s, "augment", [], "m", ["g"])}
+    assert by_g == {"1": 2, "1.0": 1, "true": 1, '"1"': 1, '{"a": 1}': 1, "null": 1}

@@ -30,8 +30,34 @@ from service.db.models import Job, JobStatus, MetricSummary, Param
 
 MISSING, NULL = 0, 1  # the codes of a missing param and of the text "null"
 GONE = -1  # the kind code of a row whose job is no longer a succeeded run
-HOW = {"last": 0, "best": 1, "mean": 2}  # a metric column's fields
 BATCH = 5000  # ids per statement (bounds its parameters)
+
+
+def summary_value(how: str) -> Any:
+    """The SQL of a run's value from its `metric_summaries` row: `last` the value at the highest step (the first
+    written of equal steps), `best` the largest, `mean` the mean."""
+    return {
+        "last": MetricSummary.last_value,
+        "best": MetricSummary.best,
+        "mean": MetricSummary.total / MetricSummary.count,
+    }[how]
+
+
+def _value(how: str, last: float | None, best: float | None, total: float | None, count: int | None) -> float:
+    """`summary_value` computed in Python (on rows read whole); NaN where it is null."""
+    if how == "last":
+        value = last
+    elif how == "best":
+        value = best
+    else:
+        value = total / count if total is not None and count else None
+    return math.nan if value is None else float(value)
+
+
+def _placed(row_of: dict[str, int], job_ids: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of `job_ids` and a mask of those that have one (a job that is no succeeded run has none)."""
+    at = np.array([-1 if r is None else r for r in map(row_of.get, job_ids)], dtype=np.int64)
+    return at, at >= 0
 
 
 def plain_rows(session: Session, query: Any) -> list[tuple[Any, ...]]:
@@ -112,7 +138,8 @@ class RunColumns:
         self.is_int = np.zeros(2, dtype=bool)
         self.keys: set[str] = set()  # every param key of the database (the seed keys come from these)
         self.params: OrderedDict[str, np.ndarray] = OrderedDict()  # key -> code per row (int32)
-        self.metrics: OrderedDict[str, np.ndarray] = OrderedDict()  # key -> (last, best, mean) per row, NaN: none
+        # (metric key, reduction) -> the run's value per row (`summary_value`), NaN: none
+        self.metrics: OrderedDict[tuple[str, str], np.ndarray] = OrderedDict()
 
     def summary(self) -> dict[str, Any]:
         """The runs held, the columns held and the results generation they are at (None: nothing read)."""
@@ -162,7 +189,10 @@ class RunColumns:
         self.ids = [r[0] for r in rows]
         self.row_of = {jid: i for i, jid in enumerate(self.ids)}
         self.n = len(rows)
-        self.kind[: self.n] = [self._kind_code(r[1]) for r in rows]
+        kinds = [r[1] for r in rows]
+        for kind in sorted(set(kinds)):
+            self._kind_code(kind)
+        self.kind[: self.n] = list(map(self.kinds.__getitem__, kinds))
         self.keys = set(distinct_param_keys(session))
         self.generation = generation
         self.loads += 1
@@ -173,33 +203,31 @@ class RunColumns:
             self.params.move_to_end(key)
             return col
         col = np.full(self.capacity, MISSING, np.int32)
-        rows, codes = [], []
-        for jid, text in plain_rows(session, select(Param.job_id, Param.value).where(Param.key == key)):
-            row = self.row_of.get(jid)
-            if row is not None:
-                rows.append(row)
-                codes.append(self._code(text))
-        col[rows] = codes
+        rows = plain_rows(session, select(Param.job_id, Param.value).where(Param.key == key))
+        if rows:
+            job_ids, texts = zip(*rows, strict=True)
+            codes = list(map(self.code_of.get, texts))
+            if None in codes:  # texts new to the vocabulary: each coded once, then every row looked up again
+                for text in sorted({t for c, t in zip(codes, texts, strict=True) if c is None}):
+                    self._code(text)
+                codes = list(map(self.code_of.get, texts))
+            at, placed = _placed(self.row_of, job_ids)
+            col[at[placed]] = np.array(codes, dtype=np.int32)[placed]
         self.params[key] = col
         return col
 
-    def _metric_column(self, session: Session, key: str) -> np.ndarray:
-        col = self.metrics.get(key)
+    def _metric_column(self, session: Session, key: str, how: str) -> np.ndarray:
+        col = self.metrics.get((key, how))
         if col is not None:
-            self.metrics.move_to_end(key)
+            self.metrics.move_to_end((key, how))
             return col
-        col = np.full((self.capacity, 3), np.nan)
-        q = select(MetricSummary.job_id, MetricSummary.last_value, MetricSummary.best, MetricSummary.total)
-        q = q.add_columns(MetricSummary.count).where(MetricSummary.key == key)
-        rows, fields = [], []
-        for jid, last, best, total, count in plain_rows(session, q):
-            row = self.row_of.get(jid)
-            if row is not None:
-                rows.append(row)
-                fields.append(_fields(last, best, total, count))
+        col = np.full(self.capacity, np.nan)
+        rows = plain_rows(session, select(MetricSummary.job_id, summary_value(how)).where(MetricSummary.key == key))
         if rows:
-            col[rows] = fields
-        self.metrics[key] = col
+            job_ids, values = zip(*rows, strict=True)
+            at, placed = _placed(self.row_of, job_ids)
+            col[at[placed]] = np.array(values, dtype=np.float64)[placed]  # a null value reads as NaN
+        self.metrics[(key, how)] = col
         return col
 
     def _refresh(self, session: Session, job_ids: list[str]) -> None:
@@ -233,13 +261,17 @@ class RunColumns:
                 if held is not None and at is not None and self.kind[at] != GONE:
                     held[at] = self._code(text)
             if self.metrics:
+                reductions: dict[str, list[str]] = {}
+                for key, how in self.metrics:
+                    reductions.setdefault(key, []).append(how)
                 q = select(MetricSummary.key, MetricSummary.job_id, MetricSummary.last_value, MetricSummary.best)
                 q = q.add_columns(MetricSummary.total, MetricSummary.count)
-                q = q.where(MetricSummary.job_id.in_(ids), MetricSummary.key.in_(list(self.metrics)))
+                q = q.where(MetricSummary.job_id.in_(ids), MetricSummary.key.in_(sorted(reductions)))
                 for key, jid, last, best, total, count in plain_rows(session, q):
                     at = self.row_of.get(jid)
                     if at is not None and self.kind[at] != GONE:
-                        self.metrics[key][at] = _fields(last, best, total, count)
+                        for how in reductions[key]:
+                            self.metrics[(key, how)][at] = _value(how, last, best, total, count)
 
     def sync(self, session: Session, generation: int) -> None:
         """Bring the columns to `generation` (read in `session` before this call, so a write after it is read
@@ -274,10 +306,13 @@ class RunColumns:
             self.parsed, self.is_parsed = grown(self.parsed, object), grown(self.is_parsed, bool)
             self.as_int, self.is_int = grown(self.as_int, np.int64), grown(self.is_int, bool)
         todo = np.unique(codes[~self.is_parsed[codes]]) if len(codes) else codes
-        for c in todo.tolist():
-            value = self.parsed[c] = json.loads(self.texts[c])
-            if type(value) is int and -(2**63) <= value < 2**63:
-                self.as_int[c], self.is_int[c] = value, True
+        if len(todo):  # one parse of them all: their texts are JSON values
+            values = json.loads(f"[{','.join(self.texts[c] for c in todo.tolist())}]")
+            for c, v in zip(todo.tolist(), values, strict=True):  # one by one: a list value stays one object
+                self.parsed[c] = v
+            ints = np.array([type(v) is int and -(2**63) <= v < 2**63 for v in values], dtype=bool)
+            self.as_int[todo[ints]] = [v for v, i in zip(values, ints.tolist(), strict=True) if i]
+            self.is_int[todo] = ints
         self.is_parsed[todo] = True
 
     def _seeds(self, codes: np.ndarray) -> list[Any]:
@@ -307,8 +342,8 @@ class RunColumns:
             seed_keys = seed_order(self.keys)
             wanted = list(dict.fromkeys([*keys, *(c[0] for c in conditions), *seed_keys]))
             cols = {k: self._param_column(session, k) for k in wanted}
-            values = self._metric_column(session, metric)[:n, HOW[how]]
-            self._evict(set(wanted), metric)
+            values = self._metric_column(session, metric, how)[:n]
+            self._evict(set(wanted), (metric, how))
             mask = ~np.isnan(values) & (self.kind[:n] != GONE)
             if kind is not None:
                 mask &= self.kind[:n] == self.kinds.get(kind, GONE)
@@ -350,7 +385,7 @@ class RunColumns:
             out.sort(key=lambda te: te[0])
             return [entry for _, entry in out]
 
-    def _evict(self, keep: set[str], metric: str) -> None:
+    def _evict(self, keep: set[str], metric: tuple[str, str]) -> None:
         while len(self.params) + len(self.metrics) > self.max_columns:
             params = [k for k in self.params if k not in keep]
             metrics = [k for k in self.metrics if k != metric]
@@ -365,9 +400,3 @@ class RunColumns:
 def _null_missing(codes: np.ndarray) -> np.ndarray:
     """Codes where a missing param reads as the text null (as the SQL's coalesce does)."""
     return np.where(codes == MISSING, NULL, codes)
-
-
-def _fields(last: float | None, best: float | None, total: float | None, count: int | None) -> list[float]:
-    nan = math.nan
-    mean = total / count if total is not None and count else None
-    return [nan if v is None else float(v) for v in (last, best, mean)]

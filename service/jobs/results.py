@@ -37,7 +37,15 @@ from service.db.models import (
     TableQuery,
     utcnow,
 )
-from service.jobs.columns import RunColumns, aggregate, distinct_param_keys, plain_rows, seed_order, sorted_seeds
+from service.jobs.columns import (
+    RunColumns,
+    aggregate,
+    distinct_param_keys,
+    plain_rows,
+    seed_order,
+    sorted_seeds,
+    summary_value,
+)
 
 Reduce = Literal["last", "best", "mean"]
 log = logging.getLogger(__name__)
@@ -173,14 +181,9 @@ def page_runs(
 
 
 def _run_values(metric: str, how: Reduce) -> Any:
-    """(job_id, value): the value that represents each run, one `metric_summaries` row per run. `last` is the
-    value at the highest step (the first written of equal steps), `best` the largest, `mean` the mean."""
-    value = {
-        "last": MetricSummary.last_value,
-        "best": MetricSummary.best,
-        "mean": MetricSummary.total / MetricSummary.count,
-    }[how]
-    return select(MetricSummary.job_id, value.label("value")).where(MetricSummary.key == metric)
+    """(job_id, value): the value that represents each run, one `metric_summaries` row per run
+    (`columns.summary_value`)."""
+    return select(MetricSummary.job_id, summary_value(how).label("value")).where(MetricSummary.key == metric)
 
 
 class _DrivingJoin(Join):
