@@ -341,10 +341,10 @@ class TableCache:
     per query with the database's results generation (`repo.results_generation`, bumped in the transaction
     of every write that can change a table, which also stamps the written job with it). A repeated table costs
     one counter read; after writes, the store reads the jobs stamped above its generation again (one indexed
-    query for them alone) and the table is aggregated anew from the columns, a few vectorised passes (~20 ms at
-    100,000 runs). Tables are dropped oldest first beyond `size` or `max_runs` runs in all. Rows are shared
-    between callers: treat them as read-only. `rebuild_share`, `max_columns` and `rebuild_min`: the store's
-    (`RunColumns`)."""
+    query for them alone) and the table is aggregated anew from the columns, a few vectorised passes (tens of
+    milliseconds at 100,000 runs). Tables are dropped oldest first beyond `size` or `max_runs` runs in all.
+    Rows are shared between callers: treat them as read-only. `rebuild_share`, `max_columns` and
+    `rebuild_min`: the store's (`RunColumns`)."""
 
     def __init__(
         self,
@@ -521,12 +521,10 @@ def _fingerprint_fields(session: Session, hashes: list[str]) -> dict[str, dict[s
     return out
 
 
-def find_seed_keys(session: Session, job_ids: list[str] | None = None) -> list[str]:
+def find_seed_keys(session: Session) -> list[str]:
     """The param keys a run's seed is read from, in precedence order: `seed`, then every `<stage>.seed` by key
-    (of the jobs `job_ids` only, when given: an indexed lookup instead of a scan of every param). A run's seed
-    is the first of them it has; each is one indexed join of the table's query."""
-    if job_ids is not None:
-        return seed_order(session.scalars(select(Param.key).distinct().where(Param.job_id.in_(job_ids))))
+    (`columns.seed_order`). A run's seed is the first of them it has; each is one indexed join of the table's
+    query."""
     return seed_order(distinct_param_keys(session))
 
 
@@ -537,19 +535,14 @@ def _run_query(
     metric: str,
     keys: list[str],
     how: Reduce = "last",
-    job_ids: list[str] | None = None,
     seed_keys: list[str] | None = None,
 ) -> Any:
     """The table's runs, one row each: (job id, the `keys`' param texts (null where missing), the run's
-    `metric` reduced by `how`, its seed text) of the succeeded runs of `kind` that `conditions` admit; with
-    `job_ids`, those of them only. Per-run values are one `metric_summaries` row per run; the group-by, filter
-    and seed params come from the index on params(key, job_id). `seed_keys`: the param keys a seed is read
-    from (`seed_keys`; found here when not given)."""
+    `metric` reduced by `how`, its seed text) of the succeeded runs of `kind` that `conditions` admit. Per-run
+    values are one `metric_summaries` row per run; the group-by, filter and seed params come from the index on
+    params(key, job_id). `seed_keys`: the param keys a seed is read from (`find_seed_keys` when not given)."""
     conditions, scopes = _sweep_scope(conditions)
-    values = _run_values(metric, how)
-    if job_ids is not None:
-        values = values.where(MetricSummary.job_id.in_(job_ids))
-    values = values.subquery()
+    values = _run_values(metric, how).subquery()
     if seed_keys is None:
         seed_keys = find_seed_keys(session)
     q = select(values.c.job_id).select_from(_DrivingJoin(values, Job, Job.id == values.c.job_id))
