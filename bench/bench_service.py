@@ -206,17 +206,13 @@ def table_query(url: str, db_url: str, runs: int, repeats: int = 7) -> dict[str,
     return out
 
 
-def table_cold(url: str, runs: int) -> dict[str, float]:
-    """The first table of a server that has read nothing of the results (started with `SCOTS_WARM_TABLES=0`):
-    the column store reads the succeeded jobs, the param keys and the table's columns from the database
-    inside the request, on a connection already open."""
-    with httpx.Client(base_url=url, timeout=120) as client:
-        assert client.get("/v1/health").json()["table_store"]["generation"] is None
-        t0 = time.perf_counter()
-        r = client.get("/v1/results/table", params=TABLE)
-        ms = (time.perf_counter() - t0) * 1e3
+def _first_table(client: httpx.Client, runs: int) -> float:
+    """ms of one `GET /v1/results/table` of `TABLE` on `client`'s open connection, checked to hold every run."""
+    t0 = time.perf_counter()
+    r = client.get("/v1/results/table", params=TABLE)
+    ms = (time.perf_counter() - t0) * 1e3
     assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
-    return {"median_ms": ms, "min_ms": ms, "repeats": 1}
+    return ms
 
 
 def table_after_restart(url: str, runs: int, timeout: float = 300) -> dict[str, float]:
@@ -231,11 +227,18 @@ def table_after_restart(url: str, runs: int, timeout: float = 300) -> dict[str, 
                 raise TimeoutError("the restarted server did not build its tables")
             time.sleep(0.05)
         waited = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        r = client.get("/v1/results/table", params=TABLE)
-        ms = (time.perf_counter() - t1) * 1e3
-    assert r.status_code == 200 and sum(row["n"] for row in r.json()) == runs, r.text[:300]
+        ms = _first_table(client, runs)
     return {"median_ms": ms, "min_ms": ms, "repeats": 1, "waited_for_tables_s": waited}
+
+
+def table_cold(url: str, runs: int) -> dict[str, float]:
+    """The first table of a server that has read nothing of the results (started with `SCOTS_WARM_TABLES=0`):
+    the column store reads the succeeded jobs, the param keys and the table's columns from the database
+    inside the request, on a connection already open."""
+    with httpx.Client(base_url=url, timeout=120) as client:
+        assert client.get("/v1/health").json()["table_store"]["generation"] is None
+        ms = _first_table(client, runs)
+    return {"median_ms": ms, "min_ms": ms, "repeats": 1}
 
 
 def jobs_first_page(url: str, repeats: int = 15) -> dict[str, dict[str, float]]:

@@ -21,6 +21,7 @@ from scots_core.errors import DatasetError, ExpertError, UnknownNameError
 from scots_core.generate import default_generate_config, generate_dataset
 from scots_core.metrics import MetricsConfig, dataset_metrics
 from scots_core.plots import plot_trajectories
+from scots_core.profiles import PROFILES
 
 if TYPE_CHECKING:
     import torch
@@ -152,7 +153,7 @@ def metrics(
 def augment(
     dataset: Annotated[Path, typer.Argument(help="OGBench npz to augment (its name gives the env)")],
     out: Annotated[Path, typer.Option("--out", help="Output directory")],
-    profile: Annotated[str, typer.Option(help="smoke | cpu | cpu-long | paper")] = "cpu",
+    profile: Annotated[str, typer.Option(help=" | ".join(PROFILES))] = "cpu",
     seed: Annotated[int, typer.Option(help="Root seed of every stage")] = 0,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override, e.g. stitch.beta=4 (repeatable)")] = None,
     env: Annotated[str | None, typer.Option(help="Env id, when the file name is not a dataset name")] = None,
@@ -206,7 +207,7 @@ def train(
     agent: Annotated[str, typer.Argument(help="gcbc | gciql | hiql | crl | qrl | hd")],
     dataset: Annotated[list[Path], typer.Option("--dataset", help="OGBench npz (repeat to concatenate)")],
     out: Annotated[Path, typer.Option("--out", help="Checkpoint directory")],
-    profile: Annotated[str, typer.Option(help="smoke | cpu | cpu-long | paper")] = "cpu",
+    profile: Annotated[str, typer.Option(help=" | ".join(PROFILES))] = "cpu",
     seed: Annotated[int, typer.Option(help="Seed of the networks and the batches")] = 0,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override, e.g. alpha=0.01 (repeatable)")] = None,
     controller: Annotated[

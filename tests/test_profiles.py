@@ -56,6 +56,17 @@ def test_rules_apply_from_general_to_specific_and_overrides_win():
     assert agent_config("crl", "smoke").latent_dim == 16 and agent_config("crl", "cpu").latent_dim == 256
 
 
+def test_the_profile_type_names_every_profile_of_the_table():
+    """`config.Profile` (what the service's job specs accept) and `profiles.PROFILES` (what the CLI and the
+    scripts offer) are one list, and every parent is a profile."""
+    from typing import get_args
+
+    from scots_core.config import Profile
+
+    assert set(get_args(Profile)) == set(profiles.PROFILES)
+    assert set(profiles.PARENTS) | set(profiles.PARENTS.values()) <= set(profiles.PROFILES)
+
+
 def test_unknown_profiles_and_sections_are_named():
     with pytest.raises(ValueError, match="unknown profile 'fast'"):
         profiles.resolve("augment", "fast")

@@ -126,7 +126,6 @@ class RunColumns:
 
     def _reset(self) -> None:
         self.n, self.capacity = 0, 0
-        self.ids: list[str] = []
         self.row_of: dict[str, int] = {}
         self.kinds: dict[str, int] = {}
         self.kind = np.zeros(0, np.int32)
@@ -174,7 +173,6 @@ class RunColumns:
         if row is None:
             self._grow(self.n + 1)
             row = self.row_of[job_id] = self.n
-            self.ids.append(job_id)
             self.n += 1
         return row
 
@@ -186,8 +184,7 @@ class RunColumns:
         self._reset()
         rows = plain_rows(session, select(Job.id, Job.kind).where(Job.status == JobStatus.SUCCEEDED).order_by(Job.id))
         self._grow(len(rows))
-        self.ids = [r[0] for r in rows]
-        self.row_of = {jid: i for i, jid in enumerate(self.ids)}
+        self.row_of = {r[0]: i for i, r in enumerate(rows)}
         self.n = len(rows)
         kinds = [r[1] for r in rows]
         for kind in sorted(set(kinds)):

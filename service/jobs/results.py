@@ -464,11 +464,12 @@ class TableCache:
         text = json.dumps(query, sort_keys=True, default=str)  # the cache's key, and what `warm` builds again
         with self.lock:
             cached = self.entries.get(text)
+            hit = cached is not None and cached.generation == generation
             if cached is not None:
                 self.entries.move_to_end(text)
-                if cached.generation == generation:
-                    self.hits += 1
-        if cached is not None and cached.generation == generation:
+                self.hits += hit
+        if hit:
+            assert cached is not None
             if record:
                 self._asked(text, False)
             return cached.rows
