@@ -14,6 +14,9 @@
 #
 # Resumable: run it again with the same arguments; finished cells are kept, a training resumes from its state.
 set -euo pipefail
+# the body as one group, read whole before it runs: an edit of this file while it runs for hours must not shift
+# what bash reads next
+{
 ds=$1; seeds=$2; core=${3:-1}
 repo=$(cd "$(dirname "$0")/.." && pwd)
 root=${SCOTS_RUNS:-$HOME/scots-runs}
@@ -34,3 +37,5 @@ taskset -c "$core" "$repo/.venv/bin/python" "$repo/experiments/reproduce.py" --p
     --datasets "$ds" --agents hd --data original scots --seeds $seeds --augment-per-seed --protocol test \
     --threads 1 --workers 1 --out "$out" --data-dir "$root/data" --export "$out/export-$ds-test.json"
 echo "done: $out/$ds"
+exit
+}

@@ -10,6 +10,9 @@
 # ~/scots-runs), outside the checkout. Resumable: run it again with the same arguments; the generation is skipped
 # when its files exist, the training resumes from OUT/resume (written every 5 minutes), the ceilings --out already holds are kept.
 set -euo pipefail
+# the body as one group, read whole before it runs: an edit of this file while it runs for hours must not shift
+# what bash reads next
+{
 ds=$1; agent=$2; seed=$3; core=${4:-1}
 repo=$(cd "$(dirname "$0")/.." && pwd)
 root=${SCOTS_RUNS:-$HOME/scots-runs}
@@ -30,3 +33,5 @@ run "$repo/.venv/bin/python" "$repo/experiments/hd_ceiling.py" --controllers "$o
     "$out"/step-100000 "$out"/step-200000 "$out" --env "$env" --episodes 10 --threads 1 \
     --out "$root/budget/$ds/ceiling-$agent-s$seed.json"
 echo "done: $out"
+exit
+}

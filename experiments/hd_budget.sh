@@ -11,6 +11,9 @@
 # Resumable: run it again with the same arguments; the training resumes from its loop state (written every 5
 # minutes), snapshots and finished models are kept.
 set -euo pipefail
+# the body as one group, read whole before it runs: an edit of this file while it runs for hours must not shift
+# what bash reads next
+{
 ds=$1; data=$2; label=$3; seed=$4; core=${5:-1}
 repo=$(cd "$(dirname "$0")/.." && pwd)
 root=${SCOTS_RUNS:-$HOME/scots-runs}
@@ -21,3 +24,5 @@ taskset -c "$core" "$repo/.venv/bin/python" "$repo/experiments/hd_levels.py" "$d
     --variant long=steps=200000 --snapshots 20000 50000 100000 --plans 16 --seed "$seed" --threads 1 \
     --work "$work" --out "$root/budget/$ds/hd-levels-$label-s$seed.json"
 echo "done: $work"
+exit
+}

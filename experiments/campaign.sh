@@ -1,0 +1,125 @@
+#!/usr/bin/env bash
+# The open issues' long runs as two lanes, one per core, each an ordered list of resumable steps. A lane runs
+# its steps one after another; a finished step leaves a marker and is skipped next time, a step that stopped
+# half-way resumes from its own state when run again (every step below does). So after a reboot or a lost
+# process, one command per lane continues the whole campaign:
+#
+#   setsid nohup bash experiments/campaign.sh pointmaze 0 > /dev/null 2>&1 &
+#   setsid nohup bash experiments/campaign.sh antmaze 1 > /dev/null 2>&1 &
+#   bash experiments/campaign.sh antmaze --list        # the steps and which are done
+#
+# Arguments: the lane (pointmaze | antmaze), the core to pin to, and optionally `--after PID` (start once that
+# process has ended: a run started by hand before this lane). State lives in $SCOTS_RUNS (default ~/scots-runs),
+# outside the checkout: markers and the lane's log in campaign/, the runs where each step's script puts them.
+#
+# A step whose budget is still to be chosen from a curve is gated: the antmaze rows wait until `cpu-long` sets
+# HD's high-level steps on antmaze (a choice made by hand, on the validation protocol, from
+# budget/DS/hd-levels-scots-s0.json); the lane stops there with a message and picks up when run again.
+set -uo pipefail
+lane=${1:?lane: pointmaze | antmaze}; core=${2:-0}
+case $lane in pointmaze | antmaze) ;; *) echo "unknown lane $lane (pointmaze | antmaze)" >&2; exit 2 ;; esac
+repo=$(cd "$(dirname "$0")/.." && pwd)
+root=${SCOTS_RUNS:-$HOME/scots-runs}
+export SCOTS_RUNS=$root
+py=$repo/.venv/bin/python
+state=$root/campaign/$lane
+log=$root/campaign/$lane.log
+mkdir -p "$state"
+
+ls_ds=antmaze-large-stitch-v0
+ls_aug=$root/repro-ant-long/$ls_ds/augmented
+
+# each step: a name (its marker) and a command run from the repository root; the scripts pin themselves to a
+# core where they take one, the rest are pinned here
+steps_pointmaze() {
+    step pm-test-per-seed taskset -c "$core" "$py" experiments/reproduce.py --datasets medium large --agents hd \
+        --data original scots --seeds 0 1 2 --augment-per-seed --protocol test --threads 1 --workers 1 \
+        --out "$root/repro-pm-test" --data-dir "$root/data" --export "$root/repro-pm-test/export-medium-large-test.json"
+    # the SCoTS cells of seeds 1-2 on seed 0's augmentation: the spread without the augmentation's variance
+    step pm-test-shared bash experiments/shared_cells.sh "$root/repro-pm-test" "$root/repro-pm-test-shared" medium large
+    step pm-test-shared-run taskset -c "$core" "$py" experiments/reproduce.py --datasets medium large --agents hd \
+        --data original scots --seeds 0 1 2 --protocol test --threads 1 --workers 1 --out "$root/repro-pm-test-shared" \
+        --data-dir "$root/data" --export "$root/repro-pm-test-shared/export-medium-large-test-shared.json"
+    step pm-test-giant taskset -c "$core" "$py" experiments/reproduce.py --datasets giant --agents hd \
+        --data original scots --seeds 0 1 2 --augment-per-seed --protocol test --threads 1 --workers 1 \
+        --augment-set stitch.num_train=5000 --augment-set stitch.num_val=500 --out "$root/repro-pm-test-giant" \
+        --data-dir "$root/data" --export "$root/repro-pm-test-giant/export-giant-test.json"
+}
+
+steps_antmaze() {
+    # large-stitch first (the paper's headline): seed 0's augmentation, HD's high-level curve on it, then seed 0's
+    # row as soon as its budget is set, then the controller curves of seeds 1-2 and their rows
+    # (a finished augmentation leaves no resume state: a second run would redo it, so its file skips it)
+    step ls-augment-s0 unless_file "$ls_aug/$ls_ds-augmented.npz" taskset -c "$core" "$repo/.venv/bin/scots" augment "$root/data/$ls_ds.npz" --out "$ls_aug" \
+        --profile cpu --seed 0 --set threads=1
+    step ls-hd-levels-scots-s0 bash experiments/hd_budget.sh "$ls_ds" "$ls_aug/$ls_ds-augmented.npz" scots 0 "$core"
+    gate_hd_high "$ls_ds" || return 1
+    step ls-rows-s0 bash experiments/antmaze_long.sh "$ls_ds" "0" "$core"
+    for seed in 1 2; do
+        step "ls-controller-crl-s$seed" bash experiments/controller_budget.sh "$ls_ds" crl "$seed" "$core"
+    done
+    step ls-rows bash experiments/antmaze_long.sh "$ls_ds" "0 1 2" "$core"
+    # then the paper's order: giant-stitch, large-explore, medium-explore, medium-stitch; each maze's controller
+    # curve (seed 0 first) before its rows, which take their controllers from the curves' 200k snapshots
+    local ds ctrl seed
+    for ds in antmaze-giant-stitch-v0 antmaze-large-explore-v0 antmaze-medium-explore-v0 antmaze-medium-stitch-v0; do
+        ctrl=$("$py" -c "from scots_core.envs import parse_dataset_name as p; from scots_core.hyperparams \
+import hd_controller as c; print(c(p('$ds')))")
+        for seed in 0 1 2; do
+            step "${ds%-v0}-controller-$ctrl-s$seed" bash experiments/controller_budget.sh "$ds" "$ctrl" "$seed" "$core"
+        done
+        gate_hd_high "$ds" || return 1
+        step "${ds%-v0}-rows" bash experiments/antmaze_long.sh "$ds" "0 1 2" "$core"
+    done
+}
+
+# run the command unless FILE exists
+unless_file() { local file=$1; shift; [ -f "$file" ] || "$@"; }
+
+say() { echo "[$(date -u +%FT%TZ)] $*" | tee -a "$log"; }
+
+# run one step unless its marker says it is done; a failed step stops the lane (later steps depend on it)
+step() {
+    local name=$1; shift
+    if [ -n "${listing:-}" ]; then
+        if [ -f "$state/$name.done" ]; then echo "done  $name  ($(head -1 "$state/$name.done"))"; else echo "todo  $name"; fi
+        return 0
+    fi
+    [ -f "$state/$name.done" ] && return 0
+    say "start $name: $*"
+    local t0=$SECONDS
+    if (cd "$repo" && renice -n 5 -p "$BASHPID" > /dev/null && "$@") >> "$state/$name.log" 2>&1; then
+        printf '%s\n%s\n' "$(date -u +%FT%TZ), $((SECONDS - t0)) s, commit $(git -C "$repo" rev-parse --short HEAD)" "$*" \
+            > "$state/$name.done"
+        say "done  $name ($((SECONDS - t0)) s)"
+    else
+        say "FAILED $name (exit $?, log $state/$name.log): the lane stops; run it again once fixed"
+        exit 1
+    fi
+}
+
+# the antmaze rows wait for HD's high-level budget on antmaze to be set in `cpu-long`
+gate_hd_high() {
+    [ -n "${listing:-}" ] && return 0
+    if "$py" - "$1" <<'EOF'
+import sys
+from scots_core.profiles import TABLE
+sys.exit(0 if any(k[0] == "cpu-long" and "hd.high" in rules for k, rules in TABLE) else 1)
+EOF
+    then return 0; fi
+    say "gate: cpu-long sets no hd.high steps yet (choose them from $root/budget/$1/hd-levels-scots-s0.json on" \
+        "the validation protocol, in scots_core/profiles.py); the lane stops here and resumes when run again"
+    return 1
+}
+
+main() {
+    if [ "${2:-}" = "--list" ]; then listing=1; "steps_$lane"; exit 0; fi
+    if [ "${3:-}" = "--after" ]; then
+        while kill -0 "${4:?--after PID}" 2>/dev/null; do sleep 60; done
+    fi
+    say "lane $lane on core $core, commit $(git -C "$repo" rev-parse --short HEAD)"
+    "steps_$lane" && say "lane $lane: every step done"
+}
+# one line, read whole before it runs: the lane runs for days, and bash reads a script as it goes, so an edit of
+# this file (a checkout, a pull) must not shift what a running lane reads next
+main "$@"; exit

@@ -1,0 +1,77 @@
+"""The long runs' lane script and its helper: `experiments/campaign.sh` lists its steps in order and honours
+their markers; `experiments/shared_cells.sh` shares exactly the seed-0 cells and the data folders."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run(args: list[str], root: Path) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "SCOTS_RUNS": str(root)}
+    return subprocess.run(["bash", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_campaign_lists_its_steps_and_honours_markers(tmp_path: Path) -> None:
+    out = _run(["experiments/campaign.sh", "antmaze", "--list"], tmp_path)
+    assert out.returncode == 0, out.stderr
+    rows = [line.split() for line in out.stdout.splitlines()]
+    names = [r[1] for r in rows]
+    assert all(r[0] == "todo" for r in rows)
+    # large-stitch first: its augmentation, the high-level curve, seed 0's row, then the other seeds' controllers
+    assert names[:6] == [
+        "ls-augment-s0",
+        "ls-hd-levels-scots-s0",
+        "ls-rows-s0",
+        "ls-controller-crl-s1",
+        "ls-controller-crl-s2",
+        "ls-rows",
+    ]
+    # then the paper's order, each maze's controllers (the paper's agent for its data) before its rows
+    assert names[6:] == [
+        f"antmaze-{maze}-controller-{agent}-s{s}" if s != "rows" else f"antmaze-{maze}-rows"
+        for maze, agent in [
+            ("giant-stitch", "crl"),
+            ("large-explore", "gciql"),
+            ("medium-explore", "gciql"),
+            ("medium-stitch", "crl"),
+        ]
+        for s in (0, 1, 2, "rows")
+    ]
+    marker = tmp_path / "campaign" / "antmaze" / "ls-augment-s0.done"
+    marker.write_text("2026-12-25T00:00:00Z, 1 s, commit abc\ncommand\n")
+    rows = [
+        line.split() for line in _run(["experiments/campaign.sh", "antmaze", "--list"], tmp_path).stdout.splitlines()
+    ]
+    assert rows[0][:2] == ["done", "ls-augment-s0"] and all(r[0] == "todo" for r in rows[1:])
+
+    pm = _run(["experiments/campaign.sh", "pointmaze", "--list"], tmp_path)
+    assert [line.split()[1] for line in pm.stdout.splitlines()] == [
+        "pm-test-per-seed",
+        "pm-test-shared",
+        "pm-test-shared-run",
+        "pm-test-giant",
+    ]
+    bad = _run(["experiments/campaign.sh", "lunar", "0"], tmp_path)
+    assert bad.returncode == 2 and "unknown lane lunar" in bad.stderr
+    assert not (tmp_path / "campaign" / "lunar").exists()
+
+
+def test_shared_cells_links_the_data_and_seed_0_only(tmp_path: Path) -> None:
+    src, dst = tmp_path / "per-seed", tmp_path / "shared"
+    for d in ("original/hd-s0", "original/hd-s1", "augmented", "augmented-s1", "scots/hd-s0", "scots/hd-s1"):
+        (src / "medium" / d).mkdir(parents=True)
+    missing = _run(["experiments/shared_cells.sh", str(src), str(dst), "medium", "large"], tmp_path)
+    assert missing.returncode == 1 and "large: no original or augmented folder" in missing.stderr
+    for _ in range(2):  # idempotent
+        done = _run(["experiments/shared_cells.sh", str(src), str(dst), "medium"], tmp_path)
+        assert done.returncode == 0, done.stderr
+    links = {str(p.relative_to(dst)): os.readlink(p) for p in dst.rglob("*") if p.is_symlink()}
+    assert links == {
+        "medium/original": str(src / "medium" / "original"),
+        "medium/augmented": str(src / "medium" / "augmented"),
+        "medium/scots/hd-s0": str(src / "medium" / "scots" / "hd-s0"),
+    }
