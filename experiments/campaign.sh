@@ -12,9 +12,10 @@
 # process has ended: a run started by hand before this lane). State lives in $SCOTS_RUNS (default ~/scots-runs),
 # outside the checkout: markers and the lane's log in campaign/, the runs where each step's script puts them.
 #
-# A step whose budget is still to be chosen from a curve is gated: the antmaze rows wait until `cpu-long` sets
+# A step whose budget is still to be chosen from a curve is gated: HD's antmaze rows wait until `cpu-long` sets
 # HD's high-level steps on antmaze (a choice made by hand, on the validation protocol, from
-# budget/DS/hd-levels-scots-s0.json); the lane stops there with a message and picks up when run again.
+# budget/DS/hd-levels-scots-s0.json). The lane passes over them and runs the steps after them; run it again once
+# the budget is set and it takes them up first.
 set -uo pipefail
 lane=${1:?lane: pointmaze | antmaze}; core=${2:-0}
 case $lane in pointmaze | antmaze) ;; *) echo "unknown lane $lane (pointmaze | antmaze)" >&2; exit 2 ;; esac
@@ -47,18 +48,23 @@ steps_pointmaze() {
 }
 
 steps_antmaze() {
-    # large-stitch first (the paper's headline): seed 0's augmentation, HD's high-level curve on it, then seed 0's
-    # row as soon as its budget is set, then the controller curves of seeds 1-2 and their rows
+    # large-stitch first (the paper's headline and its ablation): seed 0's augmentation, HD's high-level curve on
+    # it, seed 0's row once its budget is set, the controller curves of seeds 1-2, the rows, HIQL's ablation
     # (a finished augmentation leaves no resume state: a second run would redo it, so its file skips it)
     step ls-augment-s0 unless_file "$ls_aug/$ls_ds-augmented.npz" taskset -c "$core" "$repo/.venv/bin/scots" augment "$root/data/$ls_ds.npz" --out "$ls_aug" \
         --profile cpu --seed 0 --set threads=1
     step ls-hd-levels-scots-s0 bash experiments/hd_budget.sh "$ls_ds" "$ls_aug/$ls_ds-augmented.npz" scots 0 "$core"
-    gate_hd_high "$ls_ds" || return 1
-    step ls-rows-s0 bash experiments/antmaze_long.sh "$ls_ds" "0" "$core"
+    hd_step ls-rows-s0 bash experiments/antmaze_long.sh "$ls_ds" "0" "$core"
     for seed in 1 2; do
         step "ls-controller-crl-s$seed" bash experiments/controller_budget.sh "$ls_ds" crl "$seed" "$core"
     done
-    step ls-rows bash experiments/antmaze_long.sh "$ls_ds" "0 1 2" "$core"
+    hd_step ls-rows bash experiments/antmaze_long.sh "$ls_ds" "0 1 2" "$core"
+    # the paper's ablation: HIQL on the original data, the SCoTS data and SCoTS without refinement (the same
+    # augmentations, one per seed; the unrefined one restitches with their models)
+    step ls-hiql-ablation taskset -c "$core" "$py" experiments/reproduce.py --profile cpu-long --augment-profile cpu \
+        --datasets "$ls_ds" --agents hiql --data original scots scots-norefine --seeds 0 1 2 --augment-per-seed \
+        --protocol test --threads 1 --workers 1 --out "$root/repro-ant-long" --data-dir "$root/data" \
+        --export "$root/repro-ant-long/export-$ls_ds-hiql-test.json"
     # then the paper's order: giant-stitch, large-explore, medium-explore, medium-stitch; each maze's controller
     # curve (seed 0 first) before its rows, which take their controllers from the curves' 200k snapshots
     local ds ctrl seed
@@ -68,8 +74,7 @@ import hd_controller as c; print(c(p('$ds')))")
         for seed in 0 1 2; do
             step "${ds%-v0}-controller-$ctrl-s$seed" bash experiments/controller_budget.sh "$ds" "$ctrl" "$seed" "$core"
         done
-        gate_hd_high "$ds" || return 1
-        step "${ds%-v0}-rows" bash experiments/antmaze_long.sh "$ds" "0 1 2" "$core"
+        hd_step "${ds%-v0}-rows" bash experiments/antmaze_long.sh "$ds" "0 1 2" "$core"
     done
 }
 
@@ -98,18 +103,20 @@ step() {
     fi
 }
 
-# the antmaze rows wait for HD's high-level budget on antmaze to be set in `cpu-long`
-gate_hd_high() {
-    [ -n "${listing:-}" ] && return 0
-    if "$py" - "$1" <<'EOF'
-import sys
-from scots_core.profiles import TABLE
-sys.exit(0 if any(k[0] == "cpu-long" and "hd.high" in rules for k, rules in TABLE) else 1)
-EOF
-    then return 0; fi
-    say "gate: cpu-long sets no hd.high steps yet (choose them from $root/budget/$1/hd-levels-scots-s0.json on" \
-        "the validation protocol, in scots_core/profiles.py); the lane stops here and resumes when run again"
-    return 1
+# HD's antmaze rows wait for HD's high-level budget on antmaze to be set in `cpu-long` (read afresh each time:
+# the profile may be set while the lane runs)
+hd_high_set() {
+    "$py" -c 'import sys; from scots_core.profiles import TABLE
+sys.exit(0 if any(k[:2] == ("cpu-long", "antmaze") and "hd.high" in r for k, r in TABLE) else 1)'
+}
+
+# a step of HD's antmaze rows: run once the gate is open, passed over (and reported) while it is closed
+hd_step() {
+    if [ -f "$state/$1.done" ] || hd_high_set; then step "$@"; return; fi
+    if [ -n "${listing:-}" ]; then echo "wait  $1  (until cpu-long sets hd.high on antmaze)"; return 0; fi
+    say "wait  $1: cpu-long sets no hd.high steps on antmaze yet (choose them on the validation protocol from" \
+        "$root/budget/*/hd-levels-scots-s0.json, in scots_core/profiles.py); passed over until the lane runs again"
+    waiting=1
 }
 
 main() {
@@ -118,7 +125,8 @@ main() {
         while kill -0 "${4:?--after PID}" 2>/dev/null; do sleep 60; done
     fi
     say "lane $lane on core $core, commit $(git -C "$repo" rev-parse --short HEAD)"
-    "steps_$lane" && say "lane $lane: every step done"
+    "steps_$lane"
+    if [ -n "${waiting:-}" ]; then say "lane $lane: done but for the steps that wait (above)"; else say "lane $lane: every step done"; fi
 }
 # one line, read whole before it runs: the lane runs for days, and bash reads a script as it goes, so an edit of
 # this file (a checkout, a pull) must not shift what a running lane reads next

@@ -20,33 +20,32 @@ def test_campaign_lists_its_steps_and_honours_markers(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stderr
     rows = [line.split() for line in out.stdout.splitlines()]
     names = [r[1] for r in rows]
-    assert all(r[0] == "todo" for r in rows)
-    # large-stitch first: its augmentation, the high-level curve, seed 0's row, then the other seeds' controllers
-    assert names[:6] == [
+    # HD's rows wait on cpu-long's high-level budget for antmaze, which no rule sets yet; the rest is to do
+    assert {r[1]: r[0] for r in rows} == {n: "wait" if n.endswith("rows") or "-rows-" in n else "todo" for n in names}
+    # large-stitch first: its augmentation, the high-level curve, seed 0's row, the other seeds' controllers, the
+    # rows, HIQL's ablation
+    assert names[:7] == [
         "ls-augment-s0",
         "ls-hd-levels-scots-s0",
         "ls-rows-s0",
         "ls-controller-crl-s1",
         "ls-controller-crl-s2",
         "ls-rows",
+        "ls-hiql-ablation",
     ]
     # then the paper's order, each maze's controllers (the paper's agent for its data) before its rows
-    assert names[6:] == [
+    mazes = [("giant-stitch", "crl"), ("large-explore", "gciql"), ("medium-explore", "gciql"), ("medium-stitch", "crl")]
+    assert names[7:] == [
         f"antmaze-{maze}-controller-{agent}-s{s}" if s != "rows" else f"antmaze-{maze}-rows"
-        for maze, agent in [
-            ("giant-stitch", "crl"),
-            ("large-explore", "gciql"),
-            ("medium-explore", "gciql"),
-            ("medium-stitch", "crl"),
-        ]
+        for maze, agent in mazes
         for s in (0, 1, 2, "rows")
     ]
-    marker = tmp_path / "campaign" / "antmaze" / "ls-augment-s0.done"
-    marker.write_text("2026-12-25T00:00:00Z, 1 s, commit abc\ncommand\n")
-    rows = [
-        line.split() for line in _run(["experiments/campaign.sh", "antmaze", "--list"], tmp_path).stdout.splitlines()
-    ]
-    assert rows[0][:2] == ["done", "ls-augment-s0"] and all(r[0] == "todo" for r in rows[1:])
+    state = tmp_path / "campaign" / "antmaze"
+    for name in ("ls-augment-s0", "ls-rows-s0"):  # a step done is done, gated or not
+        (state / f"{name}.done").write_text("2026-12-25T00:00:00Z, 1 s, commit abc\ncommand\n")
+    out = _run(["experiments/campaign.sh", "antmaze", "--list"], tmp_path)
+    rows = [line.split() for line in out.stdout.splitlines()]
+    assert [r[0] for r in rows[:4]] == ["done", "todo", "done", "todo"] and rows[0][2] == "(2026-12-25T00:00:00Z,"
 
     pm = _run(["experiments/campaign.sh", "pointmaze", "--list"], tmp_path)
     assert [line.split()[1] for line in pm.stdout.splitlines()] == [
