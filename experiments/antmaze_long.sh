@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # HD on one antmaze dataset at the `cpu-long` budgets (the antmaze issue's rows): the original data and the SCoTS
-# data (the `cpu` augmentation, one per seed), on the test protocol, with the paper's controller per seed.
+# data (the `cpu-long` augmentation: `cpu`'s models, the paper's 5000 + 500 trajectories; one per seed), on the
+# test protocol, with the paper's controller per seed.
 #
 #   setsid nohup bash experiments/antmaze_long.sh antmaze-large-stitch-v0 "0 1 2" 1 > LOG 2>&1 &
 #
@@ -33,7 +34,7 @@ for seed in $seeds; do
     fi
 done
 # shellcheck disable=SC2086  # the seeds are words
-taskset -c "$core" "$repo/.venv/bin/python" "$repo/experiments/reproduce.py" --profile cpu-long --augment-profile cpu \
+taskset -c "$core" "$repo/.venv/bin/python" "$repo/experiments/reproduce.py" --profile cpu-long --augment-profile cpu-long \
     --datasets "$ds" --agents hd --data original scots --seeds $seeds --augment-per-seed --protocol test \
     --threads 1 --workers 1 --out "$out" --data-dir "$root/data" --export "$out/export-$ds-test.json"
 echo "done: $out/$ds"

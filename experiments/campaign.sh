@@ -28,7 +28,9 @@ log=$root/campaign/$lane.log
 mkdir -p "$state"
 
 ls_ds=antmaze-large-stitch-v0
-ls_aug=$root/repro-ant-long/$ls_ds/augmented
+ls_aug=$root/repro-ant-long/$ls_ds/augmented  # the folder experiments/antmaze_long.sh's seed 0 uses
+ls_models=$root/budget/$ls_ds/augmented-cpu-s0
+scots=$repo/.venv/bin/scots
 
 # each step: a name (its marker) and a command run from the repository root; the scripts pin themselves to a
 # core where they take one, the rest are pinned here
@@ -49,10 +51,17 @@ steps_pointmaze() {
 
 steps_antmaze() {
     # large-stitch first (the paper's headline and its ablation): seed 0's augmentation, HD's high-level curve on
-    # it, seed 0's row once its budget is set, the controller curves of seeds 1-2, the rows, HIQL's ablation
-    # (a finished augmentation leaves no resume state: a second run would redo it, so its file skips it)
-    step ls-augment-s0 unless_file "$ls_aug/$ls_ds-augmented.npz" taskset -c "$core" "$repo/.venv/bin/scots" augment "$root/data/$ls_ds.npz" --out "$ls_aug" \
-        --profile cpu --seed 0 --set threads=1
+    # it, seed 0's row once its budget is set, the controller curves of seeds 1-2, the rows, HIQL's ablation.
+    # Seed 0's augmentation is `cpu-long`'s (the paper's 5000 + 500 trajectories) stitched with the models of a
+    # `cpu` augmentation (1000 + 100), which `cpu-long` shares: the bytes a `cpu-long` augmentation from scratch
+    # gives (every stage seeds itself), with the 1000 + 100 file kept beside it. A finished augmentation leaves
+    # no resume state, so a second run would redo it: its file skips it.
+    step ls-augment-models-s0 unless_file "$ls_models/$ls_ds-augmented.npz" taskset -c "$core" "$scots" augment \
+        "$root/data/$ls_ds.npz" --out "$ls_models" --profile cpu --seed 0 --set threads=1
+    step ls-augment-s0 unless_file "$ls_aug/$ls_ds-augmented.npz" taskset -c "$core" "$scots" augment \
+        "$root/data/$ls_ds.npz" --out "$ls_aug" --profile cpu-long --seed 0 --set threads=1 \
+        --phi "$ls_models/checkpoints/phi.pt" --invdyn "$ls_models/checkpoints/invdyn.pt" \
+        --stitcher "$ls_models/checkpoints/stitcher.pt"
     step ls-hd-levels-scots-s0 bash experiments/hd_budget.sh "$ls_ds" "$ls_aug/$ls_ds-augmented.npz" scots 0 "$core"
     hd_step ls-rows-s0 bash experiments/antmaze_long.sh "$ls_ds" "0" "$core"
     for seed in 1 2; do
@@ -61,7 +70,7 @@ steps_antmaze() {
     hd_step ls-rows bash experiments/antmaze_long.sh "$ls_ds" "0 1 2" "$core"
     # the paper's ablation: HIQL on the original data, the SCoTS data and SCoTS without refinement (the same
     # augmentations, one per seed; the unrefined one restitches with their models)
-    step ls-hiql-ablation taskset -c "$core" "$py" experiments/reproduce.py --profile cpu-long --augment-profile cpu \
+    step ls-hiql-ablation taskset -c "$core" "$py" experiments/reproduce.py --profile cpu-long --augment-profile cpu-long \
         --datasets "$ls_ds" --agents hiql --data original scots scots-norefine --seeds 0 1 2 --augment-per-seed \
         --protocol test --threads 1 --workers 1 --out "$root/repro-ant-long" --data-dir "$root/data" \
         --export "$root/repro-ant-long/export-$ls_ds-hiql-test.json"

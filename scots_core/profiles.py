@@ -1,6 +1,6 @@
 """The profiles as one declarative table: what `smoke`, `cpu`, `cpu-long` and `paper` change, per maze family,
 maze and dataset type, in each section of a config. One `resolve()` reads it. `cpu-long` extends `cpu`
-(`PARENTS`): `cpu`'s rules, then its own longer training budgets on antmaze.
+(`PARENTS`): `cpu`'s rules, then its own longer training budgets and the paper's trajectory count on antmaze.
 
 A rule is keyed by (profile, family, maze, dataset type), each part a name or `"*"`, and holds overrides per
 section:
@@ -159,8 +159,13 @@ TABLE: list[tuple[Key, dict[str, dict[str, Any]]]] = [
     (("cpu", "pointmaze", "giant", "*"), {"hd.high": {"mask_fraction": 0.5}, "hd.planning": _ARRIVAL}),
     # `cpu-long`: the `cpu` profile with the training budgets antmaze needs (antmaze-budget.md). The CRL
     # controller's cap on BFS plans saturates at 200k steps (large-stitch, seed 0: 78 / 90 / 88 / 98 / 96 % at
-    # 22k / 50k / 100k / 200k / 300k), so every GCRL agent (and HD's controller) trains 200k steps.
-    (("cpu-long", "antmaze", "*", "*"), {"agent": {"steps": 200_000}}),
+    # 22k / 50k / 100k / 200k / 300k), so every GCRL agent (and HD's controller) trains 200k steps. The
+    # augmentation makes the paper's 5000 + 500 trajectories with `cpu`'s models: the stitching and refinement
+    # of the extra 4400 cost ~35 min on one core, against hours of training on it.
+    (
+        ("cpu-long", "antmaze", "*", "*"),
+        {"agent": {"steps": 200_000}, "augment": {"stitch": {"num_train": 5000, "num_val": 500}}},
+    ),
 ]
 
 

@@ -22,9 +22,10 @@ def test_campaign_lists_its_steps_and_honours_markers(tmp_path: Path) -> None:
     names = [r[1] for r in rows]
     # HD's rows wait on cpu-long's high-level budget for antmaze, which no rule sets yet; the rest is to do
     assert {r[1]: r[0] for r in rows} == {n: "wait" if n.endswith("rows") or "-rows-" in n else "todo" for n in names}
-    # large-stitch first: its augmentation, the high-level curve, seed 0's row, the other seeds' controllers, the
-    # rows, HIQL's ablation
-    assert names[:7] == [
+    # large-stitch first: its augmentation (the models, then the paper's count), the high-level curve, seed 0's
+    # row, the other seeds' controllers, the rows, HIQL's ablation
+    assert names[:8] == [
+        "ls-augment-models-s0",
         "ls-augment-s0",
         "ls-hd-levels-scots-s0",
         "ls-rows-s0",
@@ -35,17 +36,17 @@ def test_campaign_lists_its_steps_and_honours_markers(tmp_path: Path) -> None:
     ]
     # then the paper's order, each maze's controllers (the paper's agent for its data) before its rows
     mazes = [("giant-stitch", "crl"), ("large-explore", "gciql"), ("medium-explore", "gciql"), ("medium-stitch", "crl")]
-    assert names[7:] == [
+    assert names[8:] == [
         f"antmaze-{maze}-controller-{agent}-s{s}" if s != "rows" else f"antmaze-{maze}-rows"
         for maze, agent in mazes
         for s in (0, 1, 2, "rows")
     ]
     state = tmp_path / "campaign" / "antmaze"
-    for name in ("ls-augment-s0", "ls-rows-s0"):  # a step done is done, gated or not
+    for name in ("ls-augment-models-s0", "ls-hd-levels-scots-s0", "ls-rows-s0"):  # done is done, gated or not
         (state / f"{name}.done").write_text("2026-12-25T00:00:00Z, 1 s, commit abc\ncommand\n")
     out = _run(["experiments/campaign.sh", "antmaze", "--list"], tmp_path)
     rows = [line.split() for line in out.stdout.splitlines()]
-    assert [r[0] for r in rows[:4]] == ["done", "todo", "done", "todo"] and rows[0][2] == "(2026-12-25T00:00:00Z,"
+    assert [r[0] for r in rows[:5]] == ["done", "todo", "done", "done", "todo"] and rows[0][2] == "(2026-12-25T00:00:00Z,"
 
     pm = _run(["experiments/campaign.sh", "pointmaze", "--list"], tmp_path)
     assert [line.split()[1] for line in pm.stdout.splitlines()] == [

@@ -82,7 +82,8 @@ def test_unknown_profiles_and_sections_are_named():
 
 def test_cpu_long_is_cpu_with_antmaze_training_budgets():
     """`cpu-long` extends `cpu`: the same configs everywhere but the antmaze training budgets it sets (its own
-    rules apply after every `cpu` rule, however specific), and the augmentation is `cpu`'s."""
+    rules apply after every `cpu` rule, however specific), and on antmaze the augmentation is `cpu`'s with the
+    paper's 5000 + 500 trajectories (the same models: φ, inverse dynamics and stitcher configs unchanged)."""
     assert profiles.lineage("cpu-long") == ["cpu", "cpu-long"] and profiles.lineage("cpu") == ["cpu"]
     for dataset in ("pointmaze-large-stitch-v0", "pointmaze-giant-stitch-v0", None):
         path = f"{dataset}.npz" if dataset else None
@@ -95,7 +96,14 @@ def test_cpu_long_is_cpu_with_antmaze_training_budgets():
         hd_long, hd = agent_config("hd", "cpu-long", path), agent_config("hd", "cpu", path)
         assert hd_long.controller == agent_config(hd.controller.agent, "cpu", path, {"steps": 200_000})
         aug_long, aug = augment_spec("cpu-long", 0, None, path), augment_spec("cpu", 0, None, path)
-        assert aug_long.model_copy(update={"profile": "cpu"}) == aug
+        assert (aug_long.stitch.num_train, aug_long.stitch.num_val) == (5000, 500)
+        paper_count = aug.stitch.model_copy(update={"num_train": 5000, "num_val": 500})
+        assert aug_long.model_copy(update={"profile": "cpu"}) == aug.model_copy(update={"stitch": paper_count})
+    for dataset in ("pointmaze-large-stitch-v0", "pointmaze-giant-stitch-v0"):
+        path = f"{dataset}.npz"
+        assert augment_spec("cpu-long", 0, None, path).model_copy(update={"profile": "cpu"}) == augment_spec(
+            "cpu", 0, None, path
+        )
     # the controller the budget curve measured at 200k steps is the cell `cpu-long` trains
     crl = agent_config("crl", "cpu-long", "antmaze-large-stitch-v0.npz")
     assert crl.steps == 200_000 and crl.hidden == (256, 256, 256) and crl.latent_dim == 256
