@@ -46,7 +46,8 @@ def test_campaign_lists_its_steps_and_honours_markers(tmp_path: Path) -> None:
         (state / f"{name}.done").write_text("2026-12-25T00:00:00Z, 1 s, commit abc\ncommand\n")
     out = _run(["experiments/campaign.sh", "antmaze", "--list"], tmp_path)
     rows = [line.split() for line in out.stdout.splitlines()]
-    assert [r[0] for r in rows[:5]] == ["done", "todo", "done", "done", "todo"] and rows[0][2] == "(2026-12-25T00:00:00Z,"
+    assert [r[0] for r in rows[:5]] == ["done", "todo", "done", "done", "todo"]
+    assert rows[0][2] == "(2026-12-25T00:00:00Z,"  # the marker's first line: when, how long, which commit
 
     pm = _run(["experiments/campaign.sh", "pointmaze", "--list"], tmp_path)
     assert [line.split()[1] for line in pm.stdout.splitlines()] == [
