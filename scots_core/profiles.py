@@ -159,12 +159,18 @@ TABLE: list[tuple[Key, dict[str, dict[str, Any]]]] = [
     (("cpu", "pointmaze", "giant", "*"), {"hd.high": {"mask_fraction": 0.5}, "hd.planning": _ARRIVAL}),
     # `cpu-long`: the `cpu` profile with the training budgets antmaze needs (antmaze-budget.md). The CRL
     # controller's cap on BFS plans saturates at 200k steps (large-stitch, seed 0: 78 / 90 / 88 / 98 / 96 % at
-    # 22k / 50k / 100k / 200k / 300k), so every GCRL agent (and HD's controller) trains 200k steps. The
-    # augmentation makes the paper's 5000 + 500 trajectories with `cpu`'s models: the stitching and refinement
-    # of the extra 4400 cost ~35 min on one core, against hours of training on it.
+    # 22k / 50k / 100k / 200k / 300k), so every GCRL agent (and HD's controller) trains 200k steps. HD's high
+    # level trains 100k: its plans on the SCoTS data are flat from 20k to 200k steps (18-19 % of subgoals in
+    # walls), and a rule fixed before that curve, read literally, gives 100k (0 / 0 / 1 / 1 wall-free plans of
+    # 80). The augmentation makes the paper's 5000 + 500 trajectories with `cpu`'s models: 31.6 min of stitching
+    # and refinement on one core, against hours of training.
     (
         ("cpu-long", "antmaze", "*", "*"),
-        {"agent": {"steps": 200_000}, "augment": {"stitch": {"num_train": 5000, "num_val": 500}}},
+        {
+            "agent": {"steps": 200_000},
+            "hd.high": {"steps": 100_000},
+            "augment": {"stitch": {"num_train": 5000, "num_val": 500}},
+        },
     ),
 ]
 

@@ -95,6 +95,11 @@ def test_cpu_long_is_cpu_with_antmaze_training_budgets():
             assert agent_config(agent, "cpu-long", path) == agent_config(agent, "cpu", path, {"steps": 200_000})
         hd_long, hd = agent_config("hd", "cpu-long", path), agent_config("hd", "cpu", path)
         assert hd_long.controller == agent_config(hd.controller.agent, "cpu", path, {"steps": 200_000})
+        # the high level's 100k steps (its curve on the SCoTS data); nothing else of HD changes
+        assert hd_long.high.steps == 100_000 and hd.high.steps == 20_000
+        assert hd_long == hd.model_copy(
+            update={"controller": hd_long.controller, "high": hd.high.model_copy(update={"steps": 100_000})}
+        )
         aug_long, aug = augment_spec("cpu-long", 0, None, path), augment_spec("cpu", 0, None, path)
         assert (aug_long.stitch.num_train, aug_long.stitch.num_val) == (5000, 500)
         paper_count = aug.stitch.model_copy(update={"num_train": 5000, "num_val": 500})
