@@ -6,7 +6,10 @@
 #
 #   setsid nohup bash experiments/campaign.sh pointmaze 0 > /dev/null 2>&1 &
 #   setsid nohup bash experiments/campaign.sh antmaze 1 > /dev/null 2>&1 &
-#   bash experiments/campaign.sh antmaze --list        # the steps and which are done
+#   bash experiments/campaign.sh antmaze --list        # the steps: done, run (in progress), todo
+#
+# One process per lane: a second start exits with status 3 while the first, or a step it started, still runs
+# (it holds campaign/LANE.lock), so a lane started twice never trains the same cells from the same state.
 #
 # Arguments: the lane (pointmaze | antmaze), the core to pin to, and optionally `--after PID` (start once that
 # process has ended: a run started by hand before this lane). State lives in $SCOTS_RUNS (default ~/scots-runs),
@@ -25,6 +28,7 @@ export SCOTS_RUNS=$root
 py=$repo/.venv/bin/python
 state=$root/campaign/$lane
 log=$root/campaign/$lane.log
+lock=$root/campaign/$lane.lock  # held by the running lane and, inherited, by the step it runs
 mkdir -p "$state"
 
 ls_ds=antmaze-large-stitch-v0
@@ -96,21 +100,34 @@ say() { echo "[$(date -u +%FT%TZ)] $*" | tee -a "$log"; }
 step() {
     local name=$1; shift
     if [ -n "${listing:-}" ]; then
-        if [ -f "$state/$name.done" ]; then echo "done  $name  ($(head -1 "$state/$name.done"))"; else echo "todo  $name"; fi
+        if [ -f "$state/$name.done" ]; then
+            echo "done  $name  ($(head -1 "$state/$name.done"))"
+        elif [ -f "$state/$name.running" ] && lane_held; then
+            echo "run   $name  (since $(head -1 "$state/$name.running"))"
+        elif [ -f "$state/$name.running" ]; then
+            echo "todo  $name  (stopped half-way, started $(head -1 "$state/$name.running"); resumes)"
+        else
+            echo "todo  $name"
+        fi
         return 0
     fi
     [ -f "$state/$name.done" ] && return 0
     say "start $name: $*"
     local t0=$SECONDS
+    echo "$(date -u +%FT%TZ), commit $(git -C "$repo" rev-parse --short HEAD)" > "$state/$name.running"
     if (cd "$repo" && renice -n 5 -p "$BASHPID" > /dev/null && "$@") >> "$state/$name.log" 2>&1; then
         printf '%s\n%s\n' "$(date -u +%FT%TZ), $((SECONDS - t0)) s, commit $(git -C "$repo" rev-parse --short HEAD)" "$*" \
             > "$state/$name.done"
+        rm -f "$state/$name.running"
         say "done  $name ($((SECONDS - t0)) s)"
     else
         say "FAILED $name (exit $?, log $state/$name.log): the lane stops; run it again once fixed"
         exit 1
     fi
 }
+
+# whether a lane process (or a step it started, which inherits the lock) is running now
+lane_held() { (exec 8>> "$lock" && ! flock -n 8); }
 
 # HD's antmaze rows wait for HD's high-level budget on antmaze to be set in `cpu-long` (read afresh each time:
 # the profile may be set while the lane runs)
@@ -130,6 +147,14 @@ hd_step() {
 
 main() {
     if [ "${2:-}" = "--list" ]; then listing=1; "steps_$lane"; exit 0; fi
+    # one process per lane: a second one would train the same cells from the same resume state
+    exec 9>> "$lock"
+    if ! flock -n 9; then
+        echo "lane $lane is already running (lock $lock held; $(cat "$lock.pid" 2>/dev/null || echo '?') started it):" \
+            "see $log, or stop that process first" >&2
+        exit 3
+    fi
+    echo "pid $$ at $(date -u +%FT%TZ)" > "$lock.pid"
     if [ "${3:-}" = "--after" ]; then
         while kill -0 "${4:?--after PID}" 2>/dev/null; do sleep 60; done
     fi

@@ -3,6 +3,7 @@ their markers; `experiments/shared_cells.sh` shares exactly the seed-0 cells and
 
 from __future__ import annotations
 
+import fcntl
 import os
 import subprocess
 from pathlib import Path
@@ -62,6 +63,26 @@ def test_campaign_lists_its_steps_and_honours_markers(tmp_path: Path) -> None:
     bad = _run(["experiments/campaign.sh", "lunar", "0"], tmp_path)
     assert bad.returncode == 2 and "unknown lane lunar" in bad.stderr
     assert not (tmp_path / "campaign" / "lunar").exists()
+
+
+def test_campaign_runs_one_process_per_lane_and_lists_the_running_step(tmp_path: Path) -> None:
+    state = tmp_path / "campaign" / "antmaze"
+    state.mkdir(parents=True)
+    (state / "ls-augment-models-s0.running").write_text("2026-12-25T00:00:00Z, commit abc\n")
+    lock = tmp_path / "campaign" / "antmaze.lock"
+    with open(lock, "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a lane (or the step it started) holds the lock
+        second = _run(["experiments/campaign.sh", "antmaze", "0"], tmp_path)
+        assert second.returncode == 3, second.stderr
+        assert "lane antmaze is already running" in second.stderr and str(lock) in second.stderr
+        assert not (tmp_path / "campaign" / "antmaze.log").exists()  # it started nothing, logged nothing
+        listed = _run(["experiments/campaign.sh", "antmaze", "--list"], tmp_path).stdout.splitlines()
+        assert listed[0].split()[:2] == ["run", "ls-augment-models-s0"]
+        assert "since 2026-12-25T00:00:00Z" in listed[0]
+        assert listed[1].split()[0] == "todo"
+    # the lock is free again: the step stopped half-way, and the next lane run resumes it
+    stopped = _run(["experiments/campaign.sh", "antmaze", "--list"], tmp_path).stdout.splitlines()[0]
+    assert stopped.startswith("todo  ls-augment-models-s0  (stopped half-way, started 2026-12-25T00:00:00Z")
 
 
 def test_shared_cells_links_the_data_and_seed_0_only(tmp_path: Path) -> None:
