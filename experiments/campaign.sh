@@ -17,8 +17,8 @@
 #
 # A step whose budget is still to be chosen from a curve is gated: HD's antmaze rows wait until `cpu-long` sets
 # HD's high-level steps on antmaze (a choice made by hand, on the validation protocol, from
-# budget/DS/hd-levels-scots-s0.json). The lane passes over them and runs the steps after them; run it again once
-# the budget is set and it takes them up first.
+# budget/DS/hd-levels-scots-s0.json; set since the large-stitch curve, so the gate is open). A lane passes over a
+# closed gate's steps and runs the steps after them; run it again once the budget is set and it takes them up first.
 set -uo pipefail
 lane=${1:?lane: pointmaze | antmaze}; core=${2:-0}
 case $lane in pointmaze | antmaze) ;; *) echo "unknown lane $lane (pointmaze | antmaze)" >&2; exit 2 ;; esac
