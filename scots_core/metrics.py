@@ -146,6 +146,25 @@ def task_reachability(dataset: Dataset, geo: MazeGeometry, cells: np.ndarray) ->
     return out
 
 
+def task_windows(dataset: Dataset, geo: MazeGeometry, cells: np.ndarray, rows: int) -> dict[str, float]:
+    """Per evaluation task, what a planner of `rows`-row plans can learn its route from: the trajectories that pass
+    through the task's start cell (`task{k}_through_start`), and those holding a window of at most `rows` rows
+    from a row in the start cell to a later row in the goal cell (`task{k}_windows`; with `rows` at least the
+    longest trajectory this is `task{k}_trajectories` of `task_reachability`)."""
+    ep = dataset.episode_ids
+    first_row = dataset.episode_starts[ep]
+    index = np.arange(len(cells))
+    out: dict[str, float] = {}
+    for task in geo.tasks:
+        s, g = geo.cell_index[task.init_ij], geo.cell_index[task.goal_ij]
+        # the latest row in the start cell at or before each row, within its trajectory
+        last_s = np.maximum.accumulate(np.where(cells == s, index, -1))
+        at_goal = np.flatnonzero((cells == g) & (last_s >= first_row) & (index - last_s <= rows) & (index > last_s))
+        out[f"data/task{task.task_id}_through_start"] = float(len(np.unique(ep[cells == s])))
+        out[f"data/task{task.task_id}_windows"] = float(len(np.unique(ep[at_goal])))
+    return out
+
+
 def shape_stats(dataset: Dataset) -> dict[str, float]:
     lengths = dataset.episode_lengths
     rows = transition_rows(dataset)

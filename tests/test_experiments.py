@@ -82,6 +82,35 @@ def test_reproduce_export_records_each_cell_with_its_config_and_the_command(tmp_
     assert "medium/scots/hiql" not in res["cells"]  # no finished cell, no entry
 
 
+def test_task_windows_counts_each_tasks_routes_and_prints_the_planners_success(tmp_path, stitch_small, medium_env):
+    from scots_core.metrics import dataset_metrics, task_windows, trajectory_cells
+    from scots_core.suites import task_distances
+
+    _, ds = stitch_small
+    data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)
+    record = tmp_path / "eval.json"
+    record.write_text(json.dumps({"tasks": {str(k): {"success": k / 10} for k in range(1, 6)}}))
+    script = _script("task_windows")
+    out = tmp_path / "windows.json"
+    args = ["--env", "pointmaze-medium-v0", "--rows", "50", "--success", str(record), "--out", str(out)]
+    script.main([str(data), *args])
+    got = json.loads(out.read_text())
+    assert got["rows"] == 50 and got["task_bfs"] == task_distances(medium_env.geometry)
+    entry = got["datasets"][data.name]
+    assert entry["sha256"] == provenance.sha256_file(data) and entry["trajectories"] == ds.num_episodes
+    want = task_windows(ds, medium_env.geometry, trajectory_cells(ds, medium_env.geometry), 50)
+    m = dataset_metrics(ds, medium_env, replay=False)
+    for k in range(1, 6):
+        row = entry["tasks"][str(k)]
+        assert row["through_start"] == want[f"data/task{k}_through_start"]
+        assert row["windows"] == want[f"data/task{k}_windows"] <= row["reach_later"]
+        assert row["reach_later"] == m[f"data/task{k}_trajectories"]
+        assert row["success"] == k / 10
+    with pytest.raises(SystemExit) as bad:  # more records than datasets: refused before anything is read
+        script.main([str(data), "--env", "pointmaze-medium-v0", "--success", str(record), "--success", str(record)])
+    assert bad.value.code == 2
+
+
 def test_hd_plans_judges_and_evaluates_each_planning_setting(tmp_path, stitch_small, monkeypatch):
     _, ds = stitch_small
     data = save_npz(tmp_path / "pointmaze-medium-stitch-v0.npz", ds)

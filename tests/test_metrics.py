@@ -5,7 +5,15 @@ import pytest
 
 from scots_core.datasets import Dataset
 from scots_core.mazes import MazeGeometry
-from scots_core.metrics import MetricsConfig, dataset_metrics, densify, path_metrics, replay_error
+from scots_core.metrics import (
+    MetricsConfig,
+    dataset_metrics,
+    densify,
+    path_metrics,
+    replay_error,
+    task_windows,
+    trajectory_cells,
+)
 
 
 def path_dataset(geo, cell_paths, reps=3) -> Dataset:
@@ -51,6 +59,36 @@ def test_coverage_horizon_and_reachability_on_hand_built_paths(medium_env):
     steps = np.r_[np.zeros(2), 4.0][np.arange(3 * len(path) - 1) % 3]
     np.testing.assert_allclose(m["data/xy_step_mean"], steps.mean(), rtol=1e-6)
     assert m["data/xy_step_max"] == 4.0
+
+
+def test_task_windows_count_start_to_goal_windows_no_longer_than_the_plan(medium_env):
+    geo = medium_env.geometry
+    start, goal = (5, 3), (4, 2)  # task 3 of medium
+    path = [start]
+    while path[-1] != goal:
+        nxt = geo.oracle_next_cell[geo.cell_index[goal], geo.cell_index[path[-1]]]
+        path.append(tuple(int(v) for v in geo.free_cells[nxt]))
+    d = len(path) - 1
+    detour = [(1, 1), (1, 2), (1, 1)]  # a wander elsewhere before the route
+    # the route; the route reversed (wrong order); the route after a detour that started at the start cell
+    trajs = [path, path[::-1], [start, *detour, *path]]
+    ds = path_dataset(geo, trajs, reps=3)
+    cells = trajectory_cells(ds, geo)
+    # 3 rows per cell: the route's first start row to its first goal row is 3 d rows; leaving the start cell
+    # last (its third row), 3 d - 2
+    tight = task_windows(ds, geo, cells, rows=3 * d - 2)
+    assert tight["data/task3_through_start"] == 3.0
+    assert tight["data/task3_windows"] == 2.0  # the route, and the detoured one from its last start row
+    assert task_windows(ds, geo, cells, rows=3 * d - 3)["data/task3_windows"] == 0.0
+    # with no bound it is task_reachability's count
+    loose = task_windows(ds, geo, cells, rows=10**6)
+    m = dataset_metrics(ds, medium_env, replay=False)
+    for task in geo.tasks:
+        k = task.task_id
+        assert loose[f"data/task{k}_windows"] == m[f"data/task{k}_trajectories"]
+    # a trajectory that ends in the start cell and one that begins in the goal cell are not joined
+    split = path_dataset(geo, [[(1, 1), start], [goal, (1, 1)]])
+    assert task_windows(split, geo, trajectory_cells(split, geo), rows=100)["data/task3_windows"] == 0.0
 
 
 def test_max_reach_exceeds_start_end_for_a_round_trip(medium_env):
