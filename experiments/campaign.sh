@@ -14,11 +14,6 @@
 # Arguments: the lane (pointmaze | antmaze), the core to pin to, and optionally `--after PID` (start once that
 # process has ended: a run started by hand before this lane). State lives in $SCOTS_RUNS (default ~/scots-runs),
 # outside the checkout: markers and the lane's log in campaign/, the runs where each step's script puts them.
-#
-# A step whose budget is still to be chosen from a curve is gated: HD's antmaze rows wait until `cpu-long` sets
-# HD's high-level steps on antmaze (a choice made by hand, on the validation protocol, from
-# budget/DS/hd-levels-scots-s0.json; set since the large-stitch curve, so the gate is open). A lane passes over a
-# closed gate's steps and runs the steps after them; run it again once the budget is set and it takes them up first.
 set -uo pipefail
 lane=${1:?lane: pointmaze | antmaze}; core=${2:-0}
 case $lane in pointmaze | antmaze) ;; *) echo "unknown lane $lane (pointmaze | antmaze)" >&2; exit 2 ;; esac
@@ -55,7 +50,7 @@ steps_pointmaze() {
 
 steps_antmaze() {
     # large-stitch first (the paper's headline and its ablation): seed 0's augmentation, HD's high-level curve on
-    # it, seed 0's row once its budget is set, the controller curves of seeds 1-2, the rows, HIQL's ablation.
+    # it (which set `cpu-long`'s high-level budget), seed 0's row, the controller curves of seeds 1-2, the rows, HIQL's ablation.
     # Seed 0's augmentation is `cpu-long`'s (the paper's 5000 + 500 trajectories) stitched with the models of a
     # `cpu` augmentation (1000 + 100), which `cpu-long` shares: the bytes a `cpu-long` augmentation from scratch
     # gives (every stage seeds itself), with the 1000 + 100 file kept beside it. A finished augmentation leaves
@@ -67,11 +62,11 @@ steps_antmaze() {
         --phi "$ls_models/checkpoints/phi.pt" --invdyn "$ls_models/checkpoints/invdyn.pt" \
         --stitcher "$ls_models/checkpoints/stitcher.pt"
     step ls-hd-levels-scots-s0 bash experiments/hd_budget.sh "$ls_ds" "$ls_aug/$ls_ds-augmented.npz" scots 0 "$core"
-    hd_step ls-rows-s0 bash experiments/antmaze_long.sh "$ls_ds" "0" "$core"
+    step ls-rows-s0 bash experiments/antmaze_long.sh "$ls_ds" "0" "$core"
     for seed in 1 2; do
         step "ls-controller-crl-s$seed" bash experiments/controller_budget.sh "$ls_ds" crl "$seed" "$core"
     done
-    hd_step ls-rows bash experiments/antmaze_long.sh "$ls_ds" "0 1 2" "$core"
+    step ls-rows bash experiments/antmaze_long.sh "$ls_ds" "0 1 2" "$core"
     # the paper's ablation: HIQL on the original data, the SCoTS data and SCoTS without refinement (the same
     # augmentations, one per seed; the unrefined one restitches with their models)
     step ls-hiql-ablation taskset -c "$core" "$py" experiments/reproduce.py --profile cpu-long --augment-profile cpu-long \
@@ -87,7 +82,7 @@ import hd_controller as c; print(c(p('$ds')))")
         for seed in 0 1 2; do
             step "${ds%-v0}-controller-$ctrl-s$seed" bash experiments/controller_budget.sh "$ds" "$ctrl" "$seed" "$core"
         done
-        hd_step "${ds%-v0}-rows" bash experiments/antmaze_long.sh "$ds" "0 1 2" "$core"
+        step "${ds%-v0}-rows" bash experiments/antmaze_long.sh "$ds" "0 1 2" "$core"
     done
 }
 
@@ -129,22 +124,6 @@ step() {
 # whether a lane process (or a step it started, which inherits the lock) is running now
 lane_held() { (exec 8>> "$lock" && ! flock -n 8); }
 
-# HD's antmaze rows wait for HD's high-level budget on antmaze to be set in `cpu-long` (read afresh each time:
-# the profile may be set while the lane runs)
-hd_high_set() {
-    "$py" -c 'import sys; from scots_core.profiles import TABLE
-sys.exit(0 if any(k[:2] == ("cpu-long", "antmaze") and "hd.high" in r for k, r in TABLE) else 1)'
-}
-
-# a step of HD's antmaze rows: run once the gate is open, passed over (and reported) while it is closed
-hd_step() {
-    if [ -f "$state/$1.done" ] || hd_high_set; then step "$@"; return; fi
-    if [ -n "${listing:-}" ]; then echo "wait  $1  (until cpu-long sets hd.high on antmaze)"; return 0; fi
-    say "wait  $1: cpu-long sets no hd.high steps on antmaze yet (choose them on the validation protocol from" \
-        "$root/budget/*/hd-levels-scots-s0.json, in scots_core/profiles.py); passed over until the lane runs again"
-    waiting=1
-}
-
 main() {
     if [ "${2:-}" = "--list" ]; then listing=1; "steps_$lane"; exit 0; fi
     # one process per lane: a second one would train the same cells from the same resume state
@@ -160,7 +139,7 @@ main() {
     fi
     say "lane $lane on core $core, commit $(git -C "$repo" rev-parse --short HEAD)"
     "steps_$lane"
-    if [ -n "${waiting:-}" ]; then say "lane $lane: done but for the steps that wait (above)"; else say "lane $lane: every step done"; fi
+    say "lane $lane: every step done"
 }
 # one line, read whole before it runs: the lane runs for days, and bash reads a script as it goes, so an edit of
 # this file (a checkout, a pull) must not shift what a running lane reads next

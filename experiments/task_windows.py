@@ -26,7 +26,7 @@ from rich.table import Table
 from scots_core.atomic import atomic_write_text
 from scots_core.datasets import load_npz
 from scots_core.envs import maze_geometry
-from scots_core.metrics import task_windows, trajectory_cells
+from scots_core.metrics import task_reachability, task_windows, trajectory_cells
 from scots_core.provenance import sha256_file, stamp
 from scots_core.suites import task_distances
 
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> None:
         ds = load_npz(path)
         cells_of_rows = trajectory_cells(ds, geo)
         counts = task_windows(ds, geo, cells_of_rows, args.rows)
-        anywhere = task_windows(ds, geo, cells_of_rows, ds.num_rows)
+        anywhere = task_reachability(ds, geo, cells_of_rows)
         success = None
         if i < len(args.success):
             tasks = json.loads(args.success[i].read_text())["tasks"]
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
             row = {
                 "through_start": counts[f"data/task{k}_through_start"],
                 "windows": counts[f"data/task{k}_windows"],
-                "reach_later": anywhere[f"data/task{k}_windows"],
+                "reach_later": anywhere[f"data/task{k}_trajectories"],
             }
             if success is not None:
                 row["success"] = success.get(str(k))

@@ -8,8 +8,6 @@ import os
 import subprocess
 from pathlib import Path
 
-from scots_core import profiles
-
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -23,9 +21,7 @@ def test_campaign_lists_its_steps_and_honours_markers(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stderr
     rows = [line.split() for line in out.stdout.splitlines()]
     names = [r[1] for r in rows]
-    # HD's rows wait while no rule sets cpu-long's high-level budget on antmaze; the rest is to do
-    gate = "todo" if any(k[:2] == ("cpu-long", "antmaze") and "hd.high" in r for k, r in profiles.TABLE) else "wait"
-    assert {r[1]: r[0] for r in rows} == {n: gate if n.endswith("rows") or "-rows-" in n else "todo" for n in names}
+    assert {r[0] for r in rows} == {"todo"}  # nothing done yet
     # large-stitch first: its augmentation (the models, then the paper's count), the high-level curve, seed 0's
     # row, the other seeds' controllers, the rows, HIQL's ablation
     assert names[:8] == [
@@ -46,11 +42,11 @@ def test_campaign_lists_its_steps_and_honours_markers(tmp_path: Path) -> None:
         for s in (0, 1, 2, "rows")
     ]
     state = tmp_path / "campaign" / "antmaze"
-    for name in ("ls-augment-models-s0", "ls-hd-levels-scots-s0", "ls-rows-s0"):  # done is done, gated or not
+    for name in ("ls-augment-models-s0", "ls-hd-levels-scots-s0", "ls-rows-s0"):
         (state / f"{name}.done").write_text("2026-12-25T00:00:00Z, 1 s, commit abc\ncommand\n")
     out = _run(["experiments/campaign.sh", "antmaze", "--list"], tmp_path)
     rows = [line.split() for line in out.stdout.splitlines()]
-    assert [r[0] for r in rows[:5]] == ["done", "todo", "done", "done", "todo"]  # ls-rows-s0 done, gate or not
+    assert [r[0] for r in rows[:5]] == ["done", "todo", "done", "done", "todo"]
     assert rows[0][2] == "(2026-12-25T00:00:00Z,"  # the marker's first line: when, how long, which commit
 
     pm = _run(["experiments/campaign.sh", "pointmaze", "--list"], tmp_path)
